@@ -1,0 +1,1 @@
+"""visaflow subcommands, one module per area; each exposes COMMANDS."""

@@ -1,0 +1,46 @@
+"""visaflow-core: the contracts, plugin registry and IO every visaflow stage shares."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from visaflow_core import registry
+from visaflow_core.contracts import (
+    Clip,
+    EntitySegmentation,
+    Detection,
+    Encoder,
+    Env,
+    Grounder,
+    LanguageEncoder,
+    Policy,
+    Segmenter,
+    Tracker,
+    TrackingSession,
+    Tracks,
+)
+from visaflow_core.hookspecs import hookimpl, hookspec
+from visaflow_core.weights import WeightsNotFoundError, resolve_weights
+
+try:
+    __version__ = version("visaflow-core")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0"
+
+__all__ = [
+    "Clip",
+    "EntitySegmentation",
+    "Detection",
+    "Encoder",
+    "Env",
+    "Grounder",
+    "LanguageEncoder",
+    "Policy",
+    "Segmenter",
+    "Tracker",
+    "TrackingSession",
+    "Tracks",
+    "WeightsNotFoundError",
+    "hookimpl",
+    "hookspec",
+    "registry",
+    "resolve_weights",
+]

@@ -1,0 +1,1 @@
+"""Readers of on-disk dataset layouts (CALVIN, Something-Something-V2) yielding visaflow Clips."""

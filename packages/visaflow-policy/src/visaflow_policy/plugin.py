@@ -1,0 +1,1 @@
+"""Built-in visaflow-policy plugins, registered through visaflow's hooks (filled in by the policy issue)."""
