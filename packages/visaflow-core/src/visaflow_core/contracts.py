@@ -214,6 +214,22 @@ class LanguageEncoder(Protocol):
 
 
 @runtime_checkable
+class Featurizer(Protocol):
+    """Streaming ViSA-Flow features for closed-loop control (implemented by visaflow-encode).
+
+    The composer (CLI) builds one and hands it to a policy, so stage packages never import each other.
+    """
+
+    def reset(self, frame: np.ndarray, instruction: str, **context: Any) -> np.ndarray:
+        """Ground the instruction's entities on frame uint8 (H, W, 3), start tracking -> z_0 float32 (n_tokens, D)."""
+        ...
+
+    def step(self, frame: np.ndarray, **context: Any) -> np.ndarray:
+        """Next frame uint8 (H, W, 3) -> z_t float32 (n_tokens, D)."""
+        ...
+
+
+@runtime_checkable
 class Policy(Protocol):
     """A closed-loop policy: observations and an instruction in, one 7-d action out."""
 

@@ -146,7 +146,7 @@ def entries(kind: str | None = None) -> list[Entry]:
     kinds = [_check_kind(kind)] if kind is not None else list(KINDS)
     found: dict[tuple[str, str], Entry] = {}
     for k in kinds:
-        for impl in reversed(getattr(pm.hook, KIND_HOOKS[k]).get_hookimpls()):
+        for impl in getattr(pm.hook, KIND_HOOKS[k]).get_hookimpls():
             dist, version = _dists.get(impl.plugin_name, (None, None))
 
             def register(name: str, factory: Callable[..., Any], _k=k, _impl=impl, _d=dist, _v=version):

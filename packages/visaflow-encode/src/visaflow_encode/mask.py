@@ -1,0 +1,149 @@
+"""ViSA-Flow Eq. 1 (amplification mask) and Eq. 2 (modulation), fast paths and naive references.
+
+Eq. 1: M_t(x, y) = max over visible points p of 1(||(x, y) - p||_2 <= r), with pixel centres at
+integer coordinates (pixel column x, row y) and points (x, y) in the same pixel units.
+Eq. 2: o_t * (1 + alpha * M_t) on uint8 RGB frames, computed in float32 and clipped to [0, 255]
+(saturation rule: an amplified channel that would exceed 255 becomes exactly 255).
+
+The fast paths give the same output as the naive definitions bit for bit: the mask tests exactly the
+same float64 inequality, but only on a small window around each point; the modulation reads a
+512-entry float32 table built with the same float32 arithmetic as the reference.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+
+def _check_tracks(points: np.ndarray, visible: np.ndarray, size: tuple[int, int], radius: float):
+    points = np.asarray(points, dtype=np.float32)
+    visible = np.asarray(visible, dtype=bool)
+    if points.ndim != 3 or points.shape[-1] != 2:
+        raise ValueError(f"points must be float (T, N, 2) as (x, y) px, got shape {points.shape}")
+    if visible.shape != points.shape[:2]:
+        raise ValueError(f"visible must be bool (T, N) = {points.shape[:2]}, got {visible.shape}")
+    if len(size) != 2 or int(size[0]) < 1 or int(size[1]) < 1:
+        raise ValueError(f"size must be (H, W) with H, W >= 1, got {size}")
+    radius = float(radius)
+    if not math.isfinite(radius) or radius < 0:
+        raise ValueError(f"radius must be a finite number >= 0 (pixels), got {radius}")
+    if not np.isfinite(points[visible]).all():
+        raise ValueError("visible points contain NaN or inf; mark such points invisible instead")
+    return points, visible, (int(size[0]), int(size[1])), radius
+
+
+def amplification_mask(points: np.ndarray, visible: np.ndarray, size: tuple[int, int], radius: float) -> np.ndarray:
+    """Eq. 1. points float32 (T, N, 2) (x, y) px, visible bool (T, N), size (H, W) -> M float32 (T, H, W) in {0, 1}.
+
+    Invisible points are ignored; points off the image light the part of their disk inside it.
+    """
+    points, visible, (h, w), radius = _check_tracks(points, visible, size, radius)
+    t_count = points.shape[0]
+    mask = np.zeros((t_count, h, w), dtype=bool)
+    t_idx, n_idx = np.nonzero(visible)
+    if len(t_idx):
+        p = points[t_idx, n_idx].astype(np.float64)  # (P, 2)
+        r2 = radius * radius
+        # A window of k pixels per axis starting one pixel before floor(p - r) covers every pixel centre
+        # within r of p (floor(a) + floor(2r) + 1 >= floor(a + 2r)), with a pixel of margin each side.
+        k = int(math.floor(2.0 * radius)) + 4
+        offsets = np.arange(k)
+        start = np.floor(p - radius).astype(np.int64) - 1  # (P, 2)
+        keep = (start[:, 0] + k > 0) & (start[:, 0] < w) & (start[:, 1] + k > 0) & (start[:, 1] < h)
+        t_idx, p, start = t_idx[keep], p[keep], start[keep]
+        xs = start[:, 0:1] + offsets  # (P, k)
+        ys = start[:, 1:2] + offsets
+        dx2 = (xs.astype(np.float64) - p[:, 0:1]) ** 2
+        dy2 = (ys.astype(np.float64) - p[:, 1:2]) ** 2
+        inside = (dy2[:, :, None] + dx2[:, None, :]) <= r2  # (P, k, k): [point, row, column]
+        inside &= ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
+        pi, ri, ci = np.nonzero(inside)
+        mask[t_idx[pi], ys[pi, ri], xs[pi, ci]] = True
+    return mask.astype(np.float32)
+
+
+def amplification_mask_naive(points: np.ndarray, visible: np.ndarray, size: tuple[int, int], radius: float) -> np.ndarray:
+    """Eq. 1 as written: every pixel against every visible point. Same shapes as amplification_mask."""
+    points, visible, (h, w), radius = _check_tracks(points, visible, size, radius)
+    ys, xs = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+    mask = np.zeros((points.shape[0], h, w), dtype=np.float32)
+    for t in range(points.shape[0]):
+        for n in range(points.shape[1]):
+            if visible[t, n]:
+                px, py = float(points[t, n, 0]), float(points[t, n, 1])
+                hit = ((xs - px) ** 2 + (ys - py) ** 2) <= radius * radius
+                mask[t] = np.maximum(mask[t], hit.astype(np.float32))
+    return mask
+
+
+def _check_modulation(frames: np.ndarray, mask: np.ndarray, alpha: float):
+    frames = np.asarray(frames)
+    mask = np.asarray(mask)
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must be uint8 (T, H, W, 3) RGB, got {frames.dtype} {frames.shape}")
+    if mask.shape != frames.shape[:3]:
+        raise ValueError(f"mask must be (T, H, W) = {frames.shape[:3]}, got {mask.shape}")
+    alpha = float(alpha)
+    if not math.isfinite(alpha) or alpha < 0:
+        raise ValueError(f"alpha must be a finite amplification factor >= 0, got {alpha}")
+    return frames, mask, alpha
+
+
+def modulate(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.ndarray:
+    """Eq. 2. frames uint8 (T, H, W, 3), mask (T, H, W) in {0, 1} (bool or float) -> float32 (T, H, W, 3) in [0, 255].
+
+    Values are float32(o) * float32(1 + alpha) inside the mask, o outside, clipped to 255 (saturation).
+    Mask values other than 0 and 1 are rejected (Eq. 1 masks are binary).
+    """
+    frames, mask, alpha = _check_modulation(frames, mask, alpha)
+    if mask.dtype != bool:
+        if not np.isin(mask, (0, 1)).all():
+            raise ValueError("mask must be binary (Eq. 1 gives values in {0, 1})")
+        mask = mask.astype(bool)
+    levels = np.arange(256, dtype=np.float32)
+    gain = np.float32(1) + np.float32(alpha) * np.float32(1)
+    table = np.concatenate([levels, np.minimum(levels * gain, np.float32(255))])  # (512,) float32
+    index = frames.astype(np.uint16)
+    index += mask.astype(np.uint16)[..., None] << 8
+    return table[index]
+
+
+def modulate_naive(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.ndarray:
+    """Eq. 2 as written, o * (1 + alpha * M) in float32 then clip to [0, 255]; same shapes as modulate."""
+    frames, mask, alpha = _check_modulation(frames, mask, alpha)
+    factor = np.float32(1) + np.float32(alpha) * mask.astype(np.float32)[..., None]
+    return np.clip(frames.astype(np.float32) * factor, np.float32(0), np.float32(255))
+
+
+def benchmark(size: tuple[int, int] = (224, 224), num_points: int = 1024, num_frames: int = 16,
+              radius: float = 4.0, alpha: float = 1.0, repeats: int = 3, seed: int = 0) -> dict[str, Any]:
+    """Time naive vs fast Eq. 1 + Eq. 2 on random tracks; returns seconds (best of `repeats`), ratios, equality."""
+    rng = np.random.default_rng(seed)
+    h, w = size
+    points = (rng.random((num_frames, num_points, 2)) * np.array([w, h])).astype(np.float32)
+    visible = rng.random((num_frames, num_points)) < 0.9
+    frames = rng.integers(0, 256, (num_frames, h, w, 3), dtype=np.uint8)
+
+    def best(fn):
+        times, out = [], None
+        for _ in range(repeats):
+            start = time.perf_counter()
+            out = fn()
+            times.append(time.perf_counter() - start)
+        return min(times), out
+
+    t_mask_fast, m_fast = best(lambda: amplification_mask(points, visible, size, radius))
+    t_mask_naive, m_naive = best(lambda: amplification_mask_naive(points, visible, size, radius))
+    t_mod_fast, o_fast = best(lambda: modulate(frames, m_fast, alpha))
+    t_mod_naive, o_naive = best(lambda: modulate_naive(frames, m_naive, alpha))
+    return {
+        "size": list(size), "num_points": num_points, "num_frames": num_frames, "radius": radius, "alpha": alpha,
+        "mask_fast_s": t_mask_fast, "mask_naive_s": t_mask_naive, "mask_speedup": t_mask_naive / t_mask_fast,
+        "modulate_fast_s": t_mod_fast, "modulate_naive_s": t_mod_naive, "modulate_speedup": t_mod_naive / t_mod_fast,
+        "total_speedup": (t_mask_naive + t_mod_naive) / (t_mask_fast + t_mod_fast),
+        "identical": bool(np.array_equal(m_fast, m_naive) and np.array_equal(o_fast, o_naive)),
+    }

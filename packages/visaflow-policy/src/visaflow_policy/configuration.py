@@ -1,0 +1,126 @@
+"""`VisaFlowConfig`: the architecture of the policy transformer g_psi (LeRobot-style config/model pair).
+
+Sizes of the inputs (`z_tokens`, `z_dim`, `lang_dim`) are filled from the feature store and the language
+encoder by the trainer; the rest is the architecture. Two presets: `tiny` (CPU, trains in a minute on two
+cores) and `gr1` (GR-1 sizes: hidden 384, 12 layers, 12 heads, history 10, Perceiver 3 x 4 heads x 128,
+9 latents; GR-MG action CVAE: chunk 5, latent 32, 4 + 4 blocks of width 128).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+CONFIG_NAME = "config.json"
+
+
+@dataclass
+class VisaFlowConfig:
+    """Architecture of g_psi; see the module docstring and the package README for each choice."""
+
+    # inputs (filled from the feature store / language encoder)
+    z_tokens: int = 17
+    z_dim: int = 64
+    z_has_cls: bool = True
+    lang_dim: int = 384
+    language: str = "minilm"
+    language_options: dict[str, Any] = field(default_factory=dict)
+    # transformer
+    hidden: int = 64
+    layers: int = 2
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+    history: int = 4
+    # Perceiver resampler over patch tokens
+    resampler_depth: int = 1
+    resampler_heads: int = 2
+    resampler_dim_head: int = 32
+    resampler_latents: int = 4
+    # queries / heads
+    chunk: int = 3
+    fwd_n: int = 3
+    obs_grid: int = 2
+    obs_target_norm: bool = True
+    cvae_latent: int = 8
+    cvae_dim: int = 64
+    cvae_layers: int = 1
+    cvae_heads: int = 4
+    arm_dim: int = 6
+
+    def __post_init__(self) -> None:
+        for name in ("z_tokens", "z_dim", "lang_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",
+                     "resampler_latents", "resampler_depth", "cvae_latent", "cvae_dim", "cvae_layers", "obs_grid"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"VisaFlowConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.hidden % self.heads:
+            raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        if self.cvae_dim % self.cvae_heads:
+            raise ValueError(f"cvae_dim ({self.cvae_dim}) must be divisible by cvae_heads ({self.cvae_heads})")
+        if self.z_has_cls and self.z_tokens < 2:
+            raise ValueError("z_has_cls needs at least one patch token besides the CLS token (z_tokens >= 2)")
+
+    @property
+    def n_patches(self) -> int:
+        """Patch tokens of z (all tokens but the CLS one)."""
+        return self.z_tokens - 1 if self.z_has_cls else self.z_tokens
+
+    @property
+    def obs_targets(self) -> int:
+        """Tokens each [OBS] query predicts per future step: CLS + obs_grid**2 pooled patch tokens."""
+        return 1 + min(self.obs_grid**2, self.n_patches)
+
+    @property
+    def tokens_per_step(self) -> int:
+        """lang, state, CLS, resampled latents, [ACT], [OBS] x fwd_n, [PROG]."""
+        return 3 + self.resampler_latents + 1 + self.fwd_n + 1
+
+    def replace(self, **changes: Any) -> "VisaFlowConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "VisaFlowConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown VisaFlowConfig fields {unknown}; known fields: {sorted(known)}")
+        return cls(**data)
+
+    def save(self, directory: str | os.PathLike) -> Path:
+        path = Path(directory) / CONFIG_NAME
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"model_type": "visaflow", **self.to_dict()}, indent=2, sort_keys=True))
+        return path
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike) -> "VisaFlowConfig":
+        path = Path(directory) / CONFIG_NAME
+        if not path.is_file():
+            raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a VisaFlowPolicy checkpoint folder")
+        data = json.loads(path.read_text())
+        data.pop("model_type", None)
+        return cls.from_dict(data)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "VisaFlowConfig":
+        """`tiny` or `gr1`, with field overrides."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown VisaFlowConfig preset {name!r}; presets: {', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **overrides})
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": {},
+    "gr1": dict(
+        hidden=384, layers=12, heads=12, history=10, dropout=0.1,
+        resampler_depth=3, resampler_heads=4, resampler_dim_head=128, resampler_latents=9,
+        chunk=5, fwd_n=3, obs_grid=3, cvae_latent=32, cvae_dim=128, cvae_layers=4, cvae_heads=4,
+    ),
+}
