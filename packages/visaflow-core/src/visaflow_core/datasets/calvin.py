@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,9 +43,6 @@ CLIP_EXTRAS = ("actions", "rel_actions", "robot_obs", "scene_obs", "rgb_gripper"
 DEFAULT_KEYS = ("rgb_static",) + CLIP_EXTRAS + ("seg_static",)
 PACKED_FORMAT = "visaflow-calvin-packed"
 PACKED_VERSION = 1
-
-_EPISODE_RE = re.compile(r"^episode_(\d{7})\.npz$")
-
 
 class CalvinDatasetError(ValueError):
     """A CALVIN folder is missing a file or holds something unexpected."""
@@ -362,10 +358,13 @@ class PackedCalvinDataset(_CalvinReaderBase):
             self.embeddings = np.zeros((max(r["index"] for r in recs) + 1, rows[0].shape[-1]), np.float32)
             self.embeddings[[r["index"] for r in recs]] = np.stack(rows)
 
+    def _shard_path(self, shard: int) -> Path:
+        return self.split_dir / "shards" / f"shard_{shard:05d}.safetensors"
+
     def _read(self, shard: int, key: str, a: int, b: int) -> np.ndarray:
         from safetensors import safe_open
 
-        with safe_open(str(self.split_dir / "shards" / f"shard_{shard:05d}.safetensors"), framework="numpy") as f:
+        with safe_open(str(self._shard_path(shard)), framework="numpy") as f:
             return f.get_slice(key)[a:b]
 
     def load_window(self, annotation: CalvinAnnotation, keys: Sequence[str] | None = DEFAULT_KEYS) -> dict[str, np.ndarray]:
@@ -373,9 +372,12 @@ class PackedCalvinDataset(_CalvinReaderBase):
         rec = self._records.get(annotation.index)
         if rec is None:
             raise CalvinDatasetError(f"annotation {annotation.index} was not packed (packed with percent={self.index['percent']})")
+        from safetensors import safe_open
+
         wanted = [k for k in (self.keys if keys is None else keys) if k in self.keys]
-        a = rec["offset"]
-        return {k: self._read(rec["shard"], k, a, a + annotation.length) for k in wanted}
+        a, b = rec["offset"], rec["offset"] + annotation.length
+        with safe_open(str(self._shard_path(rec["shard"])), framework="numpy") as f:
+            return {k: f.get_slice(k)[a:b] for k in wanted}
 
     def entity_names(self, annotation: CalvinAnnotation) -> dict[int, str] | None:
         names = self._records[annotation.index]["entities"]

@@ -1,0 +1,127 @@
+"""Run configuration: defaults, a TOML file, then `--set section.key=value` overrides, in that order.
+
+The resolved configuration is a plain nested dict written into every run folder (config.toml and
+config.json), so a run can be repeated from its folder alone.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+#: The embedded default: CPU, offline, no weights to download.
+DEFAULTS: dict[str, Any] = {
+    "seed": 0,
+    "device": "cpu",
+    "flow": {
+        "grounder": "sim",
+        "segmenter": "sim",
+        "tracker": "lk",
+        "encoder": "mae",
+        "radius": None,  # None: the encode package's documented default
+        "alpha": None,
+        "points": None,
+        "grounder_options": {},
+        "segmenter_options": {},
+        "tracker_options": {},
+        "encoder_options": {},
+    },
+    "language": {"name": "minilm", "options": {}},
+    "data": {
+        "source": None,  # Something-Something-V2-layout folder (human videos)
+        "source_format": "sthv2",
+        "robot": None,  # CALVIN-layout folder (robot demos)
+        "robot_format": "calvin",
+        "percent": 10,
+    },
+    "policy": {"config": "tiny", "overrides": {}},
+    "pretrain": {"steps": 2000, "batch_size": 32, "lr": 3.6e-4},
+    "finetune": {"steps": 4000, "batch_size": 32, "lr": 1e-3},
+    "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360},
+}
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is malformed."""
+
+
+def deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    """A copy of `base` with `update` merged in recursively (dicts merge, everything else replaces)."""
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """'flow.radius=6' -> (['flow', 'radius'], 6); values parse as TOML, else stay strings."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like section.key=value")
+    key, raw = text.split("=", 1)
+    path = [p for p in key.strip().split(".") if p]
+    if not path:
+        raise ConfigError(f"override {text!r} has an empty key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return path, value
+
+
+def set_path(config: dict[str, Any], path: list[str], value: Any) -> None:
+    node = config
+    for part in path[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"cannot set {'.'.join(path)}: {part} is not a section")
+    node[path[-1]] = value
+
+
+def resolve(config_file: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
+            base: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Defaults (or `base`), then the TOML file, then overrides."""
+    config = copy.deepcopy(base if base is not None else DEFAULTS)
+    if config_file is not None:
+        path = Path(config_file)
+        try:
+            config = deep_merge(config, tomllib.loads(path.read_text()))
+        except FileNotFoundError:
+            raise ConfigError(f"config file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+    for text in overrides:
+        set_path(config, *parse_override(text))
+    return config
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return json.dumps(str(value))
+
+
+def to_toml(config: dict[str, Any], prefix: str = "") -> str:
+    """Serialise a nested dict to TOML (None values are written as comments)."""
+    lines, tables = [], []
+    for key, value in config.items():
+        if isinstance(value, dict):
+            tables.append((key, value))
+        elif value is None:
+            lines.append(f"# {key} = (unset)")
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    out = "\n".join(lines)
+    for key, value in tables:
+        name = f"{prefix}{key}"
+        out += f"\n\n[{name}]\n" + to_toml(value, prefix=f"{name}.")
+    return out.strip() + "\n" if not prefix else out.strip()

@@ -1,0 +1,99 @@
+"""Run folders: resolved config, versions and git revision, logs, per-stage completion markers.
+
+    RUN_DIR/
+      config.toml, config.json     the resolved configuration
+      versions.json                package versions, python, torch, git revision
+      run.log                      everything logged during the run
+      stages/<name>.json           written when a stage finishes: a resumed run skips it
+      ...                          stage outputs (features/, pretrain/, finetune/, eval/, results.*)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+import time
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any, Callable
+
+from visaflow_cli.config import to_toml
+
+PACKAGES = ("visaflow-core", "visaflow-ground", "visaflow-track", "visaflow-encode", "visaflow-policy",
+            "visaflow-envs", "visaflow-cli", "torch", "transformers", "pybullet", "mujoco", "opencv-python-headless")
+
+log = logging.getLogger("visaflow")
+
+
+def git_revision() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).parent)
+        dirty = subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True, timeout=5,
+                               cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return (out.stdout.strip() + ("-dirty" if dirty else "")) if out.returncode == 0 else None
+
+
+def versions() -> dict[str, Any]:
+    found = {}
+    for dist in PACKAGES:
+        try:
+            found[dist] = version(dist)
+        except PackageNotFoundError:
+            found[dist] = None
+    return {"python": sys.version.split()[0], "packages": found, "git": git_revision()}
+
+
+class Run:
+    """A run folder; `stage(name, fn)` runs `fn()` once and records its JSON-able result."""
+
+    def __init__(self, root: str | Path, config: dict[str, Any]):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.config = config
+        previous = self.root / "config.json"
+        if previous.exists() and json.loads(previous.read_text()) != json.loads(json.dumps(config)):
+            log.warning("run folder %s was started with another configuration; finished stages are kept only "
+                        "where their inputs match (delete the folder for a clean start)", self.root)
+        (self.root / "config.json").write_text(json.dumps(config, indent=2))
+        (self.root / "config.toml").write_text(to_toml(config))
+        (self.root / "versions.json").write_text(json.dumps(versions(), indent=2))
+        (self.root / "stages").mkdir(exist_ok=True)
+        self._attach_log()
+
+    def _attach_log(self) -> None:
+        handler = logging.FileHandler(self.root / "run.log")
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        root = logging.getLogger()
+        root.addHandler(handler)
+        if root.level > logging.INFO or root.level == logging.NOTSET:
+            root.setLevel(logging.INFO)
+
+    def path(self, *parts: str) -> Path:
+        return self.root.joinpath(*parts)
+
+    def done(self, name: str) -> dict[str, Any] | None:
+        marker = self.root / "stages" / f"{name}.json"
+        return json.loads(marker.read_text()) if marker.exists() else None
+
+    def stage(self, name: str, fn: Callable[[], dict[str, Any] | None], key: Any = None) -> dict[str, Any]:
+        """Run `fn` unless stage `name` already finished with the same `key` (its inputs)."""
+        marker = self.root / "stages" / f"{name}.json"
+        previous = self.done(name)
+        key = json.loads(json.dumps(key))
+        if previous is not None and previous.get("key") == key:
+            log.info("stage %s already finished, skipping (delete %s to redo it)", name, marker)
+            return previous["result"]
+        log.info("stage %s: starting", name)
+        start = time.time()
+        result = fn() or {}
+        record = {"key": key, "result": result, "seconds": round(time.time() - start, 2)}
+        tmp = marker.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=2, default=str))
+        tmp.replace(marker)
+        log.info("stage %s: done in %.1f s", name, record["seconds"])
+        return json.loads(json.dumps(result, default=str))

@@ -1,0 +1,186 @@
+"""Frozen image encoders phi of Eq. 2: frames (T, H, W, 3) in [0, 255] -> tokens float32 (T, n_tokens, D).
+
+Tokens are the final-layer-normalised CLS token followed by the patch tokens in raster order
+(n_tokens = 1 + (image_size / patch_size)^2, e.g. 197 for ViT-B/16 at 224). A Perceiver resampler,
+if any, belongs to the policy.
+
+- `mae`: ViT-MAE through transformers `ViTMAEModel` (mask_ratio 0 and an identity patch order, so no
+  patch is dropped or shuffled) or through timm (`backend="timm"`, e.g. `vit_base_patch16_224.mae`).
+- `dino`: DINOv2 through transformers `Dinov2Model`.
+
+Preprocessing follows each checkpoint's image processor: MAE resizes to image_size x image_size
+(bilinear), DINOv2 resizes the shortest edge (bicubic) then centre-crops; both normalise with the
+checkpoint's mean/std (ImageNet by default). Resizing runs in torch with antialiasing on float
+frames, so modulated float32 frames are never re-quantised to uint8.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def bf16_supported() -> bool:
+    """True when this CPU runs bf16 matmuls natively (AMX or AVX512-BF16), where bf16 autocast helps."""
+    import torch
+
+    cpu = torch.cpu
+    return bool(getattr(cpu, "_is_amx_tile_supported", lambda: False)() or
+                getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
+
+
+def _processor_config(path: Path) -> dict[str, Any]:
+    file = path / "preprocessor_config.json" if path.is_dir() else None
+    return json.loads(file.read_text()) if file is not None and file.exists() else {}
+
+
+class FrozenEncoder:
+    """A frozen torch image model with its preprocessing, batching and optional bf16 autocast.
+
+    Subclasses set `self.model`, `self.image_size`, `self.resize` ("square" or "shortest"),
+    `self.crop_size`, `self.interpolation`, `self.mean`, `self.std` and implement `_tokens(x)`.
+    """
+
+    model: Any
+    image_size: int
+    crop_size: int
+    resize: str
+    interpolation: str
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+
+    def _setup(self, batch_size: int, bf16: bool | str, device: str) -> None:
+        import torch
+
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if bf16 not in (True, False, "auto"):
+            raise ValueError(f"bf16 must be true, false or 'auto', got {bf16!r}")
+        self.batch_size = int(batch_size)
+        self.device = torch.device(device)
+        self.bf16 = (self.device.type == "cpu" and bf16_supported()) if bf16 == "auto" else bool(bf16)
+        self.model.eval().requires_grad_(False).to(self.device)
+        with torch.no_grad():
+            probe = self._tokens(torch.zeros(1, 3, self.crop_size, self.crop_size, device=self.device))
+        self.n_tokens, self.dim = int(probe.shape[1]), int(probe.shape[2])
+
+    def _preprocess(self, frames: np.ndarray):
+        import torch
+        import torch.nn.functional as F
+
+        x = torch.from_numpy(np.ascontiguousarray(frames)).to(self.device, torch.float32)
+        x = x.permute(0, 3, 1, 2) / 255.0  # (B, 3, H, W) in [0, 1]
+        h, w = x.shape[-2:]
+        if self.resize == "square":
+            size = (self.image_size, self.image_size)
+        else:  # shortest edge -> image_size, keep aspect ratio
+            scale = self.image_size / min(h, w)
+            size = (max(self.crop_size, round(h * scale)), max(self.crop_size, round(w * scale)))
+        if (h, w) != size:
+            x = F.interpolate(x, size=size, mode=self.interpolation, align_corners=False, antialias=True)
+        if size != (self.crop_size, self.crop_size):
+            top, left = (size[0] - self.crop_size) // 2, (size[1] - self.crop_size) // 2
+            x = x[:, :, top: top + self.crop_size, left: left + self.crop_size]
+        mean = torch.tensor(self.mean, device=self.device).view(1, 3, 1, 1)
+        std = torch.tensor(self.std, device=self.device).view(1, 3, 1, 1)
+        return (x - mean) / std
+
+    def encode(self, frames: np.ndarray) -> np.ndarray:
+        """frames (T, H, W, 3) uint8 or float in [0, 255] -> tokens float32 (T, n_tokens, D)."""
+        import torch
+
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[-1] != 3:
+            raise ValueError(f"frames must be (T, H, W, 3) RGB, got shape {frames.shape}")
+        if frames.dtype != np.uint8 and not np.issubdtype(frames.dtype, np.floating):
+            raise TypeError(f"frames must be uint8 or float in [0, 255], got {frames.dtype}")
+        out = np.empty((len(frames), self.n_tokens, self.dim), dtype=np.float32)
+        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            for i in range(0, len(frames), self.batch_size):
+                tokens = self._tokens(self._preprocess(frames[i: i + self.batch_size]))
+                out[i: i + len(tokens)] = tokens.float().cpu().numpy()
+        return out
+
+
+class MAEEncoder(FrozenEncoder):
+    """Frozen ViT-MAE encoder (kind "encoder", name "mae").
+
+    weights: a folder saved with `save_pretrained` (ViTMAEModel or ViTMAEForPreTraining, e.g. from
+    `visaflow encode pretrain-mae`) or a hub id such as "facebook/vit-mae-base" (transformers backend);
+    for backend="timm", a checkpoint file (.safetensors / .pth) or None to let timm fetch
+    `timm_model`'s pretrained weights. model_kwargs go to `timm.create_model` (e.g. img_size).
+    """
+
+    def __init__(self, weights: str | os.PathLike | None = "facebook/vit-mae-base", backend: str = "transformers",
+                 timm_model: str = "vit_base_patch16_224.mae", model_kwargs: dict[str, Any] | None = None,
+                 batch_size: int = 32, bf16: bool | str = "auto", device: str = "cpu"):
+        from visaflow_core import resolve_weights
+
+        self.backend = backend
+        self.mean, self.std = IMAGENET_MEAN, IMAGENET_STD
+        self.resize, self.interpolation = "square", "bilinear"
+        if backend == "transformers":
+            import torch
+            from transformers import ViTMAEModel
+
+            path = resolve_weights(weights, what="mae encoder (ViT-MAE)", files=("config.json",))
+            self.model = ViTMAEModel.from_pretrained(str(path), mask_ratio=0.0)
+            processor = _processor_config(path)
+            self.mean = tuple(processor.get("image_mean", IMAGENET_MEAN))
+            self.std = tuple(processor.get("image_std", IMAGENET_STD))
+            self.image_size = self.crop_size = int(self.model.config.image_size)
+            num_patches = (self.image_size // self.model.config.patch_size) ** 2
+            self._order = torch.arange(num_patches, dtype=torch.float32)[None]  # identity patch order
+        elif backend == "timm":
+            import timm
+
+            kwargs = dict(model_kwargs or {})
+            if weights is None:
+                self.model = timm.create_model(timm_model, pretrained=True, **kwargs)
+            else:
+                path = resolve_weights(weights, what=f"mae encoder (timm {timm_model})", option="weights")
+                self.model = timm.create_model(timm_model, pretrained=False, **kwargs)
+                timm.models.load_checkpoint(self.model, str(path), strict=True)
+            cfg = self.model.pretrained_cfg
+            self.mean, self.std = tuple(cfg.get("mean", IMAGENET_MEAN)), tuple(cfg.get("std", IMAGENET_STD))
+            self.image_size = self.crop_size = int(self.model.patch_embed.img_size[0])
+        else:
+            raise ValueError(f"mae backend must be 'transformers' or 'timm', got {backend!r}")
+        self._setup(batch_size, bf16, device)
+
+    def _tokens(self, x):
+        if self.backend == "timm":
+            return self.model.forward_features(x)
+        noise = self._order.to(x.device).expand(x.shape[0], -1)
+        return self.model(pixel_values=x, noise=noise).last_hidden_state
+
+
+class DinoEncoder(FrozenEncoder):
+    """Frozen DINOv2 encoder (kind "encoder", name "dino"): weights a save_pretrained folder or hub id."""
+
+    def __init__(self, weights: str | os.PathLike = "facebook/dinov2-small", batch_size: int = 32,
+                 bf16: bool | str = "auto", device: str = "cpu"):
+        from transformers import Dinov2Model
+        from visaflow_core import resolve_weights
+
+        path = resolve_weights(weights, what="dino encoder (DINOv2)", files=("config.json",))
+        self.model = Dinov2Model.from_pretrained(str(path))
+        processor = _processor_config(path)
+        self.mean = tuple(processor.get("image_mean", IMAGENET_MEAN))
+        self.std = tuple(processor.get("image_std", IMAGENET_STD))
+        # The hub checkpoints' position grid is 518 px but their processor crops 224: default to that.
+        crop = processor.get("crop_size", {}).get("height", min(224, self.model.config.image_size))
+        shortest = processor.get("size", {}).get("shortest_edge", round(crop * 256 / 224))
+        self.crop_size, self.image_size = int(crop), int(shortest)
+        self.resize, self.interpolation = "shortest", "bicubic"
+        self._setup(batch_size, bf16, device)
+
+    def _tokens(self, x):
+        return self.model(pixel_values=x).last_hidden_state

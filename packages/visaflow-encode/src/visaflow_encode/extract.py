@@ -1,0 +1,179 @@
+"""Clips -> ViSA-Flow feature store (visaflow_core.featurestore), locally or over Ray workers.
+
+Each stored clip holds `z` (T, n_tokens, D) in `z_dtype` (float16 by default; `FeatureStore.load`
+returns float32), `points` float32 (T, N, 2), `visible` bool (T, N), and the clip's extras (robot
+data: actions (T, 7), rel_actions (T, 7), robot_obs (T, 15), scene_obs (T, 24); images such as
+rgb_gripper only when asked for by name). The info
+holds instruction, task, domain, length, phrases, entities found, points per entity, visible
+fraction and warnings.
+
+Resumable: clips already in the store are skipped, and results are written in input order on both
+engines, so a run killed at any moment and restarted ends with the same store as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from visaflow_core import Clip
+from visaflow_encode.pipeline import FlowPipeline
+
+RESERVED = ("z", "points", "visible")
+Z_DTYPES = ("float16", "float32")
+
+
+def _spec_meta(spec: dict[str, Any]) -> dict[str, Any]:
+    """JSON-able description of a pipeline spec (callables by qualified name, paths as strings)."""
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if callable(v):
+            return f"{getattr(v, '__module__', '?')}.{getattr(v, '__qualname__', repr(v))}"
+        if isinstance(v, (str, int, float, bool)) or v is None:
+            return v
+        return str(v)
+    return clean(spec)
+
+
+def _jsonable_meta(meta: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in meta.items():
+        try:
+            json.dumps(v)
+        except TypeError:
+            continue
+        out[str(k)] = v
+    return out
+
+
+def clip_record(pipeline: FlowPipeline, clip: Clip, z_dtype: str = "float16",
+                extras: Iterable[str] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Run the pipeline on one clip -> (arrays, info) ready for `FeatureStoreWriter.add`.
+
+    extras: names of clip.extras to store; None stores every extra that is not an image.
+    """
+    arrays, info = pipeline(clip)
+    arrays["z"] = arrays["z"].astype(z_dtype)
+    if extras is None:  # every extra except images (uint8 (T, H, W, C), e.g. rgb_gripper)
+        keys = [k for k, v in clip.extras.items() if not (np.asarray(v).dtype == np.uint8 and np.ndim(v) == 4)]
+    else:
+        keys = list(extras)
+    for key in keys:
+        if key in RESERVED:
+            raise ValueError(f"clip {clip.clip_id}: extras key {key!r} clashes with the stored {RESERVED}")
+        if key not in clip.extras:
+            raise KeyError(f"clip {clip.clip_id} has no extras[{key!r}]; it has {sorted(clip.extras)}")
+        arrays[key] = np.asarray(clip.extras[key])
+    info.update(instruction=clip.instruction, task=clip.task, domain=clip.domain, meta=_jsonable_meta(clip.meta))
+    return arrays, info
+
+
+class _Worker:
+    """One Ray actor: builds the pipeline once from its spec, then turns clips into records."""
+
+    def __init__(self, spec: dict[str, Any], num_threads: int):
+        import torch
+
+        torch.set_num_threads(num_threads)
+        self.pipeline = FlowPipeline.from_registry(**spec)
+
+    def config(self) -> dict[str, Any]:
+        return self.pipeline.config()
+
+    def run(self, clip: Clip, z_dtype: str, extras):
+        return clip_record(self.pipeline, clip, z_dtype, extras)
+
+
+def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None = None, *,
+            pipeline: FlowPipeline | None = None, engine: str = "local", num_workers: int = 2,
+            address: str | None = None, clips_per_shard: int = 32, z_dtype: str = "float16",
+            extras: Iterable[str] | None = None, meta: dict[str, Any] | None = None,
+            progress: bool | None = None, total: int | None = None) -> dict[str, Any]:
+    """Write the features of `clips` to the store at `out`; returns a summary (written, skipped, seconds, ...).
+
+    spec: keyword arguments of `FlowPipeline.from_registry` (plugin names, options, radius, alpha, ...);
+    required for engine="ray" (each worker builds its own pipeline). pipeline: a prebuilt pipeline
+    for engine="local" (spec then only describes it in the store meta). address: a Ray cluster
+    address (None starts a local Ray). progress None: a bar only on a terminal.
+    """
+    from tqdm.auto import tqdm
+    from visaflow_core.featurestore import FeatureStoreWriter
+
+    if engine not in ("local", "ray"):
+        raise ValueError(f"engine must be 'local' or 'ray', got {engine!r}")
+    if z_dtype not in Z_DTYPES:
+        raise ValueError(f"z_dtype must be one of {Z_DTYPES}, got {z_dtype!r}")
+    if spec is None and (pipeline is None or engine == "ray"):
+        raise ValueError("pass spec= (FlowPipeline.from_registry arguments); engine='ray' needs it for its workers")
+    extras = None if extras is None else list(extras)
+    start = time.perf_counter()
+    workers: list[Any] = []
+    if engine == "local":
+        pipeline = pipeline if pipeline is not None else FlowPipeline.from_registry(**spec)
+        config = pipeline.config()
+    else:
+        import ray
+
+        if num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+        if not ray.is_initialized():
+            ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                     configure_logging=False, **({} if address else {"num_cpus": num_workers}))
+        actor = ray.remote(num_cpus=1)(_Worker)
+        workers = [actor.remote(spec, 1) for _ in range(num_workers)]
+        config = ray.get(workers[0].config.remote())
+    store_meta = {"pipeline": config, "spec": _spec_meta(spec or {}), "z_dtype": z_dtype,
+                  "n_tokens": config.get("n_tokens"), "D": config.get("dim"),
+                  "radius": config["radius"], "alpha": config["alpha"], **(meta or {})}
+    if total is None and hasattr(clips, "__len__"):
+        total = len(clips)  # type: ignore[arg-type]
+    summary = {"written": 0, "skipped": 0, "warnings": 0, "engine": engine}
+    bar = tqdm(total=total, unit="clip", desc="extract", disable=None if progress is None else not progress)
+
+    def write(writer, clip_id: str, record) -> None:
+        arrays, info = record
+        writer.add(clip_id, arrays, info)
+        summary["written"] += 1
+        summary["warnings"] += len(info.get("warnings", []))
+        bar.update(1)
+
+    with FeatureStoreWriter(out, store_meta, clips_per_shard=clips_per_shard) as writer:
+        if engine == "local":
+            for clip in clips:
+                if writer.has(clip.clip_id):
+                    summary["skipped"] += 1
+                    bar.update(1)
+                    continue
+                write(writer, clip.clip_id, clip_record(pipeline, clip, z_dtype, extras))
+        else:
+            import ray
+
+            pending: deque = deque()  # (clip_id, ref) in input order, so shards match a local run
+            submitted = 0
+            for clip in clips:
+                if writer.has(clip.clip_id):
+                    summary["skipped"] += 1
+                    bar.update(1)
+                    continue
+                pending.append((clip.clip_id, workers[submitted % len(workers)].run.remote(clip, z_dtype, extras)))
+                submitted += 1
+                if len(pending) >= 2 * len(workers):
+                    clip_id, ref = pending.popleft()
+                    write(writer, clip_id, ray.get(ref))
+            while pending:
+                clip_id, ref = pending.popleft()
+                write(writer, clip_id, ray.get(ref))
+            for w in workers:
+                ray.kill(w)
+    bar.close()
+    summary["seconds"] = time.perf_counter() - start
+    summary["stored"] = summary["written"] + summary["skipped"]
+    return summary

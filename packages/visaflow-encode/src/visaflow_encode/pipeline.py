@@ -1,0 +1,262 @@
+"""The ViSA-Flow pipeline: ground -> segment -> sample points -> track -> Eq. 1 mask -> Eq. 2 modulate -> encode.
+
+`FlowPipeline` runs offline over a whole clip; `StreamingFlow` runs frame by frame for closed-loop
+control (implements `visaflow_core.Featurizer`). Grounders, segmenters, trackers and encoders are
+any objects following visaflow_core's Protocols, usually built by name through the registry.
+
+Ablations are switches on this one path:
+- `use_segmentation=False` (w/o Seg): no grounding or segmentation; `num_points` query points on a
+  regular grid over the whole image are tracked and amplified with the same r and alpha. (The paper
+  writes "alpha=0" for this row; pass alpha=0 as well to encode the raw frames, z = phi(o_t).)
+- tracker "static" (w/o Trace): the frame-0 points are held, so the frame-0 mask is held.
+- `manipulator=False` (w/o Hand): manipulator phrases are removed from the entity list.
+
+Fallbacks: an entity that is not detected (or whose mask is empty) is dropped with a warning and the
+points go to the remaining entities; with none left the whole-image grid is used (warning recorded);
+points a tracker loses are marked invisible and do not light the mask.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from visaflow_core import Clip, EntitySegmentation, Tracks, registry
+from visaflow_core.contracts import check_image, check_video
+from visaflow_encode.mask import amplification_mask, modulate
+
+#: Default mask radius r in pixels of the input frame (200x200 rgb_static: one 16-px ViT patch is 14 px there).
+DEFAULT_RADIUS = 4.0
+#: Default amplification factor alpha: amplified pixels are doubled, saturating at 255.
+DEFAULT_ALPHA = 1.0
+#: Default number of query points per clip (split equally over the grounded entities).
+DEFAULT_NUM_POINTS = 256
+
+#: The manipulator phrase grounded for each domain.
+MANIPULATOR = {"robot": "gripper", "human": "hand"}
+#: Phrases treated as the manipulator (dropped by manipulator=False).
+MANIPULATOR_PHRASES = frozenset({"gripper", "robot gripper", "hand", "hands", "robot arm", "arm", "robot"})
+#: Segmentation names never taken as task objects by the default entity parser.
+_CONTEXT_NAMES = frozenset({"table", "robot arm", "background", "floor", "wall"})
+
+EntitiesFn = Callable[..., list[str]]
+
+
+def default_entities(instruction: str, domain: str, names: Sequence[str] = ()) -> list[str]:
+    """Registry-free entity parser: [manipulator phrase of the domain] + every name in `names` found in the instruction.
+
+    Names are matched as whole words, case-insensitively, longest first (so "drawer handle" wins over
+    "drawer"); "table", "robot arm" and the manipulators are never objects. Inject
+    `visaflow_ground.entities` instead for the full parser.
+    """
+    if domain not in MANIPULATOR:
+        raise ValueError(f"domain must be one of {sorted(MANIPULATOR)}, got {domain!r}")
+    text = " " + re.sub(r"[^a-z0-9]+", " ", instruction.lower()) + " "
+    found = [MANIPULATOR[domain]]
+    for name in sorted({n.lower() for n in names}, key=len, reverse=True):
+        if name in _CONTEXT_NAMES or name in MANIPULATOR_PHRASES:
+            continue
+        key = " " + re.sub(r"[^a-z0-9]+", " ", name).strip() + " "
+        if key in text:
+            found.append(name)
+            text = text.replace(key, " ")
+    return found
+
+
+def grid_points(mask: np.ndarray, n: int) -> np.ndarray:
+    """Up to n points float32 (n', 2) (x, y) px on a regular grid inside bool mask (H, W), in raster order."""
+    ys, xs = np.nonzero(mask)
+    if n <= 0 or len(xs) == 0:
+        return np.zeros((0, 2), np.float32)
+    if len(xs) > n:
+        step = max(1, int(np.floor(np.sqrt(len(xs) / n))))
+        on_grid = (ys % step == step // 2) & (xs % step == step // 2)
+        if on_grid.sum() >= n:
+            ys, xs = ys[on_grid], xs[on_grid]
+        if len(xs) > n:
+            pick = np.linspace(0, len(xs) - 1, n).round().astype(np.int64)
+            ys, xs = ys[pick], xs[pick]
+    return np.stack([xs, ys], axis=1).astype(np.float32)
+
+
+class FlowPipeline:
+    """Clip -> ViSA-Flow features z float32 (T, n_tokens, D) plus the tracks behind them.
+
+    grounder/segmenter/tracker/encoder: Protocol objects (see `from_registry`). radius r (px) and alpha
+    as in Eq. 1/2. entities: callable (instruction, domain[, placeholders=...]) -> phrases, e.g.
+    `visaflow_ground.entities` (placeholders are passed when a clip's meta carries them, as
+    Something-Something-V2 labels do); None uses `default_entities` with the segmentation names.
+    """
+
+    def __init__(self, grounder: Any, segmenter: Any, tracker: Any, encoder: Any, *,
+                 radius: float = DEFAULT_RADIUS, alpha: float = DEFAULT_ALPHA, num_points: int = DEFAULT_NUM_POINTS,
+                 use_segmentation: bool = True, manipulator: bool = True, entities: EntitiesFn | None = None,
+                 min_score: float = 0.0):
+        if num_points < 1:
+            raise ValueError(f"num_points must be >= 1, got {num_points}")
+        if radius < 0 or alpha < 0:
+            raise ValueError(f"radius and alpha must be >= 0, got radius={radius}, alpha={alpha}")
+        if use_segmentation and (grounder is None or segmenter is None):
+            raise ValueError("a grounder and a segmenter are needed unless use_segmentation=False")
+        self.grounder, self.segmenter, self.tracker, self.encoder = grounder, segmenter, tracker, encoder
+        self.radius, self.alpha, self.num_points = float(radius), float(alpha), int(num_points)
+        self.use_segmentation, self.manipulator = bool(use_segmentation), bool(manipulator)
+        self.entities_fn, self.min_score = entities, float(min_score)
+
+    @classmethod
+    def from_registry(cls, grounder: str = "sim", segmenter: str = "sim", tracker: str = "lk", encoder: str = "mae",
+                      grounder_options: dict | None = None, segmenter_options: dict | None = None,
+                      tracker_options: dict | None = None, encoder_options: dict | None = None,
+                      **kwargs: Any) -> "FlowPipeline":
+        """Build every stage by plugin name (`registry.create(kind, name, **options)`); kwargs go to __init__."""
+        use_seg = kwargs.get("use_segmentation", True)
+        return cls(
+            registry.create("grounder", grounder, **(grounder_options or {})) if use_seg else None,
+            registry.create("segmenter", segmenter, **(segmenter_options or {})) if use_seg else None,
+            registry.create("tracker", tracker, **(tracker_options or {})),
+            registry.create("encoder", encoder, **(encoder_options or {})),
+            **kwargs,
+        )
+
+    # -- grounding ---------------------------------------------------------------------------------
+
+    def phrases(self, instruction: str, domain: str, segmentation: EntitySegmentation | None = None,
+                placeholders: Sequence[str] | None = None) -> list[str]:
+        """Entity phrases to ground for this instruction (manipulator first unless manipulator=False)."""
+        if self.entities_fn is not None:
+            hints = {} if placeholders is None else {"placeholders": list(placeholders)}
+            found = list(self.entities_fn(instruction, domain, **hints))
+        else:
+            found = default_entities(instruction, domain, segmentation.names.values() if segmentation else ())
+        if not self.manipulator:
+            found = [p for p in found if p.lower() not in MANIPULATOR_PHRASES]
+        return list(dict.fromkeys(found))
+
+    def queries(self, frame: np.ndarray, instruction: str, domain: str = "robot",
+                segmentation: EntitySegmentation | None = None,
+                placeholders: Sequence[str] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Ground, segment and sample on frame uint8 (H, W, 3) -> queries float32 (N, 3) (t=0, x, y), info.
+
+        info: phrases asked, entities found, points per entity, warnings.
+        """
+        frame = check_image(frame, "frame")
+        h, w = frame.shape[:2]
+        seg0 = segmentation.frame(0) if segmentation is not None else None
+        info: dict[str, Any] = {"phrases": [], "entities": [], "points_per_entity": [], "warnings": []}
+        masks: list[np.ndarray] = []
+        if self.use_segmentation:
+            phrases = self.phrases(instruction, domain, seg0, placeholders)
+            info["phrases"] = phrases
+            context = {"segmentation": seg0} if seg0 is not None else {}
+            detections = self.grounder.ground(frame, phrases, **context) if phrases else []
+            best: dict[str, Any] = {}
+            for det in detections:
+                if det.score >= self.min_score and (det.phrase not in best or det.score > best[det.phrase].score):
+                    best[det.phrase] = det
+            kept = [best[p] for p in phrases if p in best]
+            for p in phrases:
+                if p not in best:
+                    info["warnings"].append(f"entity {p!r} not detected")
+            if kept:
+                boxes = np.array([d.box for d in kept], dtype=np.float32)
+                seg_masks = np.asarray(self.segmenter.segment(frame, boxes, phrases=[d.phrase for d in kept], **context))
+                if seg_masks.shape != (len(kept), h, w):
+                    raise ValueError(f"segmenter returned masks of shape {seg_masks.shape}, expected {(len(kept), h, w)}")
+                for det, m in zip(kept, seg_masks.astype(bool)):
+                    if m.any():
+                        masks.append(m)
+                        info["entities"].append(det.phrase)
+                    else:
+                        info["warnings"].append(f"entity {det.phrase!r} has an empty mask")
+            if not masks:
+                info["warnings"].append("no entity grounded: points on a grid over the whole image")
+        if not masks:
+            masks = [np.ones((h, w), dtype=bool)]
+            info["entities"] = ["<whole image>"]
+        shares = [self.num_points // len(masks) + (i < self.num_points % len(masks)) for i in range(len(masks))]
+        points = [grid_points(m, n) for m, n in zip(masks, shares)]
+        info["points_per_entity"] = [int(len(p)) for p in points]
+        xy = np.concatenate(points) if points else np.zeros((0, 2), np.float32)
+        return np.concatenate([np.zeros((len(xy), 1), np.float32), xy], axis=1), info
+
+    # -- offline -----------------------------------------------------------------------------------
+
+    def track(self, frames: np.ndarray, instruction: str, domain: str = "robot",
+              segmentation: EntitySegmentation | None = None,
+              placeholders: Sequence[str] | None = None) -> tuple[Tracks, dict[str, Any]]:
+        """frames uint8 (T, H, W, 3) -> Tracks (T, N) of points grounded on frame 0, info."""
+        frames = check_video(frames, "frames")
+        queries, info = self.queries(frames[0], instruction, domain, segmentation, placeholders)
+        tracks = self.tracker.track(frames, queries)
+        if tracks.points.shape != (len(frames), len(queries), 2):
+            raise ValueError(f"tracker returned points {tracks.points.shape}, expected {(len(frames), len(queries), 2)}")
+        return tracks, info
+
+    def features(self, frames: np.ndarray, tracks: Tracks, chunk: int = 32) -> np.ndarray:
+        """Eq. 1 + Eq. 2 + phi: frames uint8 (T, H, W, 3), tracks (T, N) -> z float32 (T, n_tokens, D), in chunks."""
+        frames = check_video(frames, "frames")
+        size = frames.shape[1:3]
+        parts = []
+        for i in range(0, len(frames), chunk):
+            sl = slice(i, i + chunk)
+            m = amplification_mask(tracks.points[sl], tracks.visible[sl], size, self.radius)
+            parts.append(self.encoder.encode(modulate(frames[sl], m, self.alpha)))
+        return np.concatenate(parts)
+
+    def __call__(self, clip: Clip) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """One clip -> (arrays, info). arrays: z float32 (T, n_tokens, D), points float32 (T, N, 2), visible bool (T, N)."""
+        tracks, info = self.track(clip.frames, clip.instruction, clip.domain, clip.segmentation,
+                                  clip.meta.get("placeholders"))
+        z = self.features(clip.frames, tracks)
+        info["visible_fraction"] = float(tracks.visible.mean()) if tracks.visible.size else 0.0
+        return {"z": z, "points": tracks.points, "visible": tracks.visible}, info
+
+    def config(self) -> dict[str, Any]:
+        """The settings that change z (stored as feature-store meta)."""
+        return {"radius": self.radius, "alpha": self.alpha, "num_points": self.num_points,
+                "use_segmentation": self.use_segmentation, "manipulator": self.manipulator,
+                "n_tokens": getattr(self.encoder, "n_tokens", None), "dim": getattr(self.encoder, "dim", None)}
+
+
+class StreamingFlow:
+    """Closed-loop ViSA-Flow features (visaflow_core.Featurizer): reset on frame 0, then step frame by frame.
+
+    Memory stays constant (one tracking session, one frame at a time). `step(frame, instruction=...)`
+    with a new instruction re-grounds on that frame.
+    """
+
+    def __init__(self, pipeline: FlowPipeline, domain: str = "robot"):
+        self.pipeline, self.domain = pipeline, domain
+        self.instruction: str | None = None
+        self.info: dict[str, Any] = {}
+        self._session = None
+        self._size: tuple[int, int] | None = None
+
+    def _encode(self, frame: np.ndarray, points: np.ndarray, visible: np.ndarray) -> np.ndarray:
+        m = amplification_mask(points[None], visible[None], frame.shape[:2], self.pipeline.radius)
+        return self.pipeline.encoder.encode(modulate(frame[None], m, self.pipeline.alpha))[0]
+
+    def reset(self, frame: np.ndarray, instruction: str, **context: Any) -> np.ndarray:
+        """frame uint8 (H, W, 3), instruction; context: segmentation, domain, placeholders -> z_0 (n_tokens, D)."""
+        frame = check_image(frame, "frame")
+        domain = context.get("domain", self.domain)
+        queries, self.info = self.pipeline.queries(frame, instruction, domain, context.get("segmentation"),
+                                                   context.get("placeholders"))
+        self._session = self.pipeline.tracker.start(frame, queries)
+        self.instruction, self._size = instruction, frame.shape[:2]
+        return self._encode(frame, queries[:, 1:], np.ones(len(queries), dtype=bool))
+
+    def step(self, frame: np.ndarray, **context: Any) -> np.ndarray:
+        """Next frame uint8 (H, W, 3) -> z_t (n_tokens, D); context instruction=... re-grounds when it changed."""
+        instruction = context.pop("instruction", None)
+        if self._session is None or (instruction is not None and instruction != self.instruction):
+            if instruction is None:
+                raise RuntimeError("StreamingFlow.step called before reset(frame, instruction)")
+            return self.reset(frame, instruction, **context)
+        frame = check_image(frame, "frame")
+        if frame.shape[:2] != self._size:
+            raise ValueError(f"frame size {frame.shape[:2]} differs from the reset frame {self._size}")
+        points, visible = self._session.step(frame)
+        return self._encode(frame, np.asarray(points, np.float32), np.asarray(visible, bool))

@@ -1,0 +1,85 @@
+"""Frozen encoders: tiny random-weight checkpoints of the real transformers / timm classes."""
+
+import numpy as np
+import pytest
+
+from visaflow_core import WeightsNotFoundError, registry
+
+
+def frames(t=5, h=40, w=50, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, (t, h, w, 3), dtype=np.uint8)
+
+
+def test_mae_tokens_are_cls_plus_patches_in_order(tiny_mae):
+    import torch
+    from transformers import ViTMAEModel
+
+    enc = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False, batch_size=2)
+    x = frames()
+    z = enc.encode(x)
+    assert z.shape == (5, 17, 32) and z.dtype == np.float32 and (enc.n_tokens, enc.dim) == (17, 32)
+    assert np.array_equal(z, enc.encode(x.astype(np.float32)))  # uint8 and float [0, 255] agree
+    assert not any(p.requires_grad for p in enc.model.parameters())
+    # no patch is dropped or shuffled: the tokens equal a plain ViT forward without MAE masking
+    model = ViTMAEModel.from_pretrained(str(tiny_mae), mask_ratio=0.0).eval()
+    emb = model.embeddings
+    with torch.no_grad():
+        px = enc._preprocess(x[:1])
+        patches = emb.patch_embeddings(px) + emb.position_embeddings[:, 1:]
+        seq = torch.cat([emb.cls_token + emb.position_embeddings[:, :1], patches], dim=1)
+        for layer in model.encoder.layer:
+            seq = layer(seq)[0] if isinstance(layer(seq), tuple) else layer(seq)
+        ref = model.layernorm(seq)
+    assert np.allclose(z[0], ref[0].numpy(), atol=1e-5)
+
+
+def test_mae_batching_and_bf16(tiny_mae):
+    x = frames(7)
+    a = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False, batch_size=7).encode(x)
+    b = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False, batch_size=3).encode(x)
+    assert np.allclose(a, b, atol=1e-5)
+    c = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=True).encode(x)
+    assert c.dtype == np.float32 and np.allclose(a, c, atol=0.1)
+
+
+def test_mae_timm_backend(tmp_path):
+    import timm
+    from safetensors.torch import save_file
+
+    kwargs = dict(img_size=32, patch_size=8, depth=1)
+    model = timm.create_model("vit_tiny_patch16_224", pretrained=False, **kwargs)
+    save_file(model.state_dict(), tmp_path / "vit.safetensors")
+    enc = registry.create("encoder", "mae", backend="timm", timm_model="vit_tiny_patch16_224",
+                          weights=str(tmp_path / "vit.safetensors"), model_kwargs=kwargs, bf16=False)
+    z = enc.encode(frames(3))
+    assert z.shape == (3, 17, 192)
+    import torch
+    with torch.no_grad():
+        ref = model.eval().forward_features(enc._preprocess(frames(3)))
+    assert np.allclose(z, ref.numpy(), atol=1e-5)
+
+
+def test_dino_encoder(tmp_path):
+    import torch
+    from transformers import Dinov2Config, Dinov2Model
+
+    torch.manual_seed(0)
+    Dinov2Model(Dinov2Config(image_size=28, patch_size=7, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                             intermediate_size=64)).save_pretrained(tmp_path)
+    enc = registry.create("encoder", "dino", weights=str(tmp_path), bf16=False)
+    z = enc.encode(frames(2, 40, 60))
+    assert z.shape == (2, 17, 32) and enc.crop_size == 28
+    assert enc._preprocess(frames(1, 40, 60)).shape == (1, 3, 28, 28)  # shortest edge then centre crop
+
+
+def test_missing_weights_say_how_to_fix(tmp_path):
+    with pytest.raises(WeightsNotFoundError, match="config.json"):
+        registry.create("encoder", "mae", weights=str(tmp_path))
+    with pytest.raises(ValueError, match="backend"):
+        registry.create("encoder", "mae", weights=str(tmp_path), backend="jax")
+
+
+def test_encode_rejects_bad_frames(tiny_mae):
+    enc = registry.create("encoder", "mae", weights=str(tiny_mae))
+    with pytest.raises(ValueError, match=r"\(T, H, W, 3\)"):
+        enc.encode(np.zeros((4, 4, 3), np.uint8))

@@ -1,0 +1,127 @@
+"""The flow pipeline offline and streaming, its ablation switches and fallbacks (registry plugins)."""
+
+import numpy as np
+import pytest
+
+from visaflow_core import EntitySegmentation, Featurizer, registry
+from visaflow_encode import FlowPipeline, StreamingFlow, amplification_mask, default_entities, grid_points, modulate
+
+
+def test_default_entities_parse_names_from_the_instruction():
+    names = ["gripper", "robot arm", "red block", "drawer", "drawer handle", "table"]
+    assert default_entities("Lift the red block", "robot", names) == ["gripper", "red block"]
+    assert default_entities("grasp the drawer handle and open the drawer", "robot", names) == \
+        ["gripper", "drawer handle", "drawer"]
+    assert default_entities("wipe the table", "human", names) == ["hand"]
+    with pytest.raises(ValueError, match="domain"):
+        default_entities("x", "dog")
+
+
+def test_grid_points_lie_in_the_mask_and_spread_over_it():
+    mask = np.zeros((50, 60), bool)
+    mask[10:30, 5:45] = True
+    pts = grid_points(mask, 50)
+    assert 0 < len(pts) <= 50 and pts.dtype == np.float32
+    assert mask[pts[:, 1].astype(int), pts[:, 0].astype(int)].all()
+    assert pts[:, 0].max() - pts[:, 0].min() > 25 and pts[:, 1].max() - pts[:, 1].min() > 10
+    assert len(grid_points(mask[10:11, 5:8], 50)) == 3  # a small mask gives all its pixels
+    assert len(grid_points(np.zeros((4, 4), bool), 5)) == 0
+
+
+@pytest.fixture
+def encoder(tiny_mae):
+    return registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False)
+
+
+@pytest.fixture
+def sim(plugin):
+    return plugin("grounder", "sim"), plugin("segmenter", "sim")
+
+
+def test_queries_sample_inside_the_grounded_entities(sim, plugin, encoder, make_clip):
+    clip = make_clip()
+    pipe = FlowPipeline(*sim, plugin("tracker", "static"), encoder, num_points=40)
+    queries, info = pipe.queries(clip.frames[0], clip.instruction, "robot", clip.segmentation)
+    assert queries.shape[1] == 3 and (queries[:, 0] == 0).all()
+    assert info["entities"] == ["gripper", "red block"] and info["points_per_entity"] == [20, 20]
+    ids = clip.segmentation.ids[0][queries[:, 2].astype(int), queries[:, 1].astype(int)]
+    assert set(ids[:20]) == {1} and set(ids[20:]) == {3}
+
+    no_hand = FlowPipeline(*sim, plugin("tracker", "static"), encoder, num_points=40, manipulator=False)
+    _, info = no_hand.queries(clip.frames[0], clip.instruction, "robot", clip.segmentation)
+    assert info["entities"] == ["red block"] and info["points_per_entity"] == [40]
+
+
+def test_missing_entities_fall_back(sim, plugin, encoder, make_clip):
+    clip = make_clip(instruction="push the pink block")  # no pink block in the scene
+    pipe = FlowPipeline(*sim, plugin("tracker", "static"), encoder, num_points=30, entities=lambda i, d: ["gripper", "pink block"])
+    _, info = pipe.queries(clip.frames[0], clip.instruction, "robot", clip.segmentation)
+    assert info["entities"] == ["gripper"] and any("pink block" in w for w in info["warnings"])
+    nothing = FlowPipeline(*sim, plugin("tracker", "static"), encoder, num_points=30, entities=lambda i, d: ["lamp"])
+    queries, info = nothing.queries(clip.frames[0], clip.instruction, "robot", clip.segmentation)
+    assert info["entities"] == ["<whole image>"] and len(queries) == 30
+    assert queries[:, 1].max() - queries[:, 1].min() > 40  # spread over the whole 64x64 image
+
+
+def test_offline_features_and_ablations(sim, plugin, encoder, make_clip):
+    clip = make_clip()
+    static = plugin("tracker", "static")
+    pipe = FlowPipeline(*sim, static, encoder, radius=3, alpha=1.0, num_points=32)
+    arrays, info = pipe(clip)
+    assert arrays["z"].shape == (6, 17, 32) and arrays["z"].dtype == np.float32
+    assert arrays["points"].shape == (6, 32, 2) and arrays["visible"].shape == (6, 32)
+    # w/o Trace: static tracking holds the frame-0 points, so the frame-0 mask is held
+    assert np.array_equal(arrays["points"][0], arrays["points"][-1])
+    # Eq. 2 by hand: z equals the encoder on the modulated frames
+    m = amplification_mask(arrays["points"], arrays["visible"], (64, 64), 3)
+    assert np.allclose(arrays["z"], encoder.encode(modulate(clip.frames, m, 1.0)), atol=1e-6)
+    # alpha = 0 encodes the raw frames
+    raw = FlowPipeline(*sim, static, encoder, alpha=0.0)(clip)[0]["z"]
+    assert np.allclose(raw, encoder.encode(clip.frames), atol=1e-6)
+    assert not np.allclose(raw, arrays["z"], atol=1e-3)
+    # w/o Seg: no grounder needed, points on a whole-image grid
+    noseg = FlowPipeline(None, None, static, encoder, use_segmentation=False, num_points=32)
+    arrays2, info2 = noseg(clip)
+    assert info2["entities"] == ["<whole image>"] and arrays2["points"].shape[1] == 32
+    assert info2["phrases"] == []
+
+
+def test_lk_tracking_follows_the_gripper(sim, plugin, encoder, make_clip):
+    clip = make_clip()
+    pipe = FlowPipeline(*sim, plugin("tracker", "lk"), encoder, num_points=32)
+    arrays, info = pipe(clip)
+    pts, vis = arrays["points"], arrays["visible"]
+    gripper = slice(0, info["points_per_entity"][0])
+    moved = (pts[-1, gripper, 0] - pts[0, gripper, 0])[vis[-1, gripper]]
+    assert len(moved) > 0 and np.median(moved) == pytest.approx(10, abs=2)  # the gripper moves 2 px a frame
+
+
+def test_streaming_equals_offline_with_static_tracking(sim, plugin, encoder, make_clip):
+    clip = make_clip()
+    pipe = FlowPipeline(*sim, plugin("tracker", "static"), encoder, num_points=24)
+    offline = pipe(clip)[0]["z"]
+    flow = StreamingFlow(pipe)
+    assert isinstance(flow, Featurizer)
+    z = [flow.reset(clip.frames[0], clip.instruction, segmentation=clip.segmentation.frame(0))]
+    z += [flow.step(f) for f in clip.frames[1:]]
+    assert np.allclose(np.stack(z), offline, atol=1e-5)
+    # a new instruction re-grounds on the current frame
+    flow.step(clip.frames[2], instruction="push the blue block", segmentation=clip.segmentation.frame(2))
+    assert flow.info["entities"] == ["gripper", "blue block"]
+
+
+def test_streaming_errors(sim, plugin, encoder, make_clip):
+    flow = StreamingFlow(FlowPipeline(*sim, plugin("tracker", "static"), encoder))
+    clip = make_clip()
+    with pytest.raises(RuntimeError, match="reset"):
+        flow.step(clip.frames[0])
+    flow.reset(clip.frames[0], clip.instruction, segmentation=clip.segmentation.frame(0))
+    with pytest.raises(ValueError, match="differs"):
+        flow.step(np.zeros((32, 32, 3), np.uint8))
+
+
+def test_pipeline_rejects_bad_settings(encoder):
+    with pytest.raises(ValueError, match="grounder"):
+        FlowPipeline(None, None, None, encoder)
+    with pytest.raises(ValueError, match="num_points"):
+        FlowPipeline(None, None, None, encoder, use_segmentation=False, num_points=0)

@@ -1,0 +1,1 @@
+"""CALVIN-format demonstrations, the multistep evaluation protocol and the real calvin_env wrapper."""

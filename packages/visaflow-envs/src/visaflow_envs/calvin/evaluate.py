@@ -1,0 +1,265 @@
+"""CALVIN's multistep evaluation protocol, in process or over Ray workers.
+
+For each of N seeded (initial symbolic state, 5 tasks) sequences (`sequences.get_sequences`): reset the
+env to a scene realising the state, then for each subtask reset the policy, give it the task's
+validation instruction and run up to EP_LEN=360 steps, checking the task oracle against the info at
+the subtask's start after every step; the sequence stops at its first failed subtask.
+
+Determinism: sequence i uses seed `seed * 1_000_003 + i` for its scene layout, env reset and policy
+(a fresh policy per sequence via `policy_factory(env, seed)`), so the numbers do not depend on how
+sequences are spread over workers. Outputs in `out_dir`: results.json, results.md (the paper's table),
+success_rates.png, videos/rollout_XXX.mp4 (rgb_static of the first `videos` sequences).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from visaflow_envs.calvin import metrics
+from visaflow_envs.calvin.sequences import get_sequences
+
+EP_LEN = 360
+SEED_STRIDE = 1_000_003
+
+#: env_factory(render: bool) -> env; policy_factory(env, seed: int) -> Policy
+EnvFactory = Callable[..., Any]
+PolicyFactory = Callable[[Any, int], Any]
+
+
+class PlaytableProtocol:
+    """The multistep protocol's view of a PlaytableEnv: symbolic reset, task oracle, instructions."""
+
+    def __init__(self, env):
+        from visaflow_envs.playtable.env import SimulationError
+
+        self.env = env
+        self.recoverable = (SimulationError,)
+
+    def reset(self, state: dict, seed: int):
+        from visaflow_envs.playtable.state import scene_obs_for_symbolic_state
+
+        scene_obs = scene_obs_for_symbolic_state(state, self.env.scene, np.random.default_rng(seed))
+        return self.env.reset(seed=seed, scene_obs=scene_obs)
+
+    def info(self) -> dict:
+        return self.env.get_info()
+
+    def success(self, start_info: dict, info: dict, task: str) -> bool:
+        from visaflow_envs.playtable.tasks import get_task_info_for_set
+
+        return task in get_task_info_for_set(start_info, info, {task})
+
+    def instruction(self, task: str) -> str:
+        from visaflow_envs.playtable.instructions import VALIDATION_INSTRUCTION
+
+        return VALIDATION_INSTRUCTION[task]
+
+
+def protocol_for(env):
+    """The protocol adapter of an env: its own `multistep_protocol()` (e.g. CalvinEnv) or the playtable's."""
+    if hasattr(env, "multistep_protocol"):
+        return env.multistep_protocol()
+    from visaflow_envs.playtable.env import PlaytableEnv
+
+    if isinstance(env, PlaytableEnv):
+        return PlaytableProtocol(env)
+    raise TypeError(
+        f"{type(env).__name__} cannot run CALVIN's multistep protocol: give it a multistep_protocol() method "
+        "returning an object with reset(state, seed), info(), success(start_info, info, task), instruction(task) "
+        "and a tuple `recoverable` of exception types, or use the playtable / calvin envs"
+    )
+
+
+class SequenceRunner:
+    """Runs sequences one at a time in one process (one per Ray worker); envs are built lazily.
+
+    With render=False the policy gets observations without images (fast, for state-based experts);
+    sequences that record a video always run on a rendering env.
+    """
+
+    def __init__(self, env_factory: EnvFactory, policy_factory: PolicyFactory, ep_len: int, render: bool, out_dir: str | None):
+        self.env_factory, self.policy_factory = env_factory, policy_factory
+        self.ep_len, self.render = ep_len, render
+        self.out_dir = None if out_dir is None else Path(out_dir)
+        self._envs: dict[bool, Any] = {}
+
+    def _env(self, render: bool):
+        if render not in self._envs:
+            self._envs[render] = self.env_factory(render=render)
+        return self._envs[render]
+
+    def run(self, index: int, state: dict, tasks: Sequence[str], seed: int, video: bool) -> dict:
+        """One sequence -> {"index", "initial_state", "tasks", "completed", "subtasks": [...], "video"}."""
+        from visaflow_core.video import VideoWriter
+
+        env = self._env(self.render or video)
+        proto = protocol_for(env)
+        obs, _ = proto.reset(state, seed)
+        policy = self.policy_factory(env, seed)
+        writer = None
+        video_path = None
+        if video and self.out_dir is not None:
+            video_path = self.out_dir / "videos" / f"rollout_{index:03d}.mp4"
+            writer = VideoWriter(video_path, fps=30)
+            writer.write(obs["rgb_static"])
+        subtasks, frame = [], 0
+        try:
+            for task in tasks:
+                instruction = proto.instruction(task)
+                policy.reset()
+                start_info = proto.info()
+                record = {"task": task, "instruction": instruction, "success": False, "steps": 0, "start_frame": frame}
+                try:
+                    for step in range(1, self.ep_len + 1):
+                        obs, *_ = env.step(policy.step(obs, instruction))
+                        frame += 1
+                        if writer is not None:
+                            writer.write(obs["rgb_static"])
+                        if proto.success(start_info, proto.info(), task):
+                            record.update(success=True, steps=step)
+                            break
+                    else:
+                        record["steps"] = self.ep_len
+                except proto.recoverable as exc:  # the env broke: this subtask fails, the env is reset next sequence
+                    record["error"] = f"{type(exc).__name__}: {exc}"
+                subtasks.append(record)
+                if not record["success"]:
+                    break
+        finally:
+            if writer is not None:
+                writer.close()
+        completed = sum(r["success"] for r in subtasks)
+        return {
+            "index": index, "initial_state": dict(state), "tasks": list(tasks), "completed": int(completed),
+            "subtasks": subtasks, "video": None if video_path is None else str(video_path.relative_to(self.out_dir)),
+        }
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+
+def _progress_bar(total: int, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="sequences", unit="seq", disable=None if enabled else True)
+
+
+def _run_local(runner_args, jobs, bar) -> list[dict]:
+    runner = SequenceRunner(*runner_args)
+    results = []
+    try:
+        for job in jobs:
+            results.append(runner.run(*job))
+            bar.update(1)
+            bar.set_postfix(avg_len=f"{np.mean([r['completed'] for r in results]):.2f}")
+    finally:
+        runner.close()
+    return results
+
+
+def _run_ray(runner_args, jobs, workers: int, bar) -> list[dict]:
+    try:
+        import ray
+    except ImportError as exc:  # pragma: no cover - ray is an optional extra
+        raise RuntimeError("--workers > 1 needs Ray: pip install 'visaflow-envs[ray]' (or use --workers 1)") from exc
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    try:
+        remote = ray.remote(num_cpus=1)(SequenceRunner)
+        actors = [remote.remote(*runner_args) for _ in range(workers)]
+        # static round-robin: actor k runs jobs k, k+W, ... in order (its calls execute in submission order)
+        pending = {actors[k % workers].run.remote(*job): k for k, job in enumerate(jobs)}
+        results: list[dict | None] = [None] * len(jobs)
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                results[pending.pop(ref)] = ray.get(ref)
+                bar.update(1)
+        ray.get([a.close.remote() for a in actors])
+        return results  # type: ignore[return-value]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def evaluate_multistep(
+    env_factory: EnvFactory,
+    policy_factory: PolicyFactory,
+    sequences: int | Sequence[tuple[dict, Sequence[str]]] = 1000,
+    seed: int = 0,
+    workers: int = 1,
+    out_dir: str | os.PathLike | None = None,
+    videos: int = 3,
+    progress: bool = True,
+    ep_len: int = EP_LEN,
+    render: bool = True,
+    label: str = "policy",
+) -> dict:
+    """Run CALVIN's multistep protocol -> {"success_rates": [s1..s5], "avg_len", "ci95", "sequences", "per_task", ...}.
+
+    env_factory(render=bool) builds an env (playtable, calvin, or any env with `multistep_protocol()`);
+    policy_factory(env, seed) builds a fresh policy per sequence (cache heavy weights inside it).
+    `sequences`: a count (seeded CALVIN sampling) or explicit (initial state, tasks) pairs.
+    workers > 1 spreads sequences over Ray actors on this machine (ray.init is called if needed).
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if ep_len < 1:
+        raise ValueError(f"ep_len must be >= 1, got {ep_len}")
+    pairs = get_sequences(int(sequences), seed) if isinstance(sequences, (int, np.integer)) else [(dict(s), tuple(t)) for s, t in sequences]
+    if not pairs:
+        raise ValueError("no sequences to evaluate")
+    out = None if out_dir is None else Path(out_dir)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    jobs = [(i, state, tasks, seed * SEED_STRIDE + i, i < videos) for i, (state, tasks) in enumerate(pairs)]
+    runner_args = (env_factory, policy_factory, ep_len, render, None if out is None else str(out))
+    with _progress_bar(len(jobs), progress) as bar:
+        if workers == 1:
+            per_sequence = _run_local(runner_args, jobs, bar)
+        else:
+            per_sequence = _run_ray(runner_args, jobs, min(workers, len(jobs)), bar)
+    per_task: dict[str, dict[str, int]] = {}
+    for result in per_sequence:
+        for sub in result["subtasks"]:
+            counts = per_task.setdefault(sub["task"], {"success": 0, "attempts": 0})
+            counts["attempts"] += 1
+            counts["success"] += int(sub["success"])
+    results = metrics.summarize([r["completed"] for r in per_sequence], per_task)
+    results.update(seed=seed, ep_len=ep_len, workers=workers, label=label, sequence_results=per_sequence)
+    if out is not None:
+        write_outputs(results, out, label)
+    return results
+
+
+def write_outputs(results: dict, out: Path, label: str) -> None:
+    """results.json, results.md (paper table + 95% intervals + per-task rates) and success_rates.png."""
+    tmp = out / "results.json.tmp"
+    tmp.write_text(json.dumps(results, indent=2, default=_json_default))
+    os.replace(tmp, out / "results.json")
+    ci = results["ci95"]
+    lines = [metrics.markdown_table({label: results}), "",
+             f"{results['sequences']} sequences, seed {results['seed']}, EP_LEN {results['ep_len']}.", "",
+             "95% intervals (Wilson for rates, normal for Avg. Len.): "
+             + ", ".join(f"{i + 1}: {100 * lo:.1f}-{100 * hi:.1f}%" for i, (lo, hi) in enumerate(ci["success_rates"]))
+             + f"; Avg. Len. {ci['avg_len'][0]:.2f}-{ci['avg_len'][1]:.2f}", "",
+             "| task | success | attempts | rate |", "|---|---|---|---|"]
+    lines += [f"| {t} | {c['success']} | {c['attempts']} | {100 * c['rate']:.1f}% |" for t, c in results["per_task"].items()]
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    metrics.plot_success_rates({label: results}, out / "success_rates.png")
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"cannot serialise {type(value).__name__}")

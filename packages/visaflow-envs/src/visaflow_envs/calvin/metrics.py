@@ -1,0 +1,117 @@
+"""CALVIN multistep metrics: success rates for 1..5 tasks in a row, Avg. Len., 95% intervals, tables.
+
+`lengths` is the number of subtasks each sequence completed before its first failure (0..5).
+Intervals: Wilson score for each success rate (a binomial proportion, well behaved at 0 and 1);
+normal approximation (1.96 standard errors of the mean, clipped to [0, 5]) for Avg. Len.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping, Sequence
+
+import numpy as np
+
+Z95 = 1.959963984540054
+SEQUENCE_LENGTH = 5
+
+
+def _lengths(lengths: Sequence[int], horizon: int = SEQUENCE_LENGTH) -> np.ndarray:
+    arr = np.asarray(lengths, dtype=np.int64).reshape(-1)
+    if arr.size == 0:
+        raise ValueError("no sequences to score")
+    if arr.min() < 0 or arr.max() > horizon:
+        raise ValueError(f"completed lengths must lie in 0..{horizon}, got {arr.min()}..{arr.max()}")
+    return arr
+
+
+def success_rates(lengths: Sequence[int], horizon: int = SEQUENCE_LENGTH) -> list[float]:
+    """Fraction of sequences with >= i completed subtasks, i = 1..horizon."""
+    arr = _lengths(lengths, horizon)
+    return [float(np.mean(arr >= i)) for i in range(1, horizon + 1)]
+
+
+def avg_len(lengths: Sequence[int]) -> float:
+    """Mean number of subtasks completed per sequence (CALVIN's Avg. Len.)."""
+    return float(np.mean(_lengths(lengths)))
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion successes / n."""
+    if n <= 0:
+        raise ValueError("n must be positive")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def ci95(lengths: Sequence[int], horizon: int = SEQUENCE_LENGTH) -> dict[str, list]:
+    """{"success_rates": [[lo, hi]] * horizon, "avg_len": [lo, hi]} 95% intervals."""
+    arr = _lengths(lengths, horizon)
+    n = len(arr)
+    rates = [list(wilson_interval(int(np.sum(arr >= i)), n)) for i in range(1, horizon + 1)]
+    sem = float(np.std(arr, ddof=1) / math.sqrt(n)) if n > 1 else float(horizon)
+    mean = float(arr.mean())
+    return {"success_rates": rates, "avg_len": [max(0.0, mean - Z95 * sem), min(float(horizon), mean + Z95 * sem)]}
+
+
+def summarize(lengths: Sequence[int], per_task: Mapping[str, Mapping[str, int]] | None = None) -> dict:
+    """The metrics dict `visaflow eval` writes: success_rates, avg_len, ci95, sequences, per_task.
+
+    per_task maps task -> {"success": k, "attempts": n}; a "rate" is added to each entry.
+    """
+    out = {"success_rates": success_rates(lengths), "avg_len": avg_len(lengths), "ci95": ci95(lengths), "sequences": len(lengths)}
+    tasks = {}
+    for task, counts in sorted((per_task or {}).items()):
+        attempts = int(counts["attempts"])
+        tasks[task] = {"success": int(counts["success"]), "attempts": attempts, "rate": counts["success"] / attempts if attempts else 0.0}
+    out["per_task"] = tasks
+    return out
+
+
+def markdown_table(rows: Mapping[str, Mapping], title: str = "Method") -> str:
+    """Rows {arm name: metrics dict with success_rates and avg_len} -> the paper's table.
+
+    | Method | 1 | 2 | 3 | 4 | 5 | Avg. Len. |  with rates in percent (one decimal) and Avg. Len. to 2 decimals.
+    """
+    if not rows:
+        raise ValueError("markdown_table needs at least one row")
+    lines = [f"| {title} | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "|---|---|---|---|---|---|---|"]
+    for name, metrics in rows.items():
+        rates = list(metrics["success_rates"])
+        if len(rates) != SEQUENCE_LENGTH:
+            raise ValueError(f"row {name!r}: success_rates must have {SEQUENCE_LENGTH} entries, got {len(rates)}")
+        cells = " | ".join(f"{100 * r:.1f}%" for r in rates)
+        lines.append(f"| {name} | {cells} | {float(metrics['avg_len']):.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_success_rates(rows: Mapping[str, Mapping], path) -> None:
+    """Grouped bars of the 1..5 success rates per arm with their 95% intervals, saved as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=120)
+    x = np.arange(1, SEQUENCE_LENGTH + 1)
+    width = 0.8 / len(rows)
+    for k, (name, metrics) in enumerate(rows.items()):
+        rates = np.asarray(metrics["success_rates"]) * 100
+        offset = (k - (len(rows) - 1) / 2) * width
+        yerr = None
+        if "ci95" in metrics:
+            ci = np.asarray(metrics["ci95"]["success_rates"]) * 100
+            yerr = np.stack([rates - ci[:, 0], ci[:, 1] - rates])
+        ax.bar(x + offset, rates, width, yerr=yerr, capsize=3, label=f"{name} (Avg. Len. {float(metrics['avg_len']):.2f})")
+    ax.set_xticks(x)
+    ax.set_xlabel("tasks completed in a row")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

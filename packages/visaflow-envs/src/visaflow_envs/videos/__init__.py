@@ -1,0 +1,10 @@
+"""Hand-object interaction videos in Something-Something-V2's on-disk layout (the embedded source domain).
+
+`generate_videos(out, n, seed)` renders clips of an articulated human hand pushing, lifting, putting
+into, taking out of, opening, closing, sliding, turning and spinning objects (pybullet TinyRenderer).
+"""
+
+from visaflow_envs.videos.actions import TEMPLATES, fill_template
+from visaflow_envs.videos.generate import GeneratorConfig, generate_videos, motion_report
+
+__all__ = ["TEMPLATES", "GeneratorConfig", "fill_template", "generate_videos", "motion_report"]

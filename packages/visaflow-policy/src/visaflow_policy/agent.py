@@ -1,0 +1,101 @@
+"""`VisaFlowAgent`: the closed-loop ViSA-Flow policy (registry kind "policy", name "visaflow").
+
+Each `step(obs, instruction)`: a new instruction re-grounds (`featurizer.reset`) and clears the history;
+otherwise the featurizer streams (`featurizer.step`). The rolling history of z (n_tokens, D) and state
+(robot_obs tcp pose + gripper) is left-padded to the model's history exactly as training windows are;
+the first action of the predicted chunk (CVAE prior mean) is converted from the end-effector frame to
+CALVIN's world-frame relative action with the current robot_obs and returned.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from visaflow_policy.geometry import ee_to_world_action
+from visaflow_policy.language import create_language_encoder
+from visaflow_policy.modeling import VisaFlowPolicy
+
+
+class VisaFlowAgent:
+    """Closed-loop agent over a trained run folder (or checkpoint folder) and a `visaflow_core.Featurizer`.
+
+    entity_names ({id: name}) lets the agent hand `segmentation=EntitySegmentation(obs["seg_static"], ...)`
+    to the featurizer (the `sim` grounder reads it); an `entity_names` key in obs works as well.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, featurizer: Any, language: Any = None, device: str = "cpu",
+                 entity_names: dict[int, str] | None = None):
+        if featurizer is None or not all(hasattr(featurizer, m) for m in ("reset", "step")):
+            raise TypeError(
+                "VisaFlowAgent needs a featurizer with reset(frame, instruction, **context) and step(frame, **context) "
+                "(visaflow_core.Featurizer, e.g. visaflow-encode's streaming pipeline; `visaflow eval` builds one)"
+            )
+        self.run_dir = Path(run_dir)
+        self.device = torch.device(device)
+        self.model = VisaFlowPolicy.from_pretrained(self.run_dir, map_location=self.device).eval()
+        cfg = self.model.config
+        self.featurizer = featurizer
+        self.language = language if language is not None else create_language_encoder(cfg.language, **cfg.language_options)
+        self.entity_names = entity_names
+        self._z: deque[np.ndarray] = deque(maxlen=cfg.history)
+        self._state: deque[np.ndarray] = deque(maxlen=cfg.history)
+        self._instruction: str | None = None
+        self._lang: torch.Tensor | None = None
+
+    @classmethod
+    def from_pretrained(cls, run_dir: str | os.PathLike, featurizer: Any = None, language: Any = None,
+                        **options: Any) -> "VisaFlowAgent":
+        """Load `run_dir` (a finished run folder or a `checkpoints/STEP` folder)."""
+        return cls(run_dir, featurizer, language=language, **options)
+
+    def reset(self) -> None:
+        """Forget the history; the next step re-grounds whatever its instruction is."""
+        self._z.clear()
+        self._state.clear()
+        self._instruction = None
+
+    def _context(self, obs: dict[str, Any]) -> dict[str, Any]:
+        names = obs.get("entity_names", self.entity_names)
+        if names is None or "seg_static" not in obs:
+            return {}
+        from visaflow_core import EntitySegmentation
+
+        return {"segmentation": EntitySegmentation(obs["seg_static"], names)}
+
+    def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
+        """obs with rgb_static uint8 (H, W, 3) and robot_obs (15,) -> CALVIN relative action float32 (7,)."""
+        for key in ("rgb_static", "robot_obs"):
+            if key not in obs:
+                raise KeyError(f"VisaFlowAgent.step needs obs[{key!r}]; got keys {sorted(obs)}")
+        cfg = self.model.config
+        frame, robot_obs = np.asarray(obs["rgb_static"]), np.asarray(obs["robot_obs"], np.float64)
+        if instruction != self._instruction:
+            self.reset()
+            z = self.featurizer.reset(frame, instruction, **self._context(obs))
+            self._instruction = instruction
+            self._lang = torch.from_numpy(np.asarray(self.language.encode([instruction]), np.float32)).to(self.device)
+        else:
+            z = self.featurizer.step(frame, **self._context(obs))
+        z = np.asarray(z, np.float32)
+        if z.shape != (cfg.z_tokens, cfg.z_dim):
+            raise ValueError(f"featurizer returned z of shape {z.shape}; the policy in {self.run_dir} was trained on "
+                             f"({cfg.z_tokens}, {cfg.z_dim}): use the encoder the features were extracted with")
+        self._z.append(z)
+        self._state.append(np.concatenate([robot_obs[:6], robot_obs[14:15]]).astype(np.float32))
+        n, h = len(self._z), cfg.history
+        zs = np.zeros((h, cfg.z_tokens, cfg.z_dim), np.float32)
+        states = np.zeros((h, 7), np.float32)
+        zs[h - n:], states[h - n:] = np.stack(self._z), np.stack(self._state)
+        valid = torch.arange(h, device=self.device) >= h - n
+        with torch.no_grad():
+            out = self.model(torch.from_numpy(zs)[None].to(self.device), self._lang,
+                             state=torch.from_numpy(states)[None].to(self.device), valid=valid[None])
+        arm = out["arm"][0, -1, 0].float().cpu().numpy()
+        gripper_open = bool(out["gripper_logit"][0, -1, 0] > 0)
+        return ee_to_world_action(robot_obs, arm, gripper_open)

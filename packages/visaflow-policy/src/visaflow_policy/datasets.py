@@ -1,0 +1,157 @@
+"""History windows over feature stores for stage 1 (video) and stage 2 (robot) training.
+
+A sample is the window of `history` steps ending at step t of one clip (left-padded with `valid=False`
+before the clip starts, as the closed-loop agent sees it); every valid step of the window is supervised:
+
+- z (h, z_tokens, z_dim) inputs, obs_target (h, fwd_n, obs_targets, z_dim) = pooled z_{p+1..p+n} with
+  obs_mask (h, fwd_n) false past the clip's end;
+- stage 2 only: state (h, 7) = robot_obs tcp xyz + euler + gripper action; actions (h, chunk, 7) =
+  a_{p..p+k-1} in the end-effector frame (GR-MG; see geometry.py) with action_mask (h, chunk);
+  progress (h,) = p / (T - 1), GR-MG's (t - start) / (end - start) over the annotated clip.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from visaflow_policy.configuration import VisaFlowConfig
+from visaflow_policy.geometry import world_relative_to_absolute, world_to_ee_actions
+from visaflow_policy.modeling import pool_obs_targets
+
+STAGES = ("pretrain", "finetune")
+
+
+def open_stores(store_dirs: str | os.PathLike | Sequence[str | os.PathLike]):
+    """One or several feature-store folders -> list of visaflow_core FeatureStore."""
+    from visaflow_core.featurestore import FeatureStore
+
+    if isinstance(store_dirs, (str, os.PathLike)):
+        store_dirs = [store_dirs]
+    stores = [FeatureStore(Path(d)) for d in store_dirs]
+    if not stores:
+        raise ValueError("no feature store given: pass one or more folders written by `visaflow extract`")
+    return stores
+
+
+def z_shape(stores) -> tuple[int, int]:
+    """(n_tokens, D) shared by every store (from the meta, else the first clip); errors on a mismatch."""
+    shapes = {}
+    for store in stores:
+        if not len(store):
+            raise ValueError(f"feature store {store.root} holds no clips")
+        meta = store.meta
+        if "n_tokens" in meta and "D" in meta:
+            shapes[str(store.root)] = (int(meta["n_tokens"]), int(meta["D"]))
+        else:
+            z = store.load(store.clip_ids[0], keys=["z"])["z"]
+            shapes[str(store.root)] = tuple(int(s) for s in z.shape[1:])
+    if len(set(shapes.values())) != 1:
+        raise ValueError(f"feature stores disagree on z shape (n_tokens, D): {shapes}; extract them with the same encoder")
+    return next(iter(shapes.values()))
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Windows over the clips of `stores` for `stage` ("pretrain": [OBS] only; "finetune": all targets).
+
+    per_task keeps the first `per_task` clips of each task in store order (the 10% rule of GR-MG is 52);
+    domain filters clips by info["domain"]. Language embeddings of each clip's instruction come from
+    `language` (an object with encode(list[str]) -> (B, D)) and are computed once.
+    """
+
+    def __init__(self, stores, config: VisaFlowConfig, language, stage: str, per_task: int | None = None,
+                 domain: str | None = None, window_stride: int = 1, cache_clips: int = 64):
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+        if window_stride < 1:
+            raise ValueError(f"window_stride must be >= 1, got {window_stride}")
+        self.config, self.stage, self.cache_clips = config, stage, cache_clips
+        self.clips: list[tuple[Any, str, dict]] = []
+        counts: dict[str, int] = {}
+        for store in stores:
+            for cid in store.clip_ids:
+                info = store.info(cid)
+                if domain is not None and info.get("domain") != domain:
+                    continue
+                task = str(info.get("task") or info.get("instruction"))
+                if per_task is not None and counts.get(task, 0) >= per_task:
+                    continue
+                if int(info["length"]) < 2:
+                    continue
+                if not info.get("instruction"):
+                    raise ValueError(f"clip {cid!r} in {store.root} has no instruction in its info")
+                if stage == "finetune":
+                    keys = set(info.get("keys", []))
+                    if "robot_obs" not in keys or not ({"actions", "rel_actions"} & keys):
+                        raise ValueError(
+                            f"clip {cid!r} in {store.root} has no robot_obs and actions/rel_actions (keys: "
+                            f"{sorted(keys)}); stage 2 needs robot features; use stage 1 for videos"
+                        )
+                counts[task] = counts.get(task, 0) + 1
+                self.clips.append((store, cid, info))
+        if not self.clips:
+            raise ValueError(f"no usable clips (domain={domain!r}, per_task={per_task}) in "
+                             f"{', '.join(str(s.root) for s in stores)}")
+        instructions = sorted({info["instruction"] for _, _, info in self.clips})
+        embeddings = np.asarray(language.encode(instructions), dtype=np.float32)
+        if embeddings.shape != (len(instructions), config.lang_dim):
+            raise ValueError(f"language encoder gave {embeddings.shape}, the model expects (B, {config.lang_dim})")
+        self.lang = {text: torch.from_numpy(e) for text, e in zip(instructions, embeddings)}
+        self.tasks = counts
+        self.index = [(c, t) for c, (_, _, info) in enumerate(self.clips)
+                      for t in range(0, int(info["length"]), window_stride)]
+        self._cache: OrderedDict[int, dict[str, torch.Tensor]] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _clip(self, c: int) -> dict[str, torch.Tensor]:
+        if c in self._cache:
+            self._cache.move_to_end(c)
+            return self._cache[c]
+        store, cid, info = self.clips[c]
+        keys = ["z"] if self.stage == "pretrain" else None
+        arrays = store.load(cid, keys=keys)
+        z = torch.from_numpy(np.ascontiguousarray(arrays["z"], dtype=np.float32))
+        cfg = self.config
+        if z.shape[1:] != (cfg.z_tokens, cfg.z_dim):
+            raise ValueError(f"clip {cid!r}: z is {tuple(z.shape)}, the model expects (T, {cfg.z_tokens}, {cfg.z_dim})")
+        data = {"z": z, "target": pool_obs_targets(z, cfg)}
+        if self.stage == "finetune":
+            robot_obs = np.asarray(arrays["robot_obs"], np.float64)
+            absolute = arrays["actions"] if "actions" in arrays else world_relative_to_absolute(robot_obs, arrays["rel_actions"])
+            data["actions"] = torch.from_numpy(world_to_ee_actions(robot_obs, absolute))
+            data["state"] = torch.from_numpy(np.concatenate([robot_obs[:, :6], robot_obs[:, 14:15]], 1).astype(np.float32))
+        self._cache[c] = data
+        while len(self._cache) > self.cache_clips:
+            self._cache.popitem(last=False)
+        return data
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        c, t = self.index[i]
+        data = self._clip(c)
+        cfg = self.config
+        length = data["z"].shape[0]
+        pos = torch.arange(t - cfg.history + 1, t + 1)
+        valid = pos >= 0
+        p = pos.clamp_min(0)
+        future = p[:, None] + torch.arange(1, cfg.fwd_n + 1)[None]
+        item = {
+            "z": data["z"][p] * valid[:, None, None],
+            "lang": self.lang[self.clips[c][2]["instruction"]],
+            "valid": valid,
+            "obs_target": data["target"][future.clamp_max(length - 1)],
+            "obs_mask": valid[:, None] & (future < length),
+        }
+        if self.stage == "finetune":
+            steps = p[:, None] + torch.arange(cfg.chunk)[None]
+            item["state"] = data["state"][p] * valid[:, None]
+            item["actions"] = data["actions"][steps.clamp_max(length - 1)]
+            item["action_mask"] = valid[:, None] & (steps < length)
+            item["progress"] = p.float() / (length - 1)
+        return item

@@ -1,0 +1,71 @@
+"""End-effector-frame actions (GR-MG): world <-> EE-frame relative actions in CALVIN scaling.
+
+Euler angles follow pybullet / CALVIN: extrinsic x-y-z, R = Rz(yaw) Ry(pitch) Rx(roll).
+Scaling: position x 50, rotation x 20, clipped to (-1, 1); gripper +1 open / -1 close.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+POS_SCALE = 50.0
+ROT_SCALE = 20.0
+
+
+def euler_to_matrix(euler: np.ndarray) -> np.ndarray:
+    """euler (..., 3) xyz extrinsic -> rotation matrices (..., 3, 3)."""
+    a, b, c = (np.asarray(euler, dtype=np.float64)[..., i] for i in range(3))
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    return np.stack([
+        np.stack([cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa], -1),
+        np.stack([sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa], -1),
+        np.stack([-sb, cb * sa, cb * ca], -1),
+    ], -2)
+
+
+def matrix_to_euler(matrix: np.ndarray) -> np.ndarray:
+    """rotation matrices (..., 3, 3) -> euler (..., 3) xyz extrinsic."""
+    m = np.asarray(matrix, dtype=np.float64)
+    pitch = np.arcsin(np.clip(-m[..., 2, 0], -1.0, 1.0))
+    roll = np.arctan2(m[..., 2, 1], m[..., 2, 2])
+    yaw = np.arctan2(m[..., 1, 0], m[..., 0, 0])
+    return np.stack([roll, pitch, yaw], -1)
+
+
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def world_to_ee_actions(robot_obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """robot_obs (T, 15) + absolute actions (T, 7) (target tcp xyz, euler, gripper) -> (T, 7).
+
+    Output: target pose relative to the current tcp, expressed in the tcp frame, scaled (xyz x 50,
+    euler x 20) and clipped to (-1, 1); gripper mapped to {0 closed, 1 open} for the BCE target.
+    """
+    robot_obs, actions = np.asarray(robot_obs, np.float64), np.asarray(actions, np.float64)
+    rot = euler_to_matrix(robot_obs[:, 3:6])
+    rot_t = np.swapaxes(rot, -1, -2)
+    dpos = np.einsum("tij,tj->ti", rot_t, actions[:, :3] - robot_obs[:, :3]) * POS_SCALE
+    drot = matrix_to_euler(rot_t @ euler_to_matrix(actions[:, 3:6])) * ROT_SCALE
+    arm = np.clip(np.concatenate([dpos, drot], -1), -1.0, 1.0)
+    gripper = (actions[:, 6:7] > 0).astype(np.float64)
+    return np.concatenate([arm, gripper], -1).astype(np.float32)
+
+
+def world_relative_to_absolute(robot_obs: np.ndarray, rel_actions: np.ndarray) -> np.ndarray:
+    """CALVIN rel_actions (T, 7) (world deltas, scaled) + robot_obs (T, 15) -> absolute actions (T, 7)."""
+    robot_obs, rel = np.asarray(robot_obs, np.float64), np.asarray(rel_actions, np.float64)
+    return np.concatenate([robot_obs[:, :3] + rel[:, :3] / POS_SCALE,
+                           robot_obs[:, 3:6] + rel[:, 3:6] / ROT_SCALE, rel[:, 6:7]], -1)
+
+
+def ee_to_world_action(robot_obs: np.ndarray, arm_ee: np.ndarray, gripper_open: bool) -> np.ndarray:
+    """One step: robot_obs (15,), EE-frame scaled arm action (6,) -> CALVIN rel action (7,) in the world frame."""
+    robot_obs = np.asarray(robot_obs, np.float64)
+    arm_ee = np.asarray(arm_ee, np.float64)
+    rot = euler_to_matrix(robot_obs[3:6])
+    dpos = rot @ arm_ee[:3]
+    target = matrix_to_euler(rot @ euler_to_matrix(arm_ee[3:6] / ROT_SCALE))
+    drot = _wrap(target - robot_obs[3:6]) * ROT_SCALE
+    action = np.concatenate([dpos, drot, [1.0 if gripper_open else -1.0]])
+    return np.clip(action, -1.0, 1.0).astype(np.float32)

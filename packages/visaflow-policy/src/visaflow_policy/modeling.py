@@ -1,0 +1,296 @@
+"""`VisaFlowPolicy`: the GR-1-style transformer g_psi over language, state and ViSA-Flow tokens.
+
+Per timestep the sequence holds, in order: language (frozen embedding -> linear), state (arm 6 + one-hot
+gripper, GR-1 style), z CLS token, `resampler_latents` Perceiver-resampled patch tokens, then the query
+tokens [ACT], [OBS] x fwd_n, [PROG]. A learned timestep embedding is added to every token of a step.
+Attention is causal over time; non-query tokens never attend to query tokens and a query token sees only
+the non-query tokens of its own and earlier steps (and itself). Heads:
+
+- [ACT] -> action chunk a_{t..t+k-1} (k = chunk) through a GR-MG-style CVAE: arm 6 (EE frame, scaled),
+  gripper logit (target 1 = open). Inference decodes with the prior mean (latent 0).
+- [OBS]_j -> z^_{t+j} for j = 1..fwd_n as `obs_targets` tokens (CLS + patch tokens average-pooled to an
+  obs_grid x obs_grid grid) of the frozen encoder's z, optionally layer-normalised (`obs_target_norm`).
+- [PROG] -> progress p^_t in [0, 1] (sigmoid).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from visaflow_policy.configuration import VisaFlowConfig
+from visaflow_policy.perceiver import PerceiverResampler
+
+WEIGHTS_NAME = "model.safetensors"
+
+
+def pool_obs_targets(z: torch.Tensor, config: VisaFlowConfig) -> torch.Tensor:
+    """Frozen-feature [OBS] targets: z (..., z_tokens, z_dim) -> (..., obs_targets, z_dim).
+
+    CLS token + patch tokens average-pooled to obs_grid x obs_grid (1-D pooling when the patches do not
+    form a square grid), layer-normalised over z_dim when `obs_target_norm`.
+    """
+    c = config
+    lead = z.shape[:-2]
+    flat = z.reshape(-1, c.z_tokens, c.z_dim)
+    cls, patches = (flat[:, 0], flat[:, 1:]) if c.z_has_cls else (flat.mean(1), flat)
+    n_out = c.obs_targets - 1
+    side, grid = math.isqrt(c.n_patches), math.isqrt(n_out)
+    if side * side == c.n_patches and grid * grid == n_out:
+        pooled = F.adaptive_avg_pool2d(patches.transpose(1, 2).reshape(-1, c.z_dim, side, side), grid)
+        pooled = pooled.flatten(2).transpose(1, 2)
+    else:
+        pooled = F.adaptive_avg_pool1d(patches.transpose(1, 2), n_out).transpose(1, 2)
+    target = torch.cat([cls[:, None], pooled], 1)
+    if c.obs_target_norm:
+        target = F.layer_norm(target, (c.z_dim,))
+    return target.reshape(*lead, c.obs_targets, c.z_dim)
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block; `mask` bool (B, 1, L, L) or (L, L), True = may attend."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim), nn.Dropout(dropout))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, L, dim) -> (B, L, dim)."""
+        b, n, d = x.shape
+        q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
+                                             dropout_p=self.dropout if self.training else 0.0)
+        x = x + self.drop(self.proj(out.transpose(1, 2).reshape(b, n, d)))
+        return x + self.mlp(self.norm2(x))
+
+
+class ActionCVAE(nn.Module):
+    """GR-MG-style conditional VAE action head over the [ACT] embedding.
+
+    Encoder: [CLS, act_emb, a_1..a_k] -> (mu, logvar) of a `cvae_latent`-d latent. Decoder:
+    [latent, act_emb, q_1..q_k] -> per step arm (6) and gripper logit (1).
+    """
+
+    def __init__(self, config: VisaFlowConfig):
+        super().__init__()
+        c, k = config.cvae_dim, config.chunk
+        self.latent_dim, self.chunk = config.cvae_latent, k
+        self.enc_cond = nn.Linear(config.hidden, c)
+        self.enc_action = nn.Linear(config.arm_dim + 1, c)
+        self.enc_cls = nn.Parameter(torch.zeros(c))
+        self.enc_pos = nn.Parameter(torch.randn(k + 2, c) * 0.02)
+        self.encoder = nn.ModuleList(Block(c, config.cvae_heads, 4.0, config.dropout) for _ in range(config.cvae_layers))
+        self.enc_norm = nn.LayerNorm(c)
+        self.to_stats = nn.Linear(c, 2 * config.cvae_latent)
+        self.dec_latent = nn.Linear(config.cvae_latent, c)
+        self.dec_cond = nn.Linear(config.hidden, c)
+        self.dec_queries = nn.Parameter(torch.randn(k, c) * 0.02)
+        self.dec_pos = nn.Parameter(torch.randn(k + 2, c) * 0.02)
+        self.decoder = nn.ModuleList(Block(c, config.cvae_heads, 4.0, config.dropout) for _ in range(config.cvae_layers))
+        self.dec_norm = nn.LayerNorm(c)
+        self.out = nn.Linear(c, config.arm_dim + 1)
+
+    def encode(self, cond: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """cond (M, hidden), actions (M, k, 7), action_mask bool (M, k) -> mu, logvar (M, latent)."""
+        m = cond.shape[0]
+        x = torch.cat([self.enc_cls.expand(m, 1, -1), self.enc_cond(cond)[:, None], self.enc_action(actions)], 1)
+        x = x + self.enc_pos
+        keys = torch.cat([torch.ones(m, 2, dtype=torch.bool, device=cond.device), action_mask], 1)
+        mask = keys[:, None, None, :]
+        for block in self.encoder:
+            x = block(x, mask)
+        mu, logvar = self.to_stats(self.enc_norm(x[:, 0])).chunk(2, dim=-1)
+        return mu, logvar.clamp(-10.0, 10.0)
+
+    def decode(self, cond: torch.Tensor, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """cond (M, hidden), latent (M, latent) -> arm (M, k, 6), gripper logit (M, k)."""
+        m = cond.shape[0]
+        x = torch.cat([self.dec_latent(latent)[:, None], self.dec_cond(cond)[:, None],
+                       self.dec_queries.expand(m, -1, -1)], 1) + self.dec_pos
+        for block in self.decoder:
+            x = block(x)
+        out = self.out(self.dec_norm(x[:, 2:]))
+        return out[..., :-1], out[..., -1]
+
+
+class VisaFlowPolicy(nn.Module):
+    """g_psi(lang_emb, z_{t-h+1:t}, s_{t-h+1:t}) -> [ACT] chunk, [OBS] z^_{t+1:t+n}, [PROG] p^_t at every step."""
+
+    def __init__(self, config: VisaFlowConfig):
+        super().__init__()
+        self.config = config
+        h, d = config.hidden, config.z_dim
+        self.z_norm = nn.LayerNorm(d)
+        self.lang_proj = nn.Linear(config.lang_dim, h)
+        self.arm_proj = nn.Linear(config.arm_dim, h)
+        self.gripper_proj = nn.Linear(2, h)
+        self.state_proj = nn.Linear(2 * h, h)
+        self.cls_proj = nn.Linear(d, h)
+        self.resampler = PerceiverResampler(d, config.resampler_depth, config.resampler_heads,
+                                            config.resampler_dim_head, config.resampler_latents)
+        self.latent_proj = nn.Linear(d, h)
+        self.act_query = nn.Parameter(torch.randn(h) * 0.02)
+        self.obs_queries = nn.Parameter(torch.randn(config.fwd_n, h) * 0.02)
+        self.prog_query = nn.Parameter(torch.randn(h) * 0.02)
+        self.time_emb = nn.Embedding(config.history, h)
+        self.blocks = nn.ModuleList(Block(h, config.heads, config.mlp_ratio, config.dropout) for _ in range(config.layers))
+        self.norm = nn.LayerNorm(h)
+        self.obs_head = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, config.obs_targets * d))
+        self.prog_head = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 1))
+        self.action_head = ActionCVAE(config)
+        self._layout = self._token_layout(config.history)
+
+    # ----- sequence layout --------------------------------------------------------------------------------
+    def _token_layout(self, steps: int) -> dict[str, torch.Tensor]:
+        """Per token of a `steps`-step sequence: time index, query flag, state flag."""
+        c = self.config
+        kinds = ["lang", "state", "cls"] + ["lat"] * c.resampler_latents + ["act"] + ["obs"] * c.fwd_n + ["prog"]
+        per_step = len(kinds)
+        time = torch.arange(steps).repeat_interleave(per_step)
+        query = torch.tensor([k in ("act", "obs", "prog") for k in kinds]).repeat(steps)
+        state = torch.tensor([k == "state" for k in kinds]).repeat(steps)
+        return {"time": time, "query": query, "state": state}
+
+    def attention_mask(self, valid: torch.Tensor, state_valid: torch.Tensor) -> torch.Tensor:
+        """valid bool (B, h) steps present, state_valid bool (B,) -> mask bool (B, 1, L, L), True = attend."""
+        b, steps = valid.shape
+        n = steps * self.config.tokens_per_step
+        time, query, state = (v[:n].to(valid.device) for v in self._layout.values())
+        allowed = (~query)[None, :] & (time[None, :] <= time[:, None])
+        key_ok = valid[:, time] & (~state[None, :] | state_valid[:, None])
+        eye = torch.eye(n, dtype=torch.bool, device=valid.device)
+        return ((allowed[None] & key_ok[:, None, :]) | eye)[:, None]
+
+    # ----- forward ----------------------------------------------------------------------------------------
+    def embed_state(self, state: torch.Tensor) -> torch.Tensor:
+        """state (..., 7): arm 6 + gripper (+1 open / -1 closed) -> (..., hidden)."""
+        gripper = F.one_hot((state[..., -1] > 0).long(), 2).to(state.dtype)
+        return self.state_proj(torch.cat([self.arm_proj(state[..., :-1]), self.gripper_proj(gripper)], -1))
+
+    def forward(
+        self,
+        z: torch.Tensor,
+        lang: torch.Tensor,
+        state: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+        actions: torch.Tensor | None = None,
+        action_mask: torch.Tensor | None = None,
+        with_actions: bool = True,
+    ) -> dict[str, torch.Tensor]:
+        """Run g_psi over a history window.
+
+        z (B, h, z_tokens, z_dim); lang (B, lang_dim); state (B, h, 7) or None (no state: its tokens are
+        masked out, as for human videos); valid bool (B, h) (False = left padding); actions (B, h, k, 7)
+        and action_mask bool (B, h, k) feed the CVAE posterior (sampled in training, its mean in eval;
+        None: the prior mean, latent 0).
+        Returns obs (B, h, fwd_n, obs_targets, z_dim), progress (B, h) and, with `with_actions`,
+        arm (B, h, k, 6), gripper_logit (B, h, k), plus mu / logvar (B, h, latent) when actions are given.
+        """
+        c = self.config
+        if z.ndim != 4 or z.shape[2:] != (c.z_tokens, c.z_dim):
+            raise ValueError(f"z must be (B, h, {c.z_tokens}, {c.z_dim}) for this model, got {tuple(z.shape)}")
+        b, steps = z.shape[:2]
+        if steps > c.history:
+            raise ValueError(f"history window of {steps} steps exceeds the model's history {c.history}")
+        if lang.shape != (b, c.lang_dim):
+            raise ValueError(f"lang must be (B, {c.lang_dim}), got {tuple(lang.shape)}")
+        if valid is None:
+            valid = torch.ones(b, steps, dtype=torch.bool, device=z.device)
+        zn = self.z_norm(z)
+        if c.z_has_cls:
+            cls, patches = zn[:, :, 0], zn[:, :, 1:]
+        else:
+            cls, patches = zn.mean(2), zn
+        latents = self.resampler(patches.reshape(b * steps, c.n_patches, c.z_dim))
+        latents = self.latent_proj(latents).view(b, steps, c.resampler_latents, c.hidden)
+        tok_lang = self.lang_proj(lang)[:, None, None].expand(b, steps, 1, c.hidden)
+        if state is None:
+            tok_state = torch.zeros(b, steps, 1, c.hidden, device=z.device, dtype=latents.dtype)
+            state_valid = torch.zeros(b, dtype=torch.bool, device=z.device)
+        else:
+            tok_state = self.embed_state(state)[:, :, None]
+            state_valid = torch.ones(b, dtype=torch.bool, device=z.device)
+        queries = torch.cat([self.act_query[None], self.obs_queries, self.prog_query[None]])
+        tokens = torch.cat([
+            tok_lang, tok_state.to(latents.dtype), self.cls_proj(cls)[:, :, None], latents,
+            queries[None, None].expand(b, steps, -1, -1),
+        ], 2)
+        tokens = tokens + self.time_emb.weight[:steps][None, :, None]
+        x = tokens.reshape(b, steps * c.tokens_per_step, c.hidden)
+        mask = self.attention_mask(valid, state_valid)
+        for block in self.blocks:
+            x = block(x, mask)
+        x = self.norm(x).view(b, steps, c.tokens_per_step, c.hidden)
+        i_act = 3 + c.resampler_latents
+        out: dict[str, torch.Tensor] = {
+            "obs": self.obs_head(x[:, :, i_act + 1:i_act + 1 + c.fwd_n]).view(
+                b, steps, c.fwd_n, c.obs_targets, c.z_dim),
+            "progress": torch.sigmoid(self.prog_head(x[:, :, -1]).squeeze(-1)),
+        }
+        if with_actions:
+            cond = x[:, :, i_act].reshape(b * steps, c.hidden)
+            if actions is not None:
+                if action_mask is None:
+                    action_mask = torch.ones(actions.shape[:3], dtype=torch.bool, device=z.device)
+                mu, logvar = self.action_head.encode(cond, actions.reshape(b * steps, c.chunk, -1).to(cond.dtype),
+                                                     action_mask.reshape(b * steps, c.chunk))
+                latent = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if self.training else mu
+                out["mu"], out["logvar"] = mu.view(b, steps, -1), logvar.view(b, steps, -1)
+            else:
+                latent = torch.zeros(b * steps, c.cvae_latent, device=z.device, dtype=cond.dtype)
+            arm, grip = self.action_head.decode(cond, latent)
+            out["arm"], out["gripper_logit"] = arm.view(b, steps, c.chunk, -1), grip.view(b, steps, c.chunk)
+        return out
+
+    # ----- persistence ------------------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """Write config.json + model.safetensors into `directory` (created)."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        self.config.save(directory)
+        state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+        save_file(state, str(directory / WEIGHTS_NAME), metadata={"format": "pt"})
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> "VisaFlowPolicy":
+        """Load a folder written by `save_pretrained`."""
+        from safetensors.torch import load_file
+
+        directory = Path(directory)
+        weights = directory / WEIGHTS_NAME
+        if not weights.is_file():
+            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {directory}: not a VisaFlowPolicy checkpoint folder")
+        model = cls(VisaFlowConfig.load(directory))
+        model.load_state_dict(load_file(str(weights), device=str(map_location)))
+        return model.to(map_location)
+
+    def load_matching(self, state: dict[str, torch.Tensor]) -> dict[str, list[str]]:
+        """Copy every tensor of `state` whose name and shape match; report loaded / new / mismatched / unused."""
+        own = self.state_dict()
+        loaded = [k for k, v in state.items() if k in own and own[k].shape == v.shape]
+        mismatched = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
+        self.load_state_dict({k: state[k] for k in loaded}, strict=False)
+        return {
+            "loaded": sorted(loaded),
+            "new": sorted(k for k in own if k not in state or k in mismatched),
+            "mismatched": sorted(mismatched),
+            "unused": sorted(k for k in state if k not in own),
+        }
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+

@@ -1,0 +1,502 @@
+"""The trainer behind `pretrain` (stage 1, Eq. 3) and `finetune` (stage 2, Eq. 4).
+
+AdamW, linear warmup + cosine decay, gradient clipping, optional bf16 autocast, seeding, a tqdm bar with
+the loss, metrics as JSON lines, checkpoints in `OUT/checkpoints/STEP/` (model.safetensors + config.json +
+trainer_state.pt: optimizer, scheduler, every rank's RNG, data position) with a `last` link, exact resume,
+a NaN/inf guard, and torch.distributed DDP under torchrun (gloo on CPU, nccl on GPU):
+
+    torchrun --nproc_per_node 2 -m visaflow_policy.trainer pretrain --store STORE --out RUN --preset tiny
+
+Data order is a function of (seed, epoch) only, so a run stopped after any step and resumed replays the
+same batches with the same RNG streams and ends with the same weights as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from visaflow_policy.configuration import VisaFlowConfig
+from visaflow_policy.datasets import WindowDataset, open_stores, z_shape
+from visaflow_policy.language import create_language_encoder
+from visaflow_policy.losses import LossWeights, finetune_loss, pretrain_loss
+from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowPolicy
+
+STATE_NAME = "trainer_state.pt"
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The training loss became NaN or inf."""
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and bookkeeping; defaults follow GR-MG (see `for_stage`)."""
+
+    epochs: float = 50.0
+    max_steps: int | None = None
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_epochs: float = 1.0
+    min_lr_ratio: float = 0.0
+    grad_clip: float = 1.0
+    bf16: bool = False
+    seed: int = 0
+    device: str = "auto"
+    num_workers: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    eval_windows: int = 256
+    resume: bool = True
+    stop_after: int | None = None
+    progress_bar: bool | None = None
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    @classmethod
+    def for_stage(cls, stage: str, **overrides: Any) -> "TrainConfig":
+        """GR-MG defaults: stage 1 (video, forward prediction only) lr 3.6e-4; stage 2 lr 1e-3."""
+        base = {"pretrain": {"lr": 3.6e-4}, "finetune": {"lr": 1e-3}}
+        if stage not in base:
+            raise ValueError(f"stage must be 'pretrain' or 'finetune', got {stage!r}")
+        return cls(**{**base[stage], **overrides})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# ----- distributed helpers ------------------------------------------------------------------------------
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _setup_distributed(device: str) -> _Dist:
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    use_cuda = torch.cuda.is_available() if device == "auto" else device.startswith("cuda")
+    if world > 1:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if not dist.is_initialized():
+            dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+        if use_cuda:
+            torch.cuda.set_device(local)
+        return _Dist(dist.get_rank(), world, torch.device(f"cuda:{local}" if use_cuda else "cpu"))
+    return _Dist(0, 1, torch.device("cuda" if use_cuda and device == "auto" else (device if device != "auto" else "cpu")))
+
+
+def _all_mean(values: dict[str, float], d: _Dist) -> dict[str, float]:
+    if d.world == 1:
+        return values
+    import torch.distributed as dist
+
+    t = torch.tensor(list(values.values()), dtype=torch.float64, device=d.device)
+    dist.all_reduce(t)
+    return dict(zip(values, (t / d.world).tolist()))
+
+
+def _barrier(d: _Dist) -> None:
+    if d.world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+def _rng_state() -> dict[str, Any]:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _gather(obj: Any, d: _Dist) -> list[Any]:
+    if d.world == 1:
+        return [obj]
+    import torch.distributed as dist
+
+    out: list[Any] = [None] * d.world
+    dist.all_gather_object(out, obj)
+    return out
+
+
+# ----- schedule and data order --------------------------------------------------------------------------
+def _lr_lambda(warmup: int, total: int, min_ratio: float):
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+    return factor
+
+
+def _epoch_batches(n: int, batch: int, world: int, rank: int, seed: int, epoch: int) -> list[list[int]]:
+    """This rank's batches of one epoch: a (seed, epoch)-seeded permutation, wrapped to fill the last step."""
+    g = torch.Generator().manual_seed(seed * 100003 + epoch)
+    perm = torch.randperm(n, generator=g).tolist()
+    per_step = batch * world
+    steps = max(1, math.ceil(n / per_step))
+    perm = (perm * math.ceil(steps * per_step / n))[: steps * per_step]
+    return [perm[s * per_step:(s + 1) * per_step][rank::world] for s in range(steps)]
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def _forward(model, batch: dict[str, torch.Tensor], stage: str, weights: LossWeights) -> dict[str, torch.Tensor]:
+    if stage == "pretrain":
+        out = model(batch["z"], batch["lang"], valid=batch["valid"], with_actions=False)
+        return pretrain_loss(out, batch)
+    out = model(batch["z"], batch["lang"], state=batch["state"], valid=batch["valid"],
+                actions=batch["actions"], action_mask=batch["action_mask"])
+    return finetune_loss(out, batch, weights)
+
+
+@torch.no_grad()
+def evaluate(model: VisaFlowPolicy, dataset: WindowDataset, stage: str, weights: LossWeights,
+             device: torch.device, max_windows: int = 256, batch_size: int = 32) -> dict[str, float]:
+    """Mean loss terms over a fixed, evenly spaced subset of windows (eval mode: no dropout, CVAE mean)."""
+    was_training = model.training
+    model.eval()
+    idx = np.unique(np.linspace(0, len(dataset) - 1, min(max_windows, len(dataset))).astype(int)).tolist()
+    sums: dict[str, float] = {}
+    for i in range(0, len(idx), batch_size):
+        chunk = idx[i:i + batch_size]
+        batch = _to(torch.utils.data.default_collate([dataset[j] for j in chunk]), device)
+        for k, v in _forward(model, batch, stage, weights).items():
+            sums[k] = sums.get(k, 0.0) + float(v) * len(chunk)
+    model.train(was_training)
+    return {k: v / len(idx) for k, v in sums.items()}
+
+
+# ----- checkpoints --------------------------------------------------------------------------------------
+def _checkpoint_dir(out_dir: Path, step: int) -> Path:
+    return out_dir / "checkpoints" / f"{step:07d}"
+
+
+def _save_checkpoint(out_dir: Path, step: int, model: VisaFlowPolicy, optimizer, scheduler, position: dict,
+                     train: TrainConfig, d: _Dist, keep: int) -> Path:
+    rngs = _gather(_rng_state(), d)
+    final = _checkpoint_dir(out_dir, step)
+    if d.main:
+        tmp = final.with_name(f".tmp-{final.name}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        model.save_pretrained(tmp)
+        torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": rngs,
+                    "position": position, "world_size": d.world, "train": train.to_dict()}, tmp / STATE_NAME)
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        link = final.parent / "last"
+        tmp_link = final.parent / ".last.tmp"
+        tmp_link.unlink(missing_ok=True)
+        tmp_link.symlink_to(final.name)
+        os.replace(tmp_link, link)
+        steps = sorted(p for p in final.parent.iterdir() if p.is_dir() and not p.is_symlink() and p.name.isdigit())
+        for old in steps[:-keep] if keep > 0 else []:
+            shutil.rmtree(old)
+    _barrier(d)
+    return final
+
+
+def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
+    """`OUT/checkpoints/last` resolved, or None when the run has no checkpoint yet."""
+    link = Path(out_dir) / "checkpoints" / "last"
+    return link.resolve() if link.exists() else None
+
+
+# ----- the training run ---------------------------------------------------------------------------------
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": sys.version.split()[0]}
+    for name in ("torch", "transformers", "visaflow-core", "visaflow-policy"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _untrained_modules(model: VisaFlowPolicy) -> list[str]:
+    """Modules (two-level name prefixes) none of whose parameters received a gradient in the last step."""
+    seen: dict[str, bool] = {}
+    for name, p in model.named_parameters():
+        prefix = ".".join(name.split(".")[:2]) if name.startswith("action_head") else name.split(".")[0]
+        seen[prefix] = seen.get(prefix, False) or p.grad is not None
+    return sorted(k for k, used in seen.items() if not used)
+
+
+def _resolve_config(config: VisaFlowConfig | str | None, init: Path | None) -> VisaFlowConfig:
+    if init is not None:
+        return VisaFlowConfig.load(init)
+    if config is None:
+        return VisaFlowConfig.preset("tiny")
+    return VisaFlowConfig.preset(config) if isinstance(config, str) else config
+
+
+def run_training(
+    stage: str,
+    store_dirs: str | os.PathLike | Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    config: VisaFlowConfig | str | None = None,
+    train: TrainConfig | None = None,
+    init: str | os.PathLike | None = None,
+    language: Any = None,
+    per_task: int | None = None,
+    domain: str | None = None,
+    window_stride: int = 1,
+) -> dict[str, Any]:
+    """Train g_psi for `stage` on the feature stores; writes the run folder and returns the run info.
+
+    config: a VisaFlowConfig or preset name (ignored when `init` is given: the architecture is the
+    stage-1 checkpoint's). language: a LanguageEncoder object (default: built from config.language).
+    """
+    train = train or TrainConfig.for_stage(stage)
+    out_dir = Path(out_dir)
+    init_dir = Path(init) if init is not None else None
+    if init_dir is not None and not (init_dir / WEIGHTS_NAME).is_file():
+        raise FileNotFoundError(f"init={init_dir} holds no {WEIGHTS_NAME}; pass a stage-1 run folder or checkpoint")
+    d = _setup_distributed(train.device)
+    started = time.time()
+    random.seed(train.seed)
+    np.random.seed(train.seed)
+    torch.manual_seed(train.seed)
+
+    stores = open_stores(store_dirs)
+    n_tokens, z_dim = z_shape(stores)
+    cfg = _resolve_config(config, init_dir)
+    if language is None:
+        language = create_language_encoder(cfg.language, **cfg.language_options)
+    else:
+        cfg = cfg.replace(language=getattr(language, "name", cfg.language))
+    lang_dim = int(np.asarray(language.encode(["probe"])).shape[-1])
+    if init_dir is not None and (cfg.z_tokens, cfg.z_dim, cfg.lang_dim) != (n_tokens, z_dim, lang_dim):
+        raise ValueError(
+            f"the stage-1 checkpoint {init_dir} expects z ({cfg.z_tokens}, {cfg.z_dim}) and language {cfg.lang_dim}-d, "
+            f"the stores give z ({n_tokens}, {z_dim}) and the language encoder {lang_dim}-d; extract both stages' "
+            f"features with the same encoder and use the same language encoder"
+        )
+    cfg = cfg.replace(z_tokens=n_tokens, z_dim=z_dim, lang_dim=lang_dim)
+
+    model = VisaFlowPolicy(cfg)
+    init_report = None
+    if init_dir is not None:
+        from safetensors.torch import load_file
+
+        report = model.load_matching(load_file(str(init_dir / WEIGHTS_NAME)))
+        init_run = init_dir / "run.json"
+        untrained = json.loads(init_run.read_text()).get("untrained_modules") if init_run.is_file() else None
+        init_report = {"from": str(init_dir), "loaded": len(report["loaded"]), "new": report["new"],
+                       "mismatched": report["mismatched"], "unused": report["unused"],
+                       "not_trained_by_init": untrained}
+    model.to(d.device)
+    torch.manual_seed(train.seed + 7919 * (d.rank + 1))  # per-rank dropout / CVAE noise streams
+
+    dataset = WindowDataset(stores, cfg, language, stage, per_task=per_task, domain=domain,
+                            window_stride=window_stride)
+    steps_per_epoch = len(_epoch_batches(len(dataset), train.batch_size, d.world, d.rank, train.seed, 0))
+    total = train.max_steps or max(1, math.ceil(train.epochs * steps_per_epoch))
+    warmup = min(total, max(1, round(train.warmup_epochs * steps_per_epoch)))
+
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "emb" not in n]
+    no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "emb" not in n)]
+    optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": train.weight_decay},
+                                   {"params": no_decay, "weight_decay": 0.0}], lr=train.lr)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(warmup, total, train.min_lr_ratio))
+
+    start_step, resumed_from = 0, None
+    last = latest_checkpoint(out_dir) if train.resume else None
+    if last is not None:
+        from safetensors.torch import load_file
+
+        if VisaFlowConfig.load(last) != cfg:
+            raise ValueError(f"{last} was trained with another model config; use a new --out folder or resume=False")
+        state = torch.load(last / STATE_NAME, map_location="cpu", weights_only=False)
+        if state["world_size"] != d.world:
+            raise ValueError(f"{last} was written by {state['world_size']} processes, this run has {d.world}; "
+                             f"exact resume needs the same number of processes")
+        model.load_state_dict(load_file(str(last / WEIGHTS_NAME), device=str(d.device)))
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        _set_rng_state(state["rng"][d.rank])
+        start_step, resumed_from = int(state["position"]["step"]), str(last)
+
+    eval_start = evaluate(model, dataset, stage, train.loss, d.device, train.eval_windows) \
+        if d.main and resumed_from is None else None
+    _barrier(d)
+
+    net = model
+    if d.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[d.device.index] if d.device.type == "cuda" else None,
+                                      find_unused_parameters=stage == "pretrain")
+    if d.main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "train_config.json").write_text(json.dumps(
+            {"stage": stage, "stores": [str(s.root) for s in stores], "init": str(init_dir) if init_dir else None,
+             "per_task": per_task, "domain": domain, "window_stride": window_stride, "world_size": d.world,
+             "model": cfg.to_dict(), "train": train.to_dict(), "versions": _versions()}, indent=2))
+
+    from tqdm.auto import tqdm
+
+    disable = True if not d.main else (None if train.progress_bar is None else not train.progress_bar)
+    bar = tqdm(total=total, initial=start_step, desc=f"visaflow {stage}", unit="step", disable=disable,
+               dynamic_ncols=True)
+    autocast = torch.autocast(device_type=d.device.type, dtype=torch.bfloat16, enabled=train.bf16)
+    metrics_path = out_dir / "metrics.jsonl"
+    window: dict[str, float] = {}
+    model.train()
+    step, stopped_at = start_step, None
+    while step < total:
+        epoch, offset = divmod(step, steps_per_epoch)
+        batches = _epoch_batches(len(dataset), train.batch_size, d.world, d.rank, train.seed, epoch)[offset:]
+        batches = batches[: total - step]
+        loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches, num_workers=train.num_workers,
+                                             generator=torch.Generator().manual_seed(train.seed + epoch))
+        for batch in loader:
+            batch = _to(batch, d.device)
+            with autocast:
+                losses = _forward(net, batch, stage, train.loss)
+            values = _all_mean({k: float(v.detach()) for k, v in losses.items()}, d)
+            if not math.isfinite(values["loss"]):
+                terms = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
+                raise NonFiniteLossError(
+                    f"{stage}: non-finite loss at step {step + 1} ({terms}); last good checkpoint: "
+                    f"{latest_checkpoint(out_dir) or 'none'}. Lower lr, keep grad_clip on or check the features."
+                )
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), train.grad_clip)) \
+                if train.grad_clip > 0 else float("nan")
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            for k, v in values.items():
+                window[k] = window.get(k, 0.0) + v
+            window["_n"] = window.get("_n", 0.0) + 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{values['loss']:.4f}")
+            if d.main and (step % train.log_every == 0 or step == total):
+                n = window.pop("_n")
+                record = {"step": step, "epoch": step / steps_per_epoch, "lr": scheduler.get_last_lr()[0],
+                          "grad_norm": grad_norm, **{k: v / n for k, v in window.items()},
+                          "time_s": round(time.time() - started, 3)}
+                with open(metrics_path, "a") as f:
+                    f.write(json.dumps(record) + "\n")
+                window = {}
+            position = {"step": step, "epoch": epoch, "batch_in_epoch": step - epoch * steps_per_epoch}
+            stop = train.stop_after is not None and step >= train.stop_after and step < total
+            if step % train.checkpoint_every == 0 or step == total or stop:
+                _save_checkpoint(out_dir, step, model, optimizer, scheduler, position, train, d, train.keep_checkpoints)
+            if stop:
+                stopped_at = step
+                break
+        if stopped_at is not None:
+            break
+    bar.close()
+
+    info: dict[str, Any] = {
+        "stage": stage, "out_dir": str(out_dir), "steps": step, "total_steps": total,
+        "steps_per_epoch": steps_per_epoch, "windows": len(dataset), "clips": len(dataset.clips),
+        "tasks": len(dataset.tasks), "world_size": d.world, "parameters": model.num_parameters(),
+        "init": init_report, "resumed_from": resumed_from, "stopped_at": stopped_at,
+        "checkpoint": str(latest_checkpoint(out_dir)) if d.main else None,
+        "untrained_modules": _untrained_modules(model) if step > start_step else None,
+    }
+    if stopped_at is None:
+        if d.main:
+            info["eval_start"] = eval_start
+            info["eval_end"] = evaluate(model, dataset, stage, train.loss, d.device, train.eval_windows)
+            model.save_pretrained(out_dir)
+        info["wall_s"] = round(time.time() - started, 3)
+        if d.main:
+            previous = json.loads((out_dir / "run.json").read_text()) if (out_dir / "run.json").exists() else {}
+            if info["eval_start"] is None:  # resumed: keep the start evaluation of the first launch
+                info["eval_start"] = previous.get("eval_start")
+            (out_dir / "run.json").write_text(json.dumps(info, indent=2))
+    elif d.main:
+        (out_dir / "run.json").write_text(json.dumps({**info, "eval_start": eval_start}, indent=2))
+    _barrier(d)
+    return info
+
+
+def pretrain(store_dirs, out_dir, config: VisaFlowConfig | str | None = "tiny", train: TrainConfig | None = None,
+             **options: Any) -> dict[str, Any]:
+    """Stage 1 (Eq. 3): [OBS] prediction only on source-video features, conditioned on the label's embedding."""
+    return run_training("pretrain", store_dirs, out_dir, config=config,
+                        train=train or TrainConfig.for_stage("pretrain"), **options)
+
+
+def finetune(store_dirs, out_dir, init: str | os.PathLike | None = None, config: VisaFlowConfig | str | None = "tiny",
+             train: TrainConfig | None = None, **options: Any) -> dict[str, Any]:
+    """Stage 2 (Eq. 4) on robot features; `init` = a stage-1 run folder (None: from scratch)."""
+    return run_training("finetune", store_dirs, out_dir, config=config, init=init,
+                        train=train or TrainConfig.for_stage("finetune"), **options)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Command line for torchrun: `python -m visaflow_policy.trainer {pretrain,finetune} --store S --out O`."""
+    p = argparse.ArgumentParser(prog="python -m visaflow_policy.trainer", description=__doc__.split("\n")[0])
+    p.add_argument("stage", choices=["pretrain", "finetune"])
+    p.add_argument("--store", action="append", required=True, help="feature-store folder (repeatable)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--preset", default="tiny", help="model preset when not initialised from a checkpoint")
+    p.add_argument("--init", default=None, help="stage-1 run folder (finetune)")
+    p.add_argument("--epochs", type=float, default=None)
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--bf16", action="store_true")
+    p.add_argument("--per-task", type=int, default=None)
+    p.add_argument("--checkpoint-every", type=int, default=None)
+    p.add_argument("--language", default=None, help="language encoder name (default: the preset's, minilm)")
+    p.add_argument("--language-weights", default=None, help="local folder or hub id of the language encoder")
+    a = p.parse_args(argv)
+    overrides = {k: v for k, v in {"epochs": a.epochs, "max_steps": a.max_steps, "batch_size": a.batch_size,
+                                   "lr": a.lr, "seed": a.seed, "checkpoint_every": a.checkpoint_every}.items()
+                 if v is not None}
+    cfg = TrainConfig.for_stage(a.stage, bf16=a.bf16, **overrides)
+    model_cfg = VisaFlowConfig.preset(a.preset)
+    if a.language or a.language_weights:
+        model_cfg = model_cfg.replace(language=a.language or model_cfg.language,
+                                      language_options={"weights": a.language_weights} if a.language_weights else {})
+    info = run_training(a.stage, a.store, a.out, config=model_cfg, train=cfg, init=a.init, per_task=a.per_task)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(info, indent=2))
+    if torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()

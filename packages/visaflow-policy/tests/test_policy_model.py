@@ -1,0 +1,119 @@
+"""The transformer g_psi: shapes, attention structure, persistence, EE-frame geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from visaflow_policy import VisaFlowConfig, VisaFlowPolicy
+from visaflow_policy.geometry import ee_to_world_action, euler_to_matrix, matrix_to_euler, world_to_ee_actions
+from visaflow_policy.modeling import pool_obs_targets
+
+
+def _inputs(cfg, b=2, steps=None, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    steps = steps or cfg.history
+    return {
+        "z": torch.randn(b, steps, cfg.z_tokens, cfg.z_dim, generator=g),
+        "lang": torch.randn(b, cfg.lang_dim, generator=g),
+        "state": torch.randn(b, steps, 7, generator=g),
+    }
+
+
+def test_output_shapes_and_presets():
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
+    model = VisaFlowPolicy(cfg).eval()
+    out = model(**_inputs(cfg))
+    h, k, n = cfg.history, cfg.chunk, cfg.fwd_n
+    assert out["obs"].shape == (2, h, n, 1 + cfg.obs_grid**2, 32)
+    assert out["arm"].shape == (2, h, k, 6) and out["gripper_logit"].shape == (2, h, k)
+    assert out["progress"].shape == (2, h) and ((out["progress"] > 0) & (out["progress"] < 1)).all()
+    gr1 = VisaFlowConfig.preset("gr1", z_tokens=197, z_dim=768, lang_dim=512)
+    assert (gr1.hidden, gr1.layers, gr1.heads, gr1.history, gr1.resampler_latents) == (384, 12, 12, 10, 9)
+    assert gr1.tokens_per_step == 17  # lang, state, CLS, 9 latents, [ACT], 3 x [OBS], [PROG]
+    with pytest.raises(ValueError, match="divisible"):
+        VisaFlowConfig(hidden=30, heads=4)
+    with pytest.raises(ValueError, match=r"z must be \(B, h, 17, 32\)"):
+        model(torch.zeros(1, 2, 5, 32), torch.zeros(1, 16))
+
+
+def test_attention_is_causal_and_queries_are_not_attended():
+    torch.manual_seed(0)
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
+    model = VisaFlowPolicy(cfg).eval()
+    x = _inputs(cfg, b=1)
+    base = model(**x)
+    # the future does not leak into the past
+    later = {**x, "z": x["z"].clone()}
+    later["z"][:, -1] = torch.randn_like(later["z"][:, -1])
+    out = model(**later)
+    assert torch.allclose(out["obs"][:, :-1], base["obs"][:, :-1], atol=1e-5)
+    assert not torch.allclose(out["obs"][:, -1], base["obs"][:, -1], atol=1e-3)
+    # changing the [ACT] query changes the action but no other token's output
+    with torch.no_grad():
+        model.act_query.add_(torch.randn_like(model.act_query))
+    out = model(**x)
+    assert torch.allclose(out["obs"], base["obs"], atol=1e-5)
+    assert torch.allclose(out["progress"], base["progress"], atol=1e-5)
+    assert not torch.allclose(out["arm"], base["arm"], atol=1e-3)
+
+
+def test_padding_and_missing_state_are_masked():
+    torch.manual_seed(0)
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
+    model = VisaFlowPolicy(cfg).eval()
+    x = _inputs(cfg, b=1)
+    valid = torch.tensor([[False, False, True, True]])
+    a = model(**x, valid=valid)
+    noisy = {**x, "z": x["z"].clone()}
+    noisy["z"][:, :2] = 100.0  # padded steps carry garbage
+    b = model(**noisy, valid=valid)
+    assert torch.allclose(a["obs"][:, 2:], b["obs"][:, 2:], atol=1e-5)
+    no_state = model(x["z"], x["lang"], state=None, with_actions=False)
+    assert set(no_state) == {"obs", "progress"} and torch.isfinite(no_state["obs"]).all()
+
+
+def test_obs_targets_pool_cls_and_grid():
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=8, obs_grid=2, obs_target_norm=False)
+    z = torch.randn(3, 17, 8)
+    target = pool_obs_targets(z, cfg)
+    assert target.shape == (3, 5, 8)
+    assert torch.allclose(target[:, 0], z[:, 0])
+    grid = z[:, 1:].view(3, 4, 4, 8)
+    assert torch.allclose(target[:, 1], grid[:, :2, :2].mean((1, 2)), atol=1e-6)
+
+
+def test_save_load_roundtrip_and_load_matching(tmp_path):
+    torch.manual_seed(0)
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
+    model = VisaFlowPolicy(cfg).eval()
+    model.save_pretrained(tmp_path / "m")
+    assert (tmp_path / "m" / "model.safetensors").is_file() and (tmp_path / "m" / "config.json").is_file()
+    loaded = VisaFlowPolicy.from_pretrained(tmp_path / "m").eval()
+    x = _inputs(cfg)
+    assert torch.equal(model(**x)["arm"], loaded(**x)["arm"])
+    other = VisaFlowPolicy(cfg.replace(chunk=5))
+    report = other.load_matching(model.state_dict())
+    assert "action_head.dec_queries" in report["mismatched"] and "action_head.dec_queries" in report["new"]
+    assert "blocks.0.qkv.weight" in report["loaded"]
+    with pytest.raises(FileNotFoundError, match="not a VisaFlowPolicy checkpoint"):
+        VisaFlowPolicy.from_pretrained(tmp_path)
+
+
+def test_ee_frame_actions_roundtrip():
+    rng = np.random.default_rng(0)
+    euler = rng.uniform(-1, 1, (20, 3))
+    assert np.allclose(matrix_to_euler(euler_to_matrix(euler)), euler, atol=1e-9)
+    robot_obs = np.zeros((20, 15))
+    robot_obs[:, :3] = rng.uniform(-0.3, 0.3, (20, 3))
+    robot_obs[:, 3:6] = euler
+    rel = rng.uniform(-0.5, 0.5, (20, 7))  # small enough that no EE-frame component is clipped
+    rel[:, 6] = np.sign(rel[:, 6])
+    absolute = np.concatenate([robot_obs[:, :3] + rel[:, :3] / 50, robot_obs[:, 3:6] + rel[:, 3:6] / 20, rel[:, 6:]], 1)
+    ee = world_to_ee_actions(robot_obs, absolute)
+    assert set(np.unique(ee[:, 6])) <= {0.0, 1.0}
+    back = np.stack([ee_to_world_action(robot_obs[t], ee[t, :6], ee[t, 6] > 0.5) for t in range(20)])
+    assert np.allclose(back[:, :3], rel[:, :3], atol=1e-4)  # position deltas are exact up to float32
+    assert np.allclose(back[:, 3:6], rel[:, 3:6], atol=2e-2)  # euler deltas compose approximately
+    assert np.array_equal(back[:, 6], rel[:, 6])

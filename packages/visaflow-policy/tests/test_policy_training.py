@@ -1,0 +1,82 @@
+"""Stage 1 (Eq. 3), stage 2 (Eq. 4), exact resume and the NaN guard, on small synthetic feature stores."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from visaflow_policy import NonFiniteLossError, TrainConfig, finetune, pretrain
+from visaflow_policy.datasets import WindowDataset, open_stores
+
+
+def _train(stage, **overrides):
+    base = dict(batch_size=16, warmup_epochs=0.5, progress_bar=False, log_every=5, eval_windows=96)
+    return TrainConfig.for_stage(stage, **{**base, **overrides})
+
+
+def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store, robot_store, tiny_config, tiny_language):
+    run1 = tmp_path / "stage1"
+    info = pretrain(human_store, run1, config=tiny_config, language=tiny_language,
+                    train=_train("pretrain", max_steps=120, lr=1e-3))
+    start, end = info["eval_start"]["obs"], info["eval_end"]["obs"]
+    assert end <= 0.5 * start, (start, end)
+    assert (run1 / "model.safetensors").is_file() and (run1 / "checkpoints" / "last" / "trainer_state.pt").is_file()
+    metrics = [json.loads(line) for line in (run1 / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics][-1] == 120 and metrics[-1]["obs"] < metrics[0]["obs"]
+    assert "action_head.encoder" in info["untrained_modules"] and "obs_head" not in info["untrained_modules"]
+
+    run2 = tmp_path / "stage2"
+    info2 = finetune(robot_store, run2, init=run1, language=tiny_language, train=_train("finetune", max_steps=60))
+    assert info2["init"]["loaded"] > 0 and info2["init"]["new"] == [] and info2["init"]["mismatched"] == []
+    assert "action_head.decoder" in info2["init"]["not_trained_by_init"]
+    assert info2["eval_end"]["act"] < info2["eval_start"]["act"]
+    assert info2["eval_end"]["loss"] < info2["eval_start"]["loss"]
+    assert json.loads((run2 / "train_config.json").read_text())["init"] == str(run1)
+
+    scratch = finetune(robot_store, tmp_path / "scratch", init=None, config=tiny_config, language=tiny_language,
+                       train=_train("finetune", max_steps=5))
+    assert scratch["init"] is None and scratch["steps"] == 5
+
+
+def test_killed_and_resumed_run_matches_uninterrupted(tmp_path, robot_store, tiny_config, tiny_language):
+    cfg = tiny_config.replace(dropout=0.1)  # dropout and CVAE sampling both draw from the RNG
+    kw = dict(max_steps=16, checkpoint_every=100, eval_windows=8)
+    full = finetune(robot_store, tmp_path / "full", config=cfg, language=tiny_language, train=_train("finetune", **kw))
+    assert full["steps_per_epoch"] == 12  # 8 clips x 24 windows / 16: the stop below is mid-epoch 0
+    stopped = finetune(robot_store, tmp_path / "resumed", config=cfg, language=tiny_language,
+                       train=_train("finetune", stop_after=5, **kw))
+    assert stopped["stopped_at"] == 5 and not (tmp_path / "resumed" / "model.safetensors").exists()
+    resumed = finetune(robot_store, tmp_path / "resumed", config=cfg, language=tiny_language,
+                       train=_train("finetune", **kw))
+    assert resumed["resumed_from"].endswith("0000005") and resumed["steps"] == 16
+    a = load_file(str(tmp_path / "full" / "model.safetensors"))
+    b = load_file(str(tmp_path / "resumed" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    steps = json.loads((tmp_path / "resumed" / "run.json").read_text())["steps"]
+    assert steps == 16
+
+
+def test_non_finite_loss_stops_naming_the_step(tmp_path, make_store, tiny_config, tiny_language):
+    store = make_store(tmp_path / "huge", n_clips=2, robot=False, scale=1e30)  # finite, but overflows in float32
+    with pytest.raises(NonFiniteLossError, match=r"non-finite loss at step 1 "):
+        pretrain(store, tmp_path / "run", config=tiny_config, language=tiny_language, train=_train("pretrain", max_steps=3))
+
+
+def test_dataset_windows_targets_and_errors(tmp_path, human_store, robot_store, tiny_config, tiny_language):
+    stores = open_stores([robot_store])
+    cfg = tiny_config.replace(z_tokens=17, z_dim=32, lang_dim=tiny_language.dim)
+    ds = WindowDataset(stores, cfg, tiny_language, "finetune", per_task=3)
+    assert len(ds.clips) == 6 and ds.tasks == {"task0": 3, "task1": 3} and len(ds) == 6 * 24
+    first = ds[0]  # window ending at step 0: only the last step is real
+    assert first["valid"].tolist() == [False, False, False, True]
+    assert first["obs_target"].shape == (cfg.history, cfg.fwd_n, cfg.obs_targets, 32)
+    last = ds[23]  # window ending at the clip's last step: no future, chunk truncated
+    assert not last["obs_mask"][-1].any() and last["action_mask"][-1].tolist() == [True, False, False]
+    assert last["progress"][-1] == 1.0 and set(last["actions"][..., -1].unique().tolist()) <= {0.0, 1.0}
+    with pytest.raises(ValueError, match="stage 2 needs robot features"):
+        WindowDataset(open_stores([human_store]), cfg, tiny_language, "finetune")
+    with pytest.raises(ValueError, match="no usable clips"):
+        WindowDataset(stores, cfg, tiny_language, "pretrain", domain="human")

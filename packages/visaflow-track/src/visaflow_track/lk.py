@@ -1,0 +1,229 @@
+"""`lk`: OpenCV pyramidal Lucas-Kanade with a forward-backward check, occlusion recovery and re-seeding.
+
+Per frame, points visible in the previous frame are tracked forward and back (Kalal et al. 2010):
+a point stays visible when both passes converge, the round trip lands within `fb_threshold` px, it is
+inside the frame and its patch still looks like the previous one (normalised cross-correlation >=
+`ncc_threshold`). A lost point moves with the median motion of its nearest visible neighbours and is
+re-acquired when a search around that estimate finds its last visible appearance again. With
+`reseed=True` a point lost for `reseed_after` frames is moved to a fresh corner inside the convex hull
+of its visible neighbours (the entity's last known region), so an entity keeps its point density.
+State is the previous grey frame plus O(N) arrays: memory does not grow with video length.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from visaflow_track.base import QuerySession, StreamingTracker
+
+
+def _gray(frame: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+
+
+def _patches(image: np.ndarray, centers: np.ndarray, size: int) -> np.ndarray:
+    """Bilinear patches float32 (M, size, size) of image (H, W) centred on centers (M, 2) (x, y)."""
+    d = np.arange(size, dtype=np.float32) - (size - 1) / 2
+    mx = (centers[:, 0, None, None] + d[None, None, :]).astype(np.float32)
+    my = (centers[:, 1, None, None] + d[None, :, None]).astype(np.float32)
+    mx, my = np.broadcast_to(mx, (len(centers), size, size)), np.broadcast_to(my, (len(centers), size, size))
+    out = cv2.remap(image.astype(np.float32), np.ascontiguousarray(mx.reshape(-1, size)),
+                    np.ascontiguousarray(my.reshape(-1, size)), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(len(centers), size, size)
+
+
+def _ncc(a: np.ndarray, b: np.ndarray, min_std: float = 2.0) -> np.ndarray:
+    """Normalised cross-correlation (M,) of patches (M, p, p); textureless pairs score 1 (no evidence)."""
+    a = a.reshape(len(a), -1) - a.reshape(len(a), -1).mean(1, keepdims=True)
+    b = b.reshape(len(b), -1) - b.reshape(len(b), -1).mean(1, keepdims=True)
+    sa, sb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    flat = (sa < min_std * np.sqrt(a.shape[1])) | (sb < min_std * np.sqrt(b.shape[1]))
+    score = (a * b).sum(1) / np.maximum(sa * sb, 1e-6)
+    return np.where(flat, 1.0, score)
+
+
+def _knn(queries: np.ndarray, refs: np.ndarray, k: int) -> np.ndarray:
+    """Indices (M, k') of the k nearest refs (R, 2) to each query (M, 2), k' = min(k, R)."""
+    d = ((queries[:, None, :] - refs[None, :, :]) ** 2).sum(-1)
+    k = min(k, len(refs))
+    return np.argpartition(d, k - 1, axis=1)[:, :k]
+
+
+class LKSession(QuerySession):
+    """Streaming Lucas-Kanade session; see the module docstring for the rules."""
+
+    def __init__(self, tracker: "LKTracker", frame: np.ndarray, queries: np.ndarray):
+        super().__init__(frame, queries)
+        self.cfg = tracker
+        self._prev = _gray(frame)
+        n = len(self.points)
+        p = tracker.template_size
+        self._templates = np.zeros((n, p, p), np.float32)
+        self._textured = np.zeros(n, bool)
+        self._lost_frames = np.zeros(n, np.int64)
+        self.reseeded = 0
+
+    def _lk(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pyramidal LK of pts (M, 2) from grey a to grey b -> (new points (M, 2), converged bool (M,))."""
+        cfg = self.cfg
+        nxt, status, _ = cv2.calcOpticalFlowPyrLK(
+            a, b, np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2), None,
+            winSize=(cfg.win_size, cfg.win_size), maxLevel=cfg.max_level,
+            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, cfg.max_iters, cfg.eps),
+        )
+        return nxt.reshape(-1, 2), status.reshape(-1).astype(bool)
+
+    def _inside(self, pts: np.ndarray) -> np.ndarray:
+        h, w = self.shape
+        return (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= h - 1)
+
+    def step(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """frame uint8 (H, W, 3) -> (points float32 (N, 2), visible bool (N,))."""
+        cfg = self.cfg
+        gray = _gray(self._next_frame(frame))
+        prev_pts = self.points.copy()
+        tracked = np.zeros(len(prev_pts), bool)
+        idx = np.flatnonzero(self.visible)
+        if idx.size:
+            p0 = prev_pts[idx]
+            p1, ok1 = self._lk(self._prev, gray, p0)
+            p0b, ok2 = self._lk(gray, self._prev, p1)
+            ok = ok1 & ok2 & (np.linalg.norm(p0b - p0, axis=1) < cfg.fb_threshold) & self._inside(p1)
+            if ok.any():
+                s = cfg.template_size
+                ok[ok] = _ncc(_patches(self._prev, p0[ok], s), _patches(gray, p1[ok], s)) >= cfg.ncc_threshold
+            if cfg.coherence is not None and ok.sum() > 1:  # a point dragged off by an occluder moves unlike its neighbours
+                good = np.flatnonzero(ok)
+                motion = p1[good] - p0[good]
+                nb = _knn(p0[good], p0[good], cfg.neighbours + 1)
+                expected = np.median(motion[nb], axis=1)
+                deviation = np.linalg.norm(motion - expected, axis=1)
+                ok[good] = deviation <= cfg.coherence + 0.5 * np.linalg.norm(expected, axis=1)
+            self.points[idx[ok]] = p1[ok]
+            tracked[idx[ok]] = True
+            lost_now = idx[~ok]
+            if lost_now.size:  # remember how the point looked when last seen
+                self._templates[lost_now] = _patches(self._prev, prev_pts[lost_now], cfg.template_size)
+                self._textured[lost_now] = self._templates[lost_now].std(axis=(1, 2)) >= cfg.min_texture
+                self._lost_frames[lost_now] = 0
+        lost = np.flatnonzero(self.active & ~tracked)
+        if lost.size:
+            good = np.flatnonzero(tracked)
+            if good.size:
+                nb = good[_knn(prev_pts[lost], prev_pts[good], cfg.neighbours)]
+                motion = np.median(self.points[nb] - prev_pts[nb], axis=1)
+                self.points[lost] += motion.astype(np.float32)
+            self._lost_frames[lost] += 1
+            back = self._reacquire(gray, lost)
+            tracked[back] = True
+            self._lost_frames[back] = 0
+            if cfg.reseed:
+                tracked |= self._reseed(gray, np.setdiff1d(lost, back), tracked)
+        self.visible = tracked
+        self._activate()
+        self._prev = gray
+        return self._output()
+
+    def _reacquire(self, gray: np.ndarray, lost: np.ndarray) -> np.ndarray:
+        """Indices of lost points whose last visible appearance is found again near their estimate."""
+        cfg = self.cfg
+        cand = lost[self._textured[lost] & self._inside(self.points[lost])]
+        if cand.size == 0:
+            return cand
+        r, s = cfg.search_radius, cfg.template_size
+        regions = _patches(gray, self.points[cand], s + 2 * r)
+        found = np.zeros(len(cand), bool)
+        for j, i in enumerate(cand):
+            score = cv2.matchTemplate(regions[j], self._templates[i], cv2.TM_CCOEFF_NORMED)
+            _, best, _, (bx, by) = cv2.minMaxLoc(score)
+            if best < cfg.reacquire_threshold:
+                continue
+            offset = np.array([bx - r, by - r], np.float32)
+            if 0 < bx < 2 * r:  # a parabola through the peak and its neighbours: sub-pixel offset
+                lo, hi = score[by, bx - 1], score[by, bx + 1]
+                offset[0] += 0.5 * (lo - hi) / min(lo - 2 * best + hi, -1e-6)
+            if 0 < by < 2 * r:
+                lo, hi = score[by - 1, bx], score[by + 1, bx]
+                offset[1] += 0.5 * (lo - hi) / min(lo - 2 * best + hi, -1e-6)
+            new = self.points[i] + offset
+            if self._inside(new[None])[0]:
+                self.points[i] = new
+                found[j] = True
+        return cand[found]
+
+    def _reseed(self, gray: np.ndarray, lost: np.ndarray, tracked: np.ndarray) -> np.ndarray:
+        """Move long-lost points to fresh corners inside their visible neighbours' hull; bool (N,) reseeded."""
+        cfg = self.cfg
+        out = np.zeros(len(self.points), bool)
+        lost = lost[self._lost_frames[lost] >= cfg.reseed_after]
+        good = np.flatnonzero(tracked)
+        if lost.size == 0 or good.size < 3:
+            return out
+        nb = good[_knn(self.points[lost], self.points[good], cfg.neighbours)]
+        hulls = [cv2.convexHull(self.points[row].reshape(-1, 1, 2)) for row in nb]
+        mask = np.zeros(self.shape, np.uint8)
+        for hull in hulls:
+            cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 255)
+        corners = cv2.goodFeaturesToTrack(gray, maxCorners=4 * len(lost) + 16, qualityLevel=0.01,
+                                          minDistance=cfg.min_distance, mask=mask)
+        if corners is None:
+            return out
+        corners = corners.reshape(-1, 2)
+        taken = self.points[tracked]
+        free = np.ones(len(corners), bool)
+        if len(taken):
+            free = ((corners[:, None] - taken[None]) ** 2).sum(-1).min(1) >= cfg.min_distance ** 2
+        for i, hull in zip(lost, hulls):
+            inside = free & np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0 for x, y in corners])
+            if not inside.any():
+                continue
+            options = np.flatnonzero(inside)
+            pick = options[np.argmin(((corners[options] - self.points[i]) ** 2).sum(-1))]
+            self.points[i] = corners[pick]
+            free[pick] = False
+            out[i] = True
+            self._lost_frames[i] = 0
+            self.reseeded += 1
+        return out
+
+
+class LKTracker(StreamingTracker):
+    """OpenCV pyramidal Lucas-Kanade point tracker (CPU, no weights).
+
+    win_size/max_level/max_iters/eps: cv2.calcOpticalFlowPyrLK settings; fb_threshold px round-trip
+    error; ncc_threshold patch similarity (template_size px patches) for keeping and re-acquiring
+    points; search_radius px re-acquisition search; neighbours used for motion of lost points and
+    for the re-seeding hull; reseed / reseed_after / min_distance control re-seeding.
+    """
+
+    name = "lk"
+
+    def __init__(self, win_size: int = 21, max_level: int = 3, max_iters: int = 30, eps: float = 0.01,
+                 fb_threshold: float = 1.0, ncc_threshold: float = 0.7, reacquire_threshold: float = 0.9,
+                 template_size: int = 9,
+                 min_texture: float = 4.0, search_radius: int = 6, neighbours: int = 8,
+                 reseed: bool = False, reseed_after: int = 3, min_distance: float = 3.0,
+                 coherence: float | None = 2.0):
+        if win_size < 3 or win_size % 2 == 0:
+            raise ValueError(f"win_size must be an odd number >= 3, got {win_size}")
+        if template_size < 3 or template_size % 2 == 0:
+            raise ValueError(f"template_size must be an odd number >= 3, got {template_size}")
+        if fb_threshold <= 0 or not 0 < ncc_threshold <= 1 or not 0 < reacquire_threshold <= 1:
+            raise ValueError("fb_threshold must be > 0 px; ncc_threshold and reacquire_threshold in (0, 1]")
+        if max_level < 0 or search_radius < 1 or neighbours < 1 or reseed_after < 1:
+            raise ValueError("max_level >= 0, search_radius >= 1, neighbours >= 1 and reseed_after >= 1 are required")
+        self.win_size, self.max_level, self.max_iters, self.eps = int(win_size), int(max_level), int(max_iters), float(eps)
+        self.fb_threshold, self.ncc_threshold = float(fb_threshold), float(ncc_threshold)
+        self.reacquire_threshold = float(reacquire_threshold)
+        self.template_size, self.min_texture = int(template_size), float(min_texture)
+        self.search_radius, self.neighbours = int(search_radius), int(neighbours)
+        self.reseed, self.reseed_after, self.min_distance = bool(reseed), int(reseed_after), float(min_distance)
+        self.coherence = None if coherence is None else float(coherence)
+
+    def start(self, frame: np.ndarray, queries: np.ndarray) -> LKSession:
+        """First frame uint8 (H, W, 3), queries (N, 3) (t, x, y) -> a session with .step(frame)."""
+        return LKSession(self, frame, queries)
+
+    def _meta(self, session: LKSession) -> dict:
+        return {"tracker": self.name, "reseeded": session.reseeded}
