@@ -98,3 +98,9 @@ def write_calvin(root, episodes: int = 4, t: int = 8, size: int = 64):
 @pytest.fixture
 def calvin_dir(tmp_path):
     return write_calvin(tmp_path / "calvin")
+
+
+@pytest.fixture
+def calvin_writer():
+    """write_calvin(root, episodes=, t=, size=) for tests that need a bigger dataset."""
+    return write_calvin

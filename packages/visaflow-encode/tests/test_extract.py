@@ -63,8 +63,65 @@ def _cli_args(calvin_dir, out, weights):
             "--points", "64", "--out", str(out), "--clips-per-shard", "1", "--threads", "1"]
 
 
-def test_cli_extract_killed_midway_then_resumed_equals_uninterrupted(tmp_path, tiny_mae, plugin):
+def test_cli_extract_killed_midway_then_resumed_equals_uninterrupted(tmp_path, tiny_mae, plugin, calvin_writer):
     from click.testing import CliRunner
     from visaflow_cli.main import cli
 
-    from conftest_helpers import write_calvin  # noqa: F401  (placeholder replaced below)
+    plugin("grounder", "sim"), plugin("tracker", "lk")
+    data = calvin_writer(tmp_path / "calvin", episodes=10, t=16, size=160)
+    runner = CliRunner()
+    full = tmp_path / "full"
+    result = runner.invoke(cli, _cli_args(data, full, tiny_mae))
+    assert result.exit_code == 0, result.output
+    assert "10 clips (10 new" in result.output
+
+    killed = tmp_path / "killed"
+    code = "import sys; from visaflow_cli.main import cli; cli(sys.argv[1:])"
+    proc = subprocess.Popen([sys.executable, "-c", code, *_cli_args(data, killed, tiny_mae)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "PYTHONHASHSEED": "0"})
+    deadline = time.monotonic() + 240
+    stored = 0
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            stored = len(json.loads((killed / "index.json").read_text())["clips"])
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            stored = 0
+        if stored >= 3:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.005)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    partial = FeatureStore(killed)
+    assert 3 <= len(partial) < 10  # killed midway; every indexed clip loads (no torn shard)
+    for clip_id in partial.clip_ids:
+        partial.load(clip_id)
+
+    result = runner.invoke(cli, _cli_args(data, killed, tiny_mae))
+    assert result.exit_code == 0, result.output
+    assert f"{len(partial)} already stored" in result.output
+    assert store_files(killed) == store_files(full)
+
+
+def test_ray_engine_writes_the_same_store(tmp_path, clips, tiny_mae):
+    pytest.importorskip("ray")
+    local, remote = tmp_path / "local", tmp_path / "ray"
+    extract(clips, local, spec(tiny_mae), clips_per_shard=2, progress=False)
+    summary = extract(clips, remote, spec(tiny_mae), engine="ray", num_workers=2, clips_per_shard=2, progress=False)
+    assert summary["written"] == 4
+    a, b = FeatureStore(local), FeatureStore(remote)
+    assert a.clip_ids == b.clip_ids and a.meta == b.meta
+    for clip_id in a.clip_ids:
+        x, y = a.load(clip_id), b.load(clip_id)
+        assert set(x) == set(y)
+        for key in x:
+            assert np.allclose(x[key], y[key], atol=1e-2), key
+
+
+def test_extract_rejects_bad_arguments(tmp_path, tiny_mae):
+    with pytest.raises(ValueError, match="engine"):
+        extract([], tmp_path, spec(tiny_mae), engine="spark")
+    with pytest.raises(ValueError, match="z_dtype"):
+        extract([], tmp_path, spec(tiny_mae), z_dtype="int8")
+    with pytest.raises(ValueError, match="spec"):
+        extract([], tmp_path, None, engine="ray")

@@ -4,7 +4,6 @@ import importlib.util
 from pathlib import Path
 
 import pytest
-
 from visaflow_ground import entities, normalize_phrase, sthv2_entities
 
 _spec = importlib.util.spec_from_file_location("calvin_instructions", Path(__file__).with_name("calvin_instructions.py"))

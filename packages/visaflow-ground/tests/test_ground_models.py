@@ -2,7 +2,6 @@
 
 import json
 from functools import partial
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,8 +9,8 @@ import pytest
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
-from visaflow_core import WeightsNotFoundError, registry  # noqa: E402
-from visaflow_ground.detect import cxcywh_to_xyxy, select_token_detections  # noqa: E402
+from visaflow_core import WeightsNotFoundError, registry
+from visaflow_ground.detect import cxcywh_to_xyxy, select_token_detections
 
 PHRASES = ["gripper", "red block"]
 
@@ -60,7 +59,6 @@ def gdino_files(tmp_path_factory, bert_tokenizer):
     pytest.importorskip("groundingdino")
     from groundingdino.models import build_model
     from groundingdino.util.slconfig import SLConfig
-
     from visaflow_ground.gdino import packaged_config
 
     root = tmp_path_factory.mktemp("gdino")
@@ -69,8 +67,8 @@ def gdino_files(tmp_path_factory, bert_tokenizer):
     torch.manual_seed(0)
     transformers.BertModel(_tiny_bert(bert_tokenizer)).save_pretrained(bert)
     # the shipped SwinT-OGC config with a shallow transformer (the text branch needs hidden_dim 256)
-    tiny = dict(enc_layers=1, dec_layers=2, dim_feedforward=64, num_queries=12, use_checkpoint=False,
-                use_transformer_ckpt=False)
+    tiny = {"enc_layers": 1, "dec_layers": 2, "dim_feedforward": 64, "num_queries": 12, "use_checkpoint": False,
+                "use_transformer_ckpt": False}
     lines = [ln for ln in packaged_config().read_text().splitlines() if ln.split("=")[0].strip() not in tiny]
     config = root / "tiny_cfg.py"
     config.write_text("\n".join(lines + [f"{k} = {v!r}" for k, v in tiny.items()]) + "\n")
@@ -78,7 +76,7 @@ def gdino_files(tmp_path_factory, bert_tokenizer):
     args.text_encoder_type = str(bert)
     torch.manual_seed(0)
     torch.save({"model": build_model(args).state_dict()}, root / "tiny.pth")
-    return dict(config=config, checkpoint=root / "tiny.pth", text_encoder=bert)
+    return {"config": config, "checkpoint": root / "tiny.pth", "text_encoder": bert}
 
 
 @pytest.fixture(scope="module")
@@ -193,10 +191,10 @@ def owlv2_dir(tmp_path_factory):
     tokenizer = transformers.CLIPTokenizer(str(root / "vocab.json"), str(root / "merges.txt"))
     n = len(vocab)
     config = transformers.Owlv2Config(
-        text_config=dict(vocab_size=n, hidden_size=32, intermediate_size=37, num_hidden_layers=1, num_attention_heads=2,
-                         max_position_embeddings=16, bos_token_id=n - 2, eos_token_id=n - 1, pad_token_id=n - 1),
-        vision_config=dict(hidden_size=32, intermediate_size=37, num_hidden_layers=1, num_attention_heads=2,
-                           image_size=64, patch_size=16),
+        text_config={"vocab_size": n, "hidden_size": 32, "intermediate_size": 37, "num_hidden_layers": 1, "num_attention_heads": 2,
+                         "max_position_embeddings": 16, "bos_token_id": n - 2, "eos_token_id": n - 1, "pad_token_id": n - 1},
+        vision_config={"hidden_size": 32, "intermediate_size": 37, "num_hidden_layers": 1, "num_attention_heads": 2,
+                           "image_size": 64, "patch_size": 16},
         projection_dim=32,
     )
     model_dir = root / "model"
@@ -217,7 +215,7 @@ def test_owlv2(owlv2_dir, images):
     inputs = grounder.processor(images=[image], text=[PHRASES], return_tensors="pt", padding="max_length", max_length=16)
     with torch.no_grad():
         out = grounder.model(**inputs)
-    ref = grounder.processor.post_process_object_detection(out, threshold=0.0, target_sizes=[(160, 160)])[0]
+    ref = grounder.processor.post_process_grounded_object_detection(out, threshold=0.0, target_sizes=[(160, 160)])[0]
     ref_boxes = ref["boxes"].numpy()
     ref_boxes[:, 0::2] = ref_boxes[:, 0::2].clip(0, 160)
     ref_boxes[:, 1::2] = ref_boxes[:, 1::2].clip(0, 120)
@@ -276,11 +274,11 @@ def test_sam(images):
 def hf_sam_dir(tmp_path_factory):
     root = tmp_path_factory.mktemp("hf_sam")
     config = transformers.SamConfig(
-        vision_config=dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, image_size=64, patch_size=8,
-                           output_channels=16, mlp_dim=64, global_attn_indexes=[1], window_size=4, num_pos_feats=8),
-        prompt_encoder_config=dict(hidden_size=16, image_size=64, patch_size=8, mask_input_channels=4),
-        mask_decoder_config=dict(hidden_size=16, num_hidden_layers=2, num_attention_heads=2, mlp_dim=32,
-                                 iou_head_hidden_dim=16),
+        vision_config={"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "image_size": 64, "patch_size": 8,
+                           "output_channels": 16, "mlp_dim": 64, "global_attn_indexes": [1], "window_size": 4, "num_pos_feats": 8},
+        prompt_encoder_config={"hidden_size": 16, "image_size": 64, "patch_size": 8, "mask_input_channels": 4},
+        mask_decoder_config={"hidden_size": 16, "num_hidden_layers": 2, "num_attention_heads": 2, "mlp_dim": 32,
+                                 "iou_head_hidden_dim": 16},
     )
     torch.manual_seed(0)
     transformers.SamModel(config).save_pretrained(root)

@@ -26,12 +26,12 @@ def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store
     assert (run1 / "model.safetensors").is_file() and (run1 / "checkpoints" / "last" / "trainer_state.pt").is_file()
     metrics = [json.loads(line) for line in (run1 / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in metrics][-1] == 120 and metrics[-1]["obs"] < metrics[0]["obs"]
-    assert "action_head.encoder" in info["untrained_modules"] and "obs_head" not in info["untrained_modules"]
+    assert "action_head" in info["untrained_modules"] and "obs_head" not in info["untrained_modules"]
 
     run2 = tmp_path / "stage2"
     info2 = finetune(robot_store, run2, init=run1, language=tiny_language, train=_train("finetune", max_steps=60))
     assert info2["init"]["loaded"] > 0 and info2["init"]["new"] == [] and info2["init"]["mismatched"] == []
-    assert "action_head.decoder" in info2["init"]["not_trained_by_init"]
+    assert {"action_head", "state_proj"} <= set(info2["init"]["not_trained_by_init"])
     assert info2["eval_end"]["act"] < info2["eval_start"]["act"]
     assert info2["eval_end"]["loss"] < info2["eval_start"]["loss"]
     assert json.loads((run2 / "train_config.json").read_text())["init"] == str(run1)

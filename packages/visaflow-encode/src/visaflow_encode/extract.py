@@ -14,6 +14,7 @@ engines, so a run killed at any moment and restarted ends with the same store as
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections import deque
 from pathlib import Path
@@ -120,6 +121,10 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
         pipeline = pipeline if pipeline is not None else FlowPipeline.from_registry(**spec)
         config = pipeline.config()
     else:
+        if address is None:
+            # Ray >= 2.45 would re-run every worker through `uv run` with the working tree uploaded when the
+            # driver runs under uv; local workers share this interpreter and environment, so skip that.
+            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
         import ray
 
         if num_workers < 1:

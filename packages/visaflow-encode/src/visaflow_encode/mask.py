@@ -6,8 +6,8 @@ Eq. 2: o_t * (1 + alpha * M_t) on uint8 RGB frames, computed in float32 and clip
 (saturation rule: an amplified channel that would exceed 255 becomes exactly 255).
 
 The fast paths give the same output as the naive definitions bit for bit: the mask tests exactly the
-same float64 inequality, but only on a small window around each point; the modulation reads a
-512-entry float32 table built with the same float32 arithmetic as the reference.
+same float64 inequality, but only on a small window around each point (vectorised over all points
+of all frames); the modulation multiplies only the masked pixels, by the same float32 factor.
 """
 
 from __future__ import annotations
@@ -43,27 +43,27 @@ def amplification_mask(points: np.ndarray, visible: np.ndarray, size: tuple[int,
     """
     points, visible, (h, w), radius = _check_tracks(points, visible, size, radius)
     t_count = points.shape[0]
-    mask = np.zeros((t_count, h, w), dtype=bool)
     t_idx, n_idx = np.nonzero(visible)
+    # A window of k pixels per axis starting one pixel before floor(p - r) covers every pixel centre
+    # within r of p (floor(a) + floor(2r) + 1 >= floor(a + 2r)), with a pixel of margin each side.
+    k = int(math.floor(2.0 * radius)) + 4
+    hp, wp = h + 2 * k, w + 2 * k  # a k-pixel border takes the parts of windows that fall off the image
+    buffer = np.zeros(t_count * hp * wp, dtype=bool)
     if len(t_idx):
         p = points[t_idx, n_idx].astype(np.float64)  # (P, 2)
-        r2 = radius * radius
-        # A window of k pixels per axis starting one pixel before floor(p - r) covers every pixel centre
-        # within r of p (floor(a) + floor(2r) + 1 >= floor(a + 2r)), with a pixel of margin each side.
-        k = int(math.floor(2.0 * radius)) + 4
-        offsets = np.arange(k)
-        start = np.floor(p - radius).astype(np.int64) - 1  # (P, 2)
+        start = np.floor(p - radius).astype(np.int64) - 1  # (P, 2) window origin (x, y)
         keep = (start[:, 0] + k > 0) & (start[:, 0] < w) & (start[:, 1] + k > 0) & (start[:, 1] < h)
         t_idx, p, start = t_idx[keep], p[keep], start[keep]
-        xs = start[:, 0:1] + offsets  # (P, k)
-        ys = start[:, 1:2] + offsets
+        offsets = np.arange(k)
+        xs = start[:, 0:1] + offsets  # (P, k) pixel columns
+        ys = start[:, 1:2] + offsets  # (P, k) pixel rows
         dx2 = (xs.astype(np.float64) - p[:, 0:1]) ** 2
         dy2 = (ys.astype(np.float64) - p[:, 1:2]) ** 2
-        inside = (dy2[:, :, None] + dx2[:, None, :]) <= r2  # (P, k, k): [point, row, column]
-        inside &= ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
-        pi, ri, ci = np.nonzero(inside)
-        mask[t_idx[pi], ys[pi, ri], xs[pi, ci]] = True
-    return mask.astype(np.float32)
+        inside = (dy2[:, :, None] + dx2[:, None, :]) <= radius * radius  # (P, k, k): [point, row, column]
+        rows = (t_idx[:, None] * hp + ys + k) * wp  # (P, k)
+        flat = rows[:, :, None] + (xs + k)[:, None, :]
+        buffer[flat[inside]] = True
+    return buffer.reshape(t_count, hp, wp)[:, k: k + h, k: k + w].astype(np.float32)
 
 
 def amplification_mask_naive(points: np.ndarray, visible: np.ndarray, size: tuple[int, int], radius: float) -> np.ndarray:
@@ -104,12 +104,10 @@ def modulate(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.ndarray:
         if not np.isin(mask, (0, 1)).all():
             raise ValueError("mask must be binary (Eq. 1 gives values in {0, 1})")
         mask = mask.astype(bool)
-    levels = np.arange(256, dtype=np.float32)
+    out = frames.astype(np.float32)
     gain = np.float32(1) + np.float32(alpha) * np.float32(1)
-    table = np.concatenate([levels, np.minimum(levels * gain, np.float32(255))])  # (512,) float32
-    index = frames.astype(np.uint16)
-    index += mask.astype(np.uint16)[..., None] << 8
-    return table[index]
+    np.multiply(out, gain, out=out, where=mask[..., None])  # o * (1 + alpha) inside; o * 1 == o outside
+    return np.minimum(out, np.float32(255), out=out)
 
 
 def modulate_naive(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.ndarray:

@@ -129,7 +129,7 @@ def pretrain_mae(frames: np.ndarray, out: str | Path, config: dict[str, Any] | N
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             optimizer.step()
             schedule.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             bar.update(1)
         history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "lr": schedule.get_last_lr()[0]})
         if log is not None:

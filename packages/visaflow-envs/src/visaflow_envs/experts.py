@@ -181,6 +181,15 @@ class ExpertPolicy:
         ]
 
     # ------------------------------------------------------------------ task plans
+    @staticmethod
+    def _clear(s: dict, grip: float) -> list[Phase]:
+        """Rise straight up first when the tcp starts low (e.g. where the previous subtask ended)."""
+        if s["tcp"][2] >= SAFE_Z - 0.07:
+            return []
+        goal = np.array([s["tcp"][0], s["tcp"][1], SAFE_Z - 0.02])
+        return [Phase("clear", lambda st: (goal, float(s["yaw"])), OPEN if grip > 0 else CLOSE, tol=0.02,
+                      max_steps=30, speed=0.6)]
+
     def _table_blocks(self, s: dict) -> list[str]:
         return [n for n, b in s["blocks"].items() if abs(b["pos"][2] - (S.TABLE_Z + b["half"][2])) < 0.01
                 and S.DESK_FRONT_Y < b["pos"][1] < S.PLANK_Y[0]]
@@ -351,7 +360,7 @@ class ExpertPolicy:
         if task != self.task:
             self.reset()
             self.task = task
-            self.phases = self._plan(task, s)
+            self.phases = self._clear(s, float(obs["robot_obs"][14])) + self._plan(task, s)
         while self.index < len(self.phases):
             ph = self.phases[self.index]
             if self.target is None:

@@ -63,7 +63,8 @@ def mujoco_backend() -> str:
                 "or set MUJOCO_GL to a backend that works (egl, osmesa, glfw)."
             )
         os.environ["MUJOCO_GL"] = chosen
-    if chosen in ("egl", "osmesa"):
+        os.environ["PYOPENGL_PLATFORM"] = chosen  # what the probe ran with
+    elif chosen in ("egl", "osmesa"):
         os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
     _cached = chosen
     return chosen

@@ -3,7 +3,13 @@
 Heavy libraries load only inside the plugin classes (visaflow_ground.gdino, .hf, .sam).
 """
 
-from visaflow_ground.entities import MANIPULATORS, entities, normalize_phrase, sthv2_entities, vocabulary_objects
+from visaflow_ground.entities import (
+    MANIPULATORS,
+    entities,
+    normalize_phrase,
+    sthv2_entities,
+    vocabulary_objects,
+)
 from visaflow_ground.result import GroundingResult, ground_and_segment, missing_phrases
 from visaflow_ground.sim import BoxSegmenter, SimGrounder, SimSegmenter, box_masks
 

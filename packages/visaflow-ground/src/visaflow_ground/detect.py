@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
-
 from visaflow_core import Detection
 
 
@@ -18,10 +18,11 @@ def check_phrases(phrases: Sequence[str]) -> list[str]:
     return phrases
 
 
-def caption_and_spans(phrases: Sequence[str], tokenizer: Any) -> tuple[str, list[list[int]]]:
+def caption_and_spans(phrases: Sequence[str], tokenizer: Any, max_tokens: int = 256) -> tuple[str, list[list[int]]]:
     """GroundingDINO caption "a . b ." (lower-cased) and, per phrase, the indices of its tokens.
 
-    tokenizer: a fast (offset-mapping) tokenizer; indices refer to tokenizer(caption).input_ids.
+    tokenizer: a fast (offset-mapping) tokenizer; indices refer to tokenizer(caption).input_ids, which
+    must fit the model's max_tokens (GroundingDINO: 256).
     """
     caption, char_spans = "", []
     for p in phrases:
@@ -31,6 +32,11 @@ def caption_and_spans(phrases: Sequence[str], tokenizer: Any) -> tuple[str, list
         caption += " . "
     caption = caption.strip()
     enc = tokenizer(caption, return_offsets_mapping=True)
+    if len(enc["input_ids"]) > max_tokens:
+        raise ValueError(
+            f"caption {caption[:60]!r}... has {len(enc['input_ids'])} tokens, more than the text encoder's "
+            f"{max_tokens}: ground fewer phrases per call"
+        )
     spans: list[list[int]] = [[] for _ in phrases]
     for t, (a, b) in enumerate(enc["offset_mapping"]):
         if b <= a:  # special tokens
@@ -40,7 +46,7 @@ def caption_and_spans(phrases: Sequence[str], tokenizer: Any) -> tuple[str, list
                 spans[k].append(t)
     empty = [p for p, s in zip(phrases, spans) if not s]
     if empty:
-        raise ValueError(f"phrases {empty!r} produced no tokens (caption too long for the text encoder?)")
+        raise ValueError(f"phrases {empty!r} produced no tokens with this tokenizer")
     return caption, spans
 
 

@@ -9,7 +9,8 @@ segmentation: "gripper" / "robot arm" / "hand" for manipulators and CALVIN's obj
 from __future__ import annotations
 
 import re
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 #: domain -> default manipulator phrase ("robot arm" is the documented alternative for robot data)
 MANIPULATORS: dict[str, str] = {"robot": "gripper", "human": "hand"}

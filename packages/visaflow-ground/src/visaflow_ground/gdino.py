@@ -12,11 +12,11 @@ import io
 import logging
 import os
 import pickle
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
-
 from visaflow_core import Detection, WeightsNotFoundError, resolve_weights
 from visaflow_core.contracts import check_image
 
@@ -146,7 +146,7 @@ class GroundingDinoGrounder:
         from groundingdino.util.misc import nested_tensor_from_tensor_list
 
         phrases = check_phrases(phrases)
-        caption, spans = caption_and_spans(phrases, self.tokenizer)
+        caption, spans = caption_and_spans(phrases, self.tokenizer, self.model.max_text_len)
         samples = nested_tensor_from_tensor_list([self._transform(check_image(im)) for im in images]).to(self.device)
         with torch.no_grad():
             out = self.model(samples, captions=[caption] * len(images))

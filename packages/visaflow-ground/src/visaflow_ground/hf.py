@@ -5,10 +5,10 @@ and `hf-sam` (SamModel). Each loads a model folder (local path or hub id) holdin
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
-
 from visaflow_core import Detection, resolve_weights
 from visaflow_core.contracts import check_image
 
@@ -80,7 +80,7 @@ class HFGroundingDinoGrounder(_BatchGrounder):
         import torch
 
         phrases = check_phrases(phrases)
-        caption, spans = caption_and_spans(phrases, self.processor.tokenizer)
+        caption, spans = caption_and_spans(phrases, self.processor.tokenizer, self.model.config.max_text_len)
         inputs = self.processor(images=_pil(images), text=[caption] * len(images), return_tensors="pt").to(self.device)
         with torch.no_grad():
             out = self.model(**inputs)

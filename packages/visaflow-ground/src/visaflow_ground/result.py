@@ -10,11 +10,11 @@ what to do with missing entities (the flow pipeline falls back to the rest, or t
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
-
 from visaflow_core import Detection
 from visaflow_core.contracts import check_image
 

@@ -6,7 +6,6 @@ import os
 from typing import Any
 
 import numpy as np
-
 from visaflow_core import WeightsNotFoundError, resolve_weights
 from visaflow_core.contracts import check_image
 

@@ -6,10 +6,10 @@ plugins turn them into detections and masks, so the whole method runs on a CPU w
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
-
 from visaflow_core import Detection, EntitySegmentation
 from visaflow_core.contracts import check_image
 

@@ -247,12 +247,12 @@ def _versions() -> dict[str, str]:
 
 
 def _untrained_modules(model: VisaFlowPolicy) -> list[str]:
-    """Modules (two-level name prefixes) none of whose parameters received a gradient in the last step."""
-    seen: dict[str, bool] = {}
+    """Top-level modules none of whose parameters received a gradient in the last step."""
+    used: dict[str, bool] = {}
     for name, p in model.named_parameters():
-        prefix = ".".join(name.split(".")[:2]) if name.startswith("action_head") else name.split(".")[0]
-        seen[prefix] = seen.get(prefix, False) or p.grad is not None
-    return sorted(k for k, used in seen.items() if not used)
+        top = name.split(".")[0]
+        used[top] = used.get(top, False) or p.grad is not None
+    return sorted(k for k, u in used.items() if not u)
 
 
 def _resolve_config(config: VisaFlowConfig | str | None, init: Path | None) -> VisaFlowConfig:

@@ -25,7 +25,6 @@ def _parse_options(pairs: tuple[str, ...], flag: str) -> dict:
 def _load_segmentation(path: Path):
     """An .npz with `ids` int (H, W) and `names` (a JSON object {id: name}) -> EntitySegmentation."""
     import numpy as np
-
     from visaflow_core import EntitySegmentation
 
     with np.load(path, allow_pickle=False) as data:
@@ -60,7 +59,6 @@ def ground(image: Path, instruction: str, domain: str, phrases: str | None, mani
     """Ground the instruction's entities on IMAGE, segment them and draw boxes and masks."""
     import numpy as np
     from PIL import Image
-
     from visaflow_core import WeightsNotFoundError, registry
     from visaflow_core.registry import UnknownPluginError
     from visaflow_ground import entities, ground_and_segment

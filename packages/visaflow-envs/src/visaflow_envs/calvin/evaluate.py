@@ -164,6 +164,18 @@ def _run_local(runner_args, jobs, bar) -> list[dict]:
     return results
 
 
+def _start_ray(ray, workers: int, attempts: int = 2) -> None:
+    """ray.init for a local cluster of `workers` CPUs; Ray waits 30 s for its raylet, so a loaded machine gets a retry."""
+    for attempt in range(attempts):
+        try:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+            return
+        except Exception as exc:  # noqa: BLE001 - Ray raises a bare Exception on a startup timeout
+            ray.shutdown()
+            if attempt == attempts - 1:
+                raise RuntimeError(f"Ray could not start a local cluster ({exc}); retry, or evaluate in process with --workers 1") from exc
+
+
 def _run_ray(runner_args, jobs, workers: int, bar) -> list[dict]:
     try:
         import ray
@@ -171,7 +183,7 @@ def _run_ray(runner_args, jobs, workers: int, bar) -> list[dict]:
         raise RuntimeError("--workers > 1 needs Ray: pip install 'visaflow-envs[ray]' (or use --workers 1)") from exc
     started = not ray.is_initialized()
     if started:
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+        _start_ray(ray, workers)
     try:
         remote = ray.remote(num_cpus=1)(SequenceRunner)
         actors = [remote.remote(*runner_args) for _ in range(workers)]

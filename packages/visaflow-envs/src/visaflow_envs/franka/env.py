@@ -22,6 +22,13 @@ from visaflow_envs.franka import scene, tasks
 from visaflow_envs.franka.kinematics import PandaIK, euler_to_mat, mat_to_euler
 from visaflow_envs.rendering import mujoco_backend
 
+# choose the GL backend when this module is imported, before anyone imports mujoco; with no working
+# backend, state-only use (render=False) still works and FrankaEnv(render=True) raises the install hint
+try:
+    mujoco_backend()
+except RuntimeError:
+    pass
+
 #: scene_obs (24,) slices: the rest ([14:24]) is zero padding
 SCENE_OBS_LAYOUT = {
     "container_pos": slice(0, 3),
@@ -45,6 +52,19 @@ HOME_JOINTS = np.array([0.0, -0.281, 0.0, -2.396, 0.0, 0.544, 0.0])
 GRIPPER_OPEN = 0.04
 
 
+def _check_gl(backend: str) -> None:
+    """Fail early, with the fix, when mujoco was imported before its GL backend was chosen."""
+    from mujoco.rendering.classic import gl_context
+
+    imported_with = getattr(gl_context, "_MUJOCO_GL", backend)
+    if imported_with != backend:
+        raise RuntimeError(
+            f"mujoco was imported with MUJOCO_GL={imported_with!r} but headless rendering needs {backend!r}: "
+            "import visaflow_envs.franka (or call visaflow_envs.rendering.mujoco_backend()) before importing "
+            f"mujoco, or set MUJOCO_GL={backend} in the environment."
+        )
+
+
 class FrankaEnv:
     """The Franka tabletop scene (see the module docstring for the observation/action contract).
 
@@ -65,8 +85,10 @@ class FrankaEnv:
         seed: int | None = None,
         max_episode_steps: int | None = None,
     ) -> None:
-        mujoco_backend()
         import mujoco
+
+        if render:
+            _check_gl(mujoco_backend())
 
         if image_size <= 0 or gripper_size <= 0:
             raise ValueError(f"image sizes must be positive, got {image_size} and {gripper_size}")

@@ -1,10 +1,11 @@
 """The Franka tabletop scene as MJCF, built from the Franka Panda assets gymnasium-robotics ships.
 
 World frame: the robot base at the origin facing +x, the table top at z = 0. The Panda chain, meshes and
-inertias are the gymnasium-robotics kitchen Franka's, with two documented changes for a tabletop arm:
-every link gets ``gravcomp="1"`` (the real arm's controller compensates gravity) and the shoulder joints'
-damping drops from 100 to 40 (close to critical for kp = 870, so a 30 Hz command is mostly reached
-within one control period). Objects: an open tray ("container", long axis along its local x), an
+inertias are the gymnasium-robotics kitchen Franka's, with documented changes for a tabletop arm: every
+link gets ``gravcomp="1"`` (the real arm's controller compensates gravity), joint damping drops from
+100 to 30 (shoulder) and 10 to 3 (wrist) so the position servos follow a 30 Hz command (a full 2 cm
+step moves the TCP ~1.25 cm per step in steady state, a 0.05 rad yaw step ~0.037 rad), and a "tcp"
+site between the finger pads plus a "wrist" camera are added on the hand. Objects: an open tray ("container", long axis along its local x), an
 "eggplant" (a purple capsule with a green calyx), a flat "target region" disk (visual only) and a table.
 """
 
@@ -30,12 +31,15 @@ EGGPLANT_HALF = 0.045
 #: target region disk radius
 TARGET_RADIUS = 0.08
 
+#: joint damping (N m s/rad) of the shoulder joints 1-4 (kitchen: 100) and the wrist joints 5-7 (kitchen: 10)
+ARM_DAMPING = 30
+FOREARM_DAMPING = 3
 #: the TCP site's offset along the hand axis from link7 (between the finger pads)
 TCP_OFFSET = 0.245
 #: wrist (eye-in-hand) camera on link7: position, euler, vertical field of view (degrees)
 WRIST_CAMERA = ("0.07 0 0.09", "0 3.14159 1.5708", 80)
 #: front (eye-to-hand) camera position and the point it looks at
-FRONT_CAMERA = ((1.3, 0.0, 0.85), (0.42, 0.02, 0.02))
+FRONT_CAMERA = ((1.05, 0.0, 0.62), (0.42, 0.04, 0.05))
 
 
 def franka_assets_dir() -> Path:
@@ -100,7 +104,8 @@ def scene_xml() -> str:
         1,
     )
     defaults = _inner(assets / "assets.xml")
-    defaults = defaults.replace('<joint damping="100"/>', '<joint damping="40"/>', 1)
+    defaults = defaults.replace('<joint damping="100"/>', f'<joint damping="{ARM_DAMPING}"/>', 1)
+    defaults = defaults.replace('<joint damping="10"/>', f'<joint damping="{FOREARM_DAMPING}"/>', 1)
     defaults = defaults.replace('meshdir="franka_assets/meshes"', f'meshdir="{assets / "meshes"}"')
     defaults = defaults.replace('<option timestep="0.002"/>', "")
     actuators = _inner(assets / "actuator.xml")
@@ -131,7 +136,7 @@ def scene_xml() -> str:
     <geom name="table" type="box" pos="0.45 0 -0.02" size="0.55 0.6 0.02" material="table" friction="0.6 0.01 0.001"/>
     <geom name="target_region" type="cylinder" pos="0.54 0.15 0.0006" size="{TARGET_RADIUS} 0.0005"
           rgba="0.95 0.85 0.2 1" contype="0" conaffinity="0" group="1"/>
-    <camera name="front" pos="{' '.join(map(str, cam_pos))}" xyaxes="{_xyaxes(cam_pos, cam_target)}" fovy="50"/>
+    <camera name="front" pos="{' '.join(map(str, cam_pos))}" xyaxes="{_xyaxes(cam_pos, cam_target)}" fovy="48"/>
     <body name="robot_base" pos="0 0 0">
       {chain}
     </body>

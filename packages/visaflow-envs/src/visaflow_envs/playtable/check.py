@@ -50,7 +50,7 @@ def initial_scene_obs(task: str, scene: str, rng: np.random.Generator) -> np.nda
         k = S.BLOCKS.index(f"{parts[1]}_block")
         half = S.block_half_extents(spec, S.BLOCKS[k])
         y = S.DESK_FRONT_Y - obs[1] / 2 - 0.02 + rng.uniform(-0.01, 0.01)
-        obs[6 + 6 * k: 12 + 6 * k] = [spec.drawer_x + rng.uniform(-0.04, 0.04), y, S.DRAWER_FLOOR_Z + half[2] + 0.001,
+        obs[6 + 6 * k: 12 + 6 * k] = [spec.drawer_x + rng.uniform(-0.015, 0.015), y, S.DRAWER_FLOOR_Z + half[2] + 0.001,
                                        0, 0, rng.uniform(-0.2, 0.2)]
     if task == "unstack_block":  # stack one table block on another
         on_table = [b for b in S.BLOCKS if state[b] == "table"]

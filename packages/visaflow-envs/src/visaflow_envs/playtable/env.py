@@ -86,7 +86,6 @@ class PlaytableEnv:
         self._gripper_action = 1.0
         self._target_pos = np.array(NEUTRAL_TCP)
         self._target_euler = np.array(NEUTRAL_EULER)
-        self._neutral_joints = self._solve_neutral()
 
     # ------------------------------------------------------------------ construction
     def _call(self, fn, *args, **kwargs):
@@ -141,17 +140,6 @@ class PlaytableEnv:
         for name, uid in self.blocks.items():
             lut[uid] = [inv[name.replace("_", " ")]]
         return {k: np.asarray(v, dtype=np.int16) for k, v in lut.items()}
-
-    def _solve_neutral(self) -> list[float]:
-        """Arm joints (7,) reaching the neutral tcp pose, solved kinematically from REST."""
-        for j, q in zip(ARM_JOINTS, REST):
-            self._call(self._p.resetJointState, self.robot, j, q)
-        q = self._ik(np.array(NEUTRAL_TCP), np.array(NEUTRAL_EULER), iterations=200)
-        for _ in range(5):
-            for j, v in zip(ARM_JOINTS, q):
-                self._call(self._p.resetJointState, self.robot, j, v)
-            q = self._ik(np.array(NEUTRAL_TCP), np.array(NEUTRAL_EULER), iterations=200)
-        return list(q)
 
     def _ik(self, pos: np.ndarray, euler: np.ndarray, iterations: int = 30) -> list[float]:
         p = self._p
@@ -215,7 +203,7 @@ class PlaytableEnv:
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, scene_obs=None, robot_obs=None, options: dict | None = None):
         """Reset to scene_obs (24,) / robot_obs (15,) if given, else a random valid scene; -> (obs, info)."""
-        from .state import random_scene_obs
+        from .state import NEUTRAL_JOINTS, random_scene_obs
 
         options = dict(options or {})
         scene_obs = options.pop("scene_obs", scene_obs)
@@ -241,7 +229,7 @@ class PlaytableEnv:
                        p.getQuaternionFromEuler(euler.tolist()))
             self._call(p.resetBaseVelocity, self.blocks[name], [0, 0, 0], [0, 0, 0])
         if robot_obs is None:
-            joints, width, grip = self._neutral_joints, 0.08, 1.0
+            joints, width, grip = list(NEUTRAL_JOINTS), 0.08, 1.0
         else:
             robot_obs = np.asarray(robot_obs, dtype=np.float64)
             if robot_obs.shape != (15,) or not np.all(np.isfinite(robot_obs)):

@@ -1,7 +1,9 @@
-"""Language for the 34 tasks: CALVIN-style training paraphrases and one validation instruction per task.
+"""Language for the 34 tasks: CALVIN's training paraphrases and validation instructions.
 
-The validation wording follows CALVIN's ``new_playtable_validation.yaml``; the training paraphrases
-follow the style of ``new_playtable.yaml`` (several per task, none equal to the validation one).
+From CALVIN's ``calvin_models/conf/annotations/new_playtable.yaml`` (training paraphrases) and
+``new_playtable_validation.yaml`` (one instruction per task; ``VALIDATION_INSTRUCTION`` is the later
+published version used by CALVIN's evaluation, ``EARLIER_VALIDATION_INSTRUCTION`` the first one).
+Colour and direction families are written once with {c} / {d} placeholders.
 """
 
 from __future__ import annotations
@@ -12,115 +14,146 @@ from .tasks import TASK_NAMES
 
 COLORS = ("red", "blue", "pink")
 
+_ROTATE = [
+    "grasp the {c} block, then rotate it {d}", "grasp the {c} block, then turn it {d}",
+    "grasp the {c} block and rotate it {d}", "grasp the {c} block and turn it {d}",
+    "take the {c} block and rotate it {d}", "take the {c} block and turn it {d}",
+    "rotate {d} the {c} block", "rotate the {c} block 90 degrees to the {d}", "rotate the {c} block to the {d}",
+    "rotate the {c} block towards the {d}", "turn the {c} block {d}",
+]
+_PUSH = [
+    "push the {c} block towards the {d}", "push {d} the {c} block", "push the {c} block to the {d}",
+    "go push the {c} block to the {d}", "slide the {c} block towards the {d}", "slide {d} the {c} block",
+    "slide the {c} block to the {d}", "sweep the {c} block to the {d}", "go slide the {c} block to the {d}",
+]
+_SLIDER = [
+    "grasp the door handle, then slide the door to the {d}", "grasp the door handle, then move the door to the {d}",
+    "grasp the door handle and slide the door to the {d}", "grasp the door handle and move the door to the {d}",
+    "move the door all the way to the {d}", "slide the door all the way to the {d}", "move the door to the {d}",
+    "slide the door to the {d}", "push the door to the {d}", "move the door to the {d} side",
+    "slide the door to the {d} side", "push the door to the {d} side", "slide the door to the {d}, then let it go",
+    "move the door all the way to the {d} and let go", "move the sliding door to the {d}",
+    "push the sliding door to the {d}",
+]
+_DRAWER = [
+    "grasp the drawer handle, then {v} it", "grasp the drawer handle and {v} it",
+    "grasp the handle of the drawer, then {v} it", "grasp the handle of the drawer and {v} it", "{v} the drawer",
+    "go {v} the drawer", "{p} the handle of the drawer", "{p} the drawer", "{v} the cabinet drawer",
+]
+_LIFT_TABLE = [
+    "lift the {c} block from the table", "pick up the {c} block on the table", "pick up the {c} block from the table",
+    "lift the {c} block", "pick up the {c} block", "lift the {c} block up",
+    "grasp the {c} block on the table and lift it up", "grasp the {c} block and lift it up",
+    "grasp the {c} block on the table, then lift it up", "grasp the {c} block, then lift it up",
+]
+_LIFT_SLIDER = [
+    "pick up the {c} block from the shelf", "pick up the {c} block from the sliding cabinet",
+    "pick up the {c} block in the sliding cabinet", "grasp the {c} block lying on the shelf",
+    "grasp the {c} block lying in the cabinet", "grasp the {c} block lying in the sliding cabinet",
+    "grasp the {c} block lying in the slider", "lift the {c} block lying on the shelf",
+    "lift the {c} block lying in the cabinet", "lift the {c} block lying in the sliding cabinet",
+    "lift the {c} block lying in the slider", "in the slider pick up the {c} block",
+    "in the cabinet pick up the {c} block", "in the slider grasp the {c} block", "in the cabinet grasp the {c} block",
+    "in the sliding cabinet grasp the {c} block", "lift the {c} block on the shelf",
+]
+_LIFT_DRAWER = [
+    "grasp the {c} block from the drawer", "grasp the {c} block lying in the drawer", "grasp the {c} block in the drawer",
+    "pick up the {c} block lying in the drawer", "pick up the {c} block from the drawer",
+    "pick up the {c} block in the drawer", "go towards the {c} block in the drawer and pick it up",
+    "go towards the {c} block in the drawer and grasp it", "go towards the {c} block in the drawer and lift it",
+    "lift the {c} block in the drawer", "lift the {c} block lying in the drawer",
+]
+_PLACE_SLIDER = ["place in slider", "put it in the slider"] + [
+    f"{v} the {o} in the {s}" for s in ("sliding cabinet", "cabinet", "slider") for v in ("place", "put")
+    for o in ("block", "object", "grasped object")
+]
+_PLACE_DRAWER = [f"{v} the {o} in the drawer" for v in ("place", "put", "store")
+                 for o in ("block", "object", "grasped object")] + [
+    "move to the drawer and place the object", "go towards the drawer and place the object",
+    "move to the drawer, then place the object", "move to the drawer and store the object",
+    "go towards the drawer and store the object", "move to the drawer, then store the object",
+]
+_LIGHTBULB = [
+    "turn {s} the light bulb", "turn {s} the yellow light", "turn {s} the yellow lamp", "move {u} the switch",
+    "push the switch {u}wards", "slide {u} the switch", "move the light switch to turn {s} the light bulb",
+    "toggle the light switch to turn {s} the light bulb", "move the light switch to turn {s} the yellow light",
+    "toggle the light switch to turn {s} the yellow light",
+]
+_LED = [f"turn {{s}} the {x}" for x in ("led light", "led", "led lamp", "green light", "green lamp")] + [
+    f"{v} the button to turn {{s}} the {x}" for v in ("push down", "push", "toggle")
+    for x in ("led light", "led", "green light")
+]
 
-def _block_tasks() -> tuple[dict[str, str], dict[str, list[str]]]:
-    val: dict[str, str] = {}
+
+def _tables() -> tuple[dict[str, list[str]], dict[str, str], dict[str, str]]:
     train: dict[str, list[str]] = {}
+    val: dict[str, str] = {}
+    early: dict[str, str] = {}
     for c in COLORS:
-        for side in ("right", "left"):
-            val[f"rotate_{c}_block_{side}"] = f"take the {c} block and rotate it to the {side}"
-            train[f"rotate_{c}_block_{side}"] = [
-                f"grasp the {c} block and turn it {side}", f"rotate the {c} block to the {side}",
-                f"turn the {c} block towards the {side}", f"pick up the {c} block and rotate it {side}",
-                f"take the {c} block and turn it to the {side}", f"rotate the {c} block {side}wards",
-                f"grab the {c} block, rotate it to the {side}", f"twist the {c} block to the {side}",
-            ]
-            val[f"push_{c}_block_{side}"] = f"go push the {c} block {side}"
-            train[f"push_{c}_block_{side}"] = [
-                f"push the {c} block to the {side}", f"slide the {c} block towards the {side}",
-                f"push the {c} block {side}", f"move the {c} block to the {side} by pushing it",
-                f"go slide the {c} block to the {side}", f"nudge the {c} block {side}",
-                f"push the {c} block towards the {side} side", f"slide the {c} block to the {side} side",
-            ]
-        val[f"lift_{c}_block_table"] = f"grasp and lift the {c} block"
-        train[f"lift_{c}_block_table"] = [
-            f"pick up the {c} block from the table", f"lift the {c} block", f"grasp the {c} block and lift it up",
-            f"take the {c} block from the table", f"pick up the {c} block", f"lift the {c} block off the table",
-            f"grab the {c} block and raise it", f"hold the {c} block up in the air",
-        ]
+        for d in ("right", "left"):
+            train[f"rotate_{c}_block_{d}"] = [t.format(c=c, d=d) for t in _ROTATE]
+            train[f"push_{c}_block_{d}"] = [t.format(c=c, d=d) for t in _PUSH]
+            early[f"rotate_{c}_block_{d}"] = f"rotate the {c} block to the {d}"
+            val[f"rotate_{c}_block_{d}"] = f"take the {c} block and rotate it to the {d}"
+            early[f"push_{c}_block_{d}"] = f"push the {c} block to the {d}"
+            val[f"push_{c}_block_{d}"] = f"go push the {c} block {d}"
+        train[f"lift_{c}_block_table"] = [t.format(c=c) for t in _LIFT_TABLE]
+        train[f"lift_{c}_block_slider"] = [t.format(c=c) for t in _LIFT_SLIDER]
+        train[f"lift_{c}_block_drawer"] = [t.format(c=c) for t in _LIFT_DRAWER]
+        early[f"lift_{c}_block_table"], val[f"lift_{c}_block_table"] = f"pick up the {c} block", f"grasp and lift the {c} block"
+        early[f"lift_{c}_block_slider"] = f"pick up the {c} block in the sliding cabinet"
         val[f"lift_{c}_block_slider"] = f"lift the {c} block from the sliding cabinet"
-        train[f"lift_{c}_block_slider"] = [
-            f"pick up the {c} block in the sliding cabinet", f"take the {c} block from the slider",
-            f"grasp the {c} block in the cabinet and lift it", f"lift the {c} block from the shelf",
-            f"pick the {c} block out of the sliding cabinet", f"take the {c} block out of the cabinet",
-            f"lift the {c} block lying in the slider", f"grab the {c} block from the sliding cabinet",
-        ]
-        val[f"lift_{c}_block_drawer"] = f"take the {c} block from the drawer"
-        train[f"lift_{c}_block_drawer"] = [
-            f"pick up the {c} block in the drawer", f"lift the {c} block from the drawer",
-            f"grasp the {c} block lying in the drawer", f"take the {c} block out of the drawer",
-            f"pick the {c} block out of the drawer", f"grab the {c} block from the drawer and lift it",
-            f"lift the {c} block out of the drawer", f"get the {c} block from the drawer",
-        ]
-    return val, train
+        early[f"lift_{c}_block_drawer"] = f"grasp the {c} block in the drawer"
+        val[f"lift_{c}_block_drawer"] = f"Take the {c} block from the drawer"
+    for d in ("left", "right"):
+        train[f"move_slider_{d}"] = [t.format(d=d) for t in _SLIDER]
+        early[f"move_slider_{d}"], val[f"move_slider_{d}"] = f"slide the door to the {d}", f"push the sliding door to the {d} side"
+    train["open_drawer"] = [t.format(v="open", p="pull") for t in _DRAWER]
+    train["close_drawer"] = [t.format(v="close", p="push") for t in _DRAWER]
+    train["place_in_slider"] = _PLACE_SLIDER
+    train["place_in_drawer"] = _PLACE_DRAWER
+    train["push_into_drawer"] = [
+        "push the object into the drawer", "push the block into the drawer", "slide the object into the drawer",
+        "slide the block into the drawer", "sweep the object into the drawer", "sweep the block into the drawer",
+        "push the object that it falls into the drawer",
+    ]
+    train["stack_block"] = [
+        "stack blocks on top of each other", "stack the blocks", "stack the object on top of another object",
+        "place the block on top of another block", "place the grasped block on top of another block",
+        "put the grasped block on top of a block", "put the block on top of another block",
+        "stack the block on top of another block",
+    ]
+    train["unstack_block"] = [
+        "collapse the stacked blocks", "take off the stacked block", "unstack the blocks",
+        "go to the tower of blocks and take off the top one", "remove a block from the stack",
+        "take off the block that is on top of the other one", "remove the top block",
+    ]
+    train["turn_on_lightbulb"] = [t.format(s="on", u="up") for t in _LIGHTBULB]
+    train["turn_off_lightbulb"] = [t.format(s="off", u="down") for t in _LIGHTBULB]
+    train["turn_on_led"] = [t.format(s="on") for t in _LED]
+    train["turn_off_led"] = [t.format(s="off") for t in _LED]
+    pairs = {
+        "open_drawer": ("open the drawer", "pull the handle to open the drawer"),
+        "close_drawer": ("close the drawer", "push the handle to close the drawer"),
+        "place_in_slider": ("put the block in the sliding cabinet", "store the grasped block in the sliding cabinet"),
+        "place_in_drawer": ("put the block in the drawer", "store the grasped block in the drawer"),
+        "push_into_drawer": ("push the block into the drawer", "slide the block that it falls into the drawer"),
+        "stack_block": ("stack the blocks", "stack the grasped block"),
+        "unstack_block": ("unstack the blocks", "remove the stacked block"),
+        "turn_on_lightbulb": ("turn on the light bulb", "use the switch to turn on the light bulb"),
+        "turn_off_lightbulb": ("turn off the light bulb", "use the switch to turn off the light bulb"),
+        "turn_on_led": ("turn on the led light", "press the button to turn on the led light"),
+        "turn_off_led": ("turn off the led light", "press the button to turn off the led light"),
+    }
+    for task, (first, later) in pairs.items():
+        early[task], val[task] = first, later
+    return train, val, early
 
 
-_VAL, _TRAIN = _block_tasks()
-_VAL.update({
-    "move_slider_left": "push the sliding door to the left side",
-    "move_slider_right": "push the sliding door to the right side",
-    "open_drawer": "pull the handle to open the drawer",
-    "close_drawer": "push the handle to close the drawer",
-    "place_in_slider": "store the grasped block in the sliding cabinet",
-    "place_in_drawer": "store the grasped block in the drawer",
-    "push_into_drawer": "push the block into the drawer",
-    "stack_block": "stack the blocks on top of each other",
-    "unstack_block": "remove the stacked block",
-    "turn_on_lightbulb": "use the switch to turn on the light bulb",
-    "turn_off_lightbulb": "use the switch to turn off the light bulb",
-    "turn_on_led": "press the button to turn on the led light",
-    "turn_off_led": "press the button to turn off the led light",
-})
-_TRAIN.update({
-    "move_slider_left": ["slide the door to the left", "move the sliding door left", "push the slider to the left",
-                         "slide the cabinet door to the left side", "move the slider to the left",
-                         "open the sliding door on the left", "shift the sliding door to the left",
-                         "go slide the door left"],
-    "move_slider_right": ["slide the door to the right", "move the sliding door right", "push the slider to the right",
-                          "slide the cabinet door to the right side", "move the slider to the right",
-                          "open the sliding door on the right", "shift the sliding door to the right",
-                          "go slide the door right"],
-    "open_drawer": ["open the drawer", "pull the drawer open", "grasp the handle and open the drawer",
-                    "pull out the drawer", "open the drawer by its handle", "slide the drawer open",
-                    "go open the drawer", "pull the drawer handle"],
-    "close_drawer": ["close the drawer", "push the drawer shut", "push the drawer in", "shut the drawer",
-                     "close the drawer by pushing its handle", "slide the drawer closed", "go close the drawer",
-                     "push the drawer closed"],
-    "place_in_slider": ["put the block into the sliding cabinet", "place the block in the slider",
-                        "store the block in the cabinet", "put the grasped object into the sliding cabinet",
-                        "place the grasped block on the shelf of the cabinet", "drop the block in the sliding cabinet",
-                        "put the object you hold into the cabinet", "place the block inside the slider"],
-    "place_in_drawer": ["put the block into the drawer", "place the block in the drawer",
-                        "store the block in the drawer", "put the grasped object into the drawer",
-                        "drop the block in the drawer", "put the object you hold into the drawer",
-                        "place the grasped block inside the drawer", "leave the block in the drawer"],
-    "push_into_drawer": ["slide the block into the drawer", "push the object into the drawer",
-                         "move the block into the drawer", "put the block in the drawer from the table",
-                         "sweep the block into the drawer", "get the block into the drawer",
-                         "push a block so that it falls into the drawer", "shove the block into the open drawer"],
-    "stack_block": ["stack the blocks", "put one block on top of another", "place a block on another block",
-                    "build a tower of two blocks", "stack a block on top of another one",
-                    "put the block on top of the other block", "pile up the blocks", "place one block onto another"],
-    "unstack_block": ["take the top block off the stack", "unstack the blocks", "remove the block from the stack",
-                      "take off the stacked block", "put the top block back on the table", "take down the stacked block",
-                      "separate the stacked blocks", "lift the top block off the other one"],
-    "turn_on_lightbulb": ["turn on the light bulb", "switch on the yellow light", "move the switch to turn on the lamp",
-                          "slide the switch up to turn on the light bulb", "toggle the switch to light the bulb",
-                          "turn the yellow lamp on", "switch the light bulb on", "use the switch so the bulb lights up"],
-    "turn_off_lightbulb": ["turn off the light bulb", "switch off the yellow light",
-                           "move the switch to turn off the lamp", "slide the switch down to turn off the light bulb",
-                           "toggle the switch to darken the bulb", "turn the yellow lamp off", "switch the light bulb off",
-                           "use the switch so the bulb goes dark"],
-    "turn_on_led": ["turn on the led", "press the button to switch on the green light", "push the button",
-                    "turn the green light on", "press the button so the led lights up", "switch on the led",
-                    "push down the button to turn on the led", "toggle the button to turn the green lamp on"],
-    "turn_off_led": ["turn off the led", "press the button to switch off the green light", "push the button again",
-                     "turn the green light off", "press the button so the led goes dark", "switch off the led",
-                     "push down the button to turn off the led", "toggle the button to turn the green lamp off"],
-})
-
+_TRAIN, _VAL, _EARLY = _tables()
 TRAIN_INSTRUCTIONS: dict[str, list[str]] = {t: list(_TRAIN[t]) for t in TASK_NAMES}
 VALIDATION_INSTRUCTION: dict[str, str] = {t: _VAL[t] for t in TASK_NAMES}
+EARLIER_VALIDATION_INSTRUCTION: dict[str, str] = {t: _EARLY[t] for t in TASK_NAMES}
 
 
 def _norm(text: str) -> str:
@@ -129,7 +162,7 @@ def _norm(text: str) -> str:
 
 _LOOKUP: dict[str, str] = {}
 for _task in TASK_NAMES:
-    for _text in [VALIDATION_INSTRUCTION[_task], *TRAIN_INSTRUCTIONS[_task]]:
+    for _text in [VALIDATION_INSTRUCTION[_task], EARLIER_VALIDATION_INSTRUCTION[_task], *TRAIN_INSTRUCTIONS[_task]]:
         key = _norm(_text)
         if key in _LOOKUP and _LOOKUP[key] != _task:  # pragma: no cover - guarded by a test
             raise RuntimeError(f"instruction {_text!r} is ambiguous ({_LOOKUP[key]} / {_task})")

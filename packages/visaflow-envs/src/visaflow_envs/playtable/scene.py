@@ -143,7 +143,7 @@ def drawer_urdf(spec: SceneSpec) -> str:
     wood = tuple(min(1.0, 1.25 * c) for c in spec.desk_rgb) + (1.0,)
     w, d, fz = 2 * DRAWER_HALF_W, DRAWER_DEPTH, DRAWER_FLOOR_Z
     y0 = DESK_FRONT_Y  # front panel inner face at q = 0
-    wall_h = 0.09
+    wall_h = 0.07
     parts = [
         _box((w, d, 0.02), (0, y0 + d / 2, fz - 0.01), wood, name="floor"),
         _box((w, 0.015, wall_h + 0.03), (0, y0 - 0.0075, fz - 0.02 + (wall_h + 0.03) / 2), wood, name="front"),

@@ -14,8 +14,10 @@ DRAWER_STATES = {"closed": 0.0, "open": 0.20}
 SWITCH_STATES = {0: 0.0, 1: S.JOINT_RANGES["switch"][1]}
 BLOCK_PLACES = ("table", "slider_left", "slider_right")
 
-#: robot_obs (15,) of the neutral pose (tcp above the desk, gripper open), as PlaytableEnv resets to
-DEFAULT_ROBOT_OBS = None  # filled in below from the kinematic solution
+#: arm joints (7,) of the neutral pose: IK solution for tcp (0, -0.22, 0.72), gripper down, yaw pi/2
+NEUTRAL_JOINTS = (-0.49474, -0.62780, -0.07246, -2.42199, -0.04382, 1.79504, 0.24193)
+#: robot_obs (15,) of the neutral pose (gripper open), what PlaytableEnv.reset() starts from by default
+DEFAULT_ROBOT_OBS = np.array([0.0005, -0.2181, 0.7199, 3.1415, 0.0003, 1.5706, 0.08, *NEUTRAL_JOINTS, 1.0])
 
 
 def _check_state(state: dict) -> dict:
@@ -58,27 +60,30 @@ def scene_obs_for_symbolic_state(state: dict, scene: str, rng: np.random.Generat
     obs[3] = SWITCH_STATES[int(full["lightbulb"])]
     obs[4] = float(full["lightbulb"])
     obs[5] = float(full["led"])
-    placed: list[np.ndarray] = []
-    (x0, x1), (y0, y1) = S.TABLE_REGION
+    table = [b for b in S.BLOCKS if full[b] == "table"]
+    spots = _table_spots(len(table), rng)
     for k, b in enumerate(S.BLOCKS):
         half = S.block_half_extents(spec, b)
-        where = full[b]
-        if where == "table":
-            for _ in range(1000):
-                xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-                if all(np.linalg.norm(xy - q) > 0.13 for q in placed):
-                    break
-            else:  # pragma: no cover - the region holds three blocks easily
-                raise RuntimeError("could not place the blocks on the table without overlap")
+        if full[b] == "table":
+            xy = spots[table.index(b)]
             yaw = rng.uniform(-math.pi / 2, math.pi / 2)
             z = S.TABLE_Z + half[2]
         else:
-            xy = np.array(spec.slider_slot(where.split("_")[1])) + rng.uniform(-0.01, 0.01, size=2)
+            xy = np.array(spec.slider_slot(full[b].split("_")[1])) + rng.uniform(-0.01, 0.01, size=2)
             yaw = rng.uniform(-0.15, 0.15)
             z = S.PLANK_TOP + half[2]
-        placed.append(xy)
         obs[6 + 6 * k: 12 + 6 * k] = [xy[0], xy[1], z + 0.001, 0.0, 0.0, yaw]
     return obs
+
+
+def _table_spots(n: int, rng: np.random.Generator, min_dist: float = 0.12) -> list[np.ndarray]:
+    """n random (x, y) block positions in the table region, pairwise >= min_dist apart."""
+    (x0, x1), (y0, y1) = S.TABLE_REGION
+    for _ in range(1000):
+        spots = [np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)]) for _ in range(n)]
+        if all(np.linalg.norm(a - b) >= min_dist for i, a in enumerate(spots) for b in spots[i + 1:]):
+            return spots
+    raise RuntimeError(f"could not place {n} blocks {min_dist} m apart in the table region {S.TABLE_REGION}")
 
 
 def sample_symbolic_state(rng: np.random.Generator) -> dict:

@@ -7,13 +7,21 @@ their per-frame poses, the hand's per-frame pose and finger curl.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
 from visaflow_envs.videos import scene
-from visaflow_envs.videos.geometry import axis_angle, frame_matrix, mat_to_quat, min_jerk, quat_mul, quat_to_mat, slerp
+from visaflow_envs.videos.geometry import (
+    axis_angle,
+    frame_matrix,
+    mat_to_quat,
+    min_jerk,
+    quat_mul,
+    quat_to_mat,
+    slerp,
+)
 from visaflow_envs.videos.hand import PALM_HALF, HandStyle
 
 #: template -> planner name; the order fixes labels.json's class indices
@@ -84,7 +92,7 @@ class ObjectTrack:
     joint: np.ndarray
 
     @classmethod
-    def still(cls, spec, n: int, pos, yaw: float = 0.0, joint: float = 0.0) -> "ObjectTrack":
+    def still(cls, spec, n: int, pos, yaw: float = 0.0, joint: float = 0.0) -> ObjectTrack:
         q = axis_angle([0, 0, 1], yaw)
         return cls(spec, np.tile(np.asarray(pos, float), (n, 1)), np.tile(q, (n, 1)), np.full(n, float(joint)))
 
@@ -133,7 +141,7 @@ def _frames(n: int, fractions: list[float], rng: np.random.Generator) -> list[in
     """Phase boundaries: strictly increasing frame indices near fractions of the clip (jittered)."""
     out, last = [], 0
     for f in fractions:
-        t = int(round(f * (n - 1) + rng.uniform(-0.6, 0.6)))
+        t = round(f * (n - 1) + rng.uniform(-0.6, 0.6))
         t = min(max(t, last + 1), n - 1 - (len(fractions) - len(out) - 1))
         out.append(t)
         last = t
@@ -142,7 +150,7 @@ def _frames(n: int, fractions: list[float], rng: np.random.Generator) -> list[in
 
 def _start(contact: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Where the hand enters from: towards the actor (-y) and up from its first contact."""
-    return contact + np.array([rng.uniform(-0.06, 0.06), -rng.uniform(0.1, 0.17), rng.uniform(0.05, 0.1)])
+    return contact + np.array([rng.uniform(-0.08, 0.08), -rng.uniform(0.06, 0.12), rng.uniform(0.04, 0.08)])
 
 
 def _pick(rng: np.random.Generator, tag: str, exclude: tuple = ()) -> str:
@@ -298,11 +306,16 @@ def plan_open_close(rng, n, style, opening: bool) -> Plan:
             tilt = axis_angle([-1, 0, 0], theta / 2)
             return edge(theta) + quat_to_mat(tilt) @ offset, quat_mul(tilt, quat0)
 
+        # opening, the fingers lift the edge until the lid stands about upright and it falls open alone
+        reach = min(q1, 1.35) if opening else q0
         contact, quat = at(q0)
         hand = HandTimeline(n, _start(contact, rng), quat, 0.2)
         hand.move(0, tc, pos=contact, curl=0.45)
-        angles = q0 + (q1 - q0) * min_jerk((np.arange(n) - tc) / max(te - tc, 1))
+        angles = q0 + (reach - q0 if opening else q1 - q0) * min_jerk((np.arange(n) - tc) / max(te - tc, 1))
         hand.follow(tc, te, lambda t: at(angles[t]))
+        if opening and q1 > reach:
+            fall = min(n - 1, te + max(2, (n - te) // 2))
+            angles[te:] = reach + (q1 - reach) * min_jerk((np.arange(n - te)) / max(fall - te, 1))
         obj.joint[tc:] = angles[tc:]
     hand.move(te, n - 1, pos=hand.pos[te] + np.array([0, -0.08, 0.05]), curl=0.2)
     return Plan("Opening [something]" if opening else "Closing [something]", [name], [obj], hand)
@@ -370,8 +383,8 @@ def plan_spin(rng, n, style) -> Plan:
     obj = ObjectTrack.still(spec, n, centre, rng.uniform(-0.5, 0.5))
     yaw = rng.uniform(-0.3, 0.3)
     fwd = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
-    quat = palm_down(yaw, 0.6)
-    contact = centre + np.array([0, 0, spec.height + 0.03 * style.scale]) - fwd * 0.045 * style.scale
+    quat = palm_down(yaw, 0.4)
+    contact = centre + np.array([0, 0, spec.height + 0.025 * style.scale]) - fwd * 0.05 * style.scale
     hand = HandTimeline(n, _start(contact, rng), quat, 0.2)
     tc, te = _frames(n, [0.35, 0.55], rng)
     hand.move(0, tc, pos=contact, curl=0.45)

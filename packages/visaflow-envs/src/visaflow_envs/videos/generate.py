@@ -20,6 +20,7 @@ import json
 import os
 import tempfile
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,8 +30,8 @@ from visaflow_envs.videos import scene
 from visaflow_envs.videos.actions import PLANNERS, TEMPLATES, Plan
 from visaflow_envs.videos.hand import Hand, HandStyle
 
+#: entity ids in the masks: 1 = "hand", then 2, 3, ... = the clip's placeholders in order
 HAND_ID = 1
-#: ids of a clip's entities: 1 = "hand", then 2, 3, ... = its placeholders in order
 MAX_ATTEMPTS = 8
 FORMAT_VERSION = 1
 
@@ -92,7 +93,7 @@ def sample_script(config: GeneratorConfig, index: int, attempt: int, n_textures:
                             + [plan.hand.pos[n // 4:]])
     lo, hi = points.min(0), points.max(0)
     centre = (lo + hi) / 2
-    radius = max(0.12, 0.5 * float(np.linalg.norm(hi - lo)) + 0.05)
+    radius = max(0.14, 0.5 * float(np.linalg.norm(hi - lo)) + 0.05)
     camera = scene.Camera.sample(rng, centre, radius)
     # hand-held shake: a smooth random walk of the image, whole pixels (the background is rendered once)
     walk = np.zeros((n, 2))
@@ -113,6 +114,7 @@ def sample_script(config: GeneratorConfig, index: int, attempt: int, n_textures:
     else:
         table = texture(scene.TexturePool.KINDS)
     wall = texture(scene.TexturePool.KINDS, rng.uniform(0.45, 1.0, 3))
+    wall_y = float(centre[1] + rng.uniform(0.35, 0.7))
 
     avoid = np.concatenate([o.pos[:, :2] for o in plan.objects] + [plan.hand.pos[n // 3:, :2]])
     reach = [max(o.spec.half) for o in plan.objects]
@@ -125,7 +127,7 @@ def sample_script(config: GeneratorConfig, index: int, attempt: int, n_textures:
         for _try in range(20):
             pos = np.array([centre[0] + rng.uniform(-1.6, 1.6) * radius, centre[1] + rng.uniform(-0.8, 1.6) * radius, 0])
             gap = np.linalg.norm(avoid - pos[:2], axis=1).min()
-            if gap > max(spec.half) + max(reach) + 0.05 and all(
+            if pos[1] + max(spec.half) < wall_y and gap > max(spec.half) + max(reach) + 0.05 and all(
                 np.linalg.norm(pos[:2] - p[:2]) > max(spec.half) + max(s.half) + 0.02 for s, p, _ in distractors
             ):
                 distractors.append((spec, pos, float(rng.uniform(0, 2 * np.pi))))
@@ -137,7 +139,7 @@ def sample_script(config: GeneratorConfig, index: int, attempt: int, n_textures:
     }
     return Script(
         plan=plan, style=style, camera=camera, lighting=scene.Lighting.sample(rng), shake=shake,
-        table=table, wall=wall, wall_y=float(centre[1] + rng.uniform(0.35, 0.7)),
+        table=table, wall=wall, wall_y=wall_y,
         distractors=distractors, object_textures=object_textures,
         noise=float(rng.uniform(0, 3.0)), gain=float(rng.uniform(0.85, 1.15)), gamma=float(rng.uniform(0.85, 1.15)),
         index=index, attempt=attempt,
@@ -285,10 +287,14 @@ def _shake(frames: np.ndarray, ids: np.ndarray, shifts: np.ndarray) -> tuple[np.
 
 
 def _camera_response(frames: np.ndarray, script: Script, rng: np.random.Generator) -> np.ndarray:
-    """Exposure gain, gamma and sensor noise of a consumer camera: uint8 (T, H, W, 3) -> same."""
-    x = (frames.astype(np.float32) / 255.0) ** np.float32(script.gamma) * np.float32(script.gain)
-    x = x * 255.0 + script.noise * rng.standard_normal(frames.shape, dtype=np.float32)
-    return np.clip(x, 0, 255).astype(np.uint8)
+    """Exposure gain and gamma (a 256-entry table) plus uniform sensor noise of std `noise`: uint8 (T, H, W, 3)."""
+    lut = np.clip((np.arange(256) / 255.0) ** script.gamma * script.gain * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    x = lut[frames]
+    amplitude = round(script.noise * np.sqrt(3))
+    if amplitude == 0:
+        return x
+    noisy = x.astype(np.int16) + rng.integers(-amplitude, amplitude + 1, frames.shape, dtype=np.int8)
+    return np.clip(noisy, 0, 255).astype(np.uint8)
 
 
 def motion_report(ids: np.ndarray, names: dict[int, str], min_pixels: int = 20) -> dict[str, dict]:
@@ -363,7 +369,7 @@ def _write_clip(args: tuple[int, str]) -> dict:
     plan = script.plan
     entry = {"id": clip_id, "label": plan.label, "template": plan.template, "placeholders": list(plan.placeholders)}
     meta = {"generator": _worker.config.as_dict(), "index": index, "attempt": script.attempt, "entry": entry,
-            "frames": int(len(frames)), "motion": report}
+            "frames": len(frames), "motion": report}
     rendered = time.perf_counter()
     write_video(out / f"{clip_id}.webm", frames, fps=_worker.config.fps)
     tmp = out / f"{clip_id}.seg.npz.partial"
@@ -384,7 +390,7 @@ def _existing(out: Path, index: int, config: GeneratorConfig) -> dict | None:
     try:
         with np.load(seg) as data:
             meta = json.loads(str(data["meta"]))
-    except Exception:
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
         return None
     return meta["entry"] if meta.get("generator") == config.as_dict() else None
 
@@ -443,7 +449,7 @@ def generate_videos(out: str | os.PathLike, n: int, seed: int = 0, val_fraction:
         entries[index] = result["entry"]
 
     order = np.random.default_rng([seed, 1]).permutation(n)
-    n_val = int(round(n * val_fraction))
+    n_val = round(n * val_fraction)
     val = set(order[:n_val].tolist())
     splits = {"train": [entries[i] for i in range(n) if i not in val],
               "validation": [entries[i] for i in range(n) if i in val]}

@@ -49,14 +49,14 @@ class HandStyle:
     wrist: float = 0.25
 
     @classmethod
-    def sample(cls, rng: np.random.Generator) -> "HandStyle":
+    def sample(cls, rng: np.random.Generator) -> HandStyle:
         skin = np.clip(np.array(SKIN_TONES[rng.integers(len(SKIN_TONES))]) + rng.normal(0, 0.025, 3), 0, 1)
         return cls(
             scale=float(rng.uniform(0.9, 1.15)),
             handed=1 if rng.random() < 0.85 else -1,
             skin=tuple(float(v) for v in skin),
             sleeve=tuple(float(v) for v in rng.uniform(0.05, 0.9, 3)),
-            wrist=float(rng.uniform(0.15, 0.4)),
+            wrist=float(rng.uniform(-0.1, 0.2)),
         )
 
 
@@ -75,7 +75,7 @@ class Hand:
         half = PALM_HALF * s
         skin = [*style.skin, 1.0]
         cloth = [*style.sleeve, 1.0]
-        vis = lambda **kw: p.createVisualShape(physicsClientId=client, **kw)  # noqa: E731
+        vis = lambda **kw: p.createVisualShape(physicsClientId=client, **kw)
 
         palm = vis(shapeType=p.GEOM_BOX, halfExtents=half.tolist(), rgbaColor=skin)
         masses, shapes, positions, orientations, parents, types, axes = [], [], [], [], [], [], []

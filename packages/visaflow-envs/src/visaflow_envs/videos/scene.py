@@ -312,7 +312,7 @@ class Lighting:
     shadow: bool
 
     @classmethod
-    def sample(cls, rng: np.random.Generator) -> "Lighting":
+    def sample(cls, rng: np.random.Generator) -> Lighting:
         az, el = rng.uniform(0, 2 * np.pi), rng.uniform(0.5, 1.4)
         warm = rng.uniform(-0.15, 0.15)
         return cls(
@@ -344,12 +344,12 @@ class Camera:
     shake: float
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, target: np.ndarray, radius: float) -> "Camera":
+    def sample(cls, rng: np.random.Generator, target: np.ndarray, radius: float) -> Camera:
         fov = float(rng.uniform(40, 60))
         # far enough that a sphere of `radius` around the target fits inside the view with a margin
-        distance = radius / np.sin(np.radians(fov) / 2 * 0.8) * rng.uniform(1.0, 1.2)
+        distance = radius / np.sin(np.radians(fov) / 2 * 0.8) * rng.uniform(1.15, 1.4)
         return cls(target=np.asarray(target, float), distance=float(distance),
-                   azimuth=float(rng.uniform(-0.5, 0.5)), elevation=float(rng.uniform(0.45, 1.05)),
+                   azimuth=float(rng.uniform(-0.5, 0.5)), elevation=float(rng.uniform(0.6, 1.1)),
                    roll=float(rng.normal(0, 0.04)), fov=fov, shake=float(rng.uniform(0.0, 0.8)))
 
     def matrices(self, aspect: float) -> tuple[list, list]:

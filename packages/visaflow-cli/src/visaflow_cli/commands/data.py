@@ -1,0 +1,104 @@
+"""`visaflow data generate | pack | info`: CALVIN-format demonstrations, the packed format, a summary."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+
+def _csv(value: str | None) -> list[str] | None:
+    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
+
+
+@click.group("data")
+def data() -> None:
+    """Robot demonstrations in CALVIN's layout: record, pack, inspect."""
+
+
+@data.command("generate")
+@click.option("--env", "env_name", type=click.Choice(["playtable"]), default="playtable", show_default=True)
+@click.option("--scenes", default="A,B,C", show_default=True, help="Training scenes (comma-separated).")
+@click.option("--per-task", default=2, show_default=True, help="Demonstrations per task and training scene.")
+@click.option("--val-scenes", default="D", show_default=True, help="Validation scenes ('' for none).")
+@click.option("--val-per-task", default=1, show_default=True, help="Demonstrations per task and validation scene.")
+@click.option("--tasks", default=None, help="Only these tasks (comma-separated; default all 34).")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--noise", default=0.05, show_default=True, help="Std of the expert's arm action noise (CALVIN units).")
+@click.option("--language", default="minilm", show_default=True, help="Language encoder for ['language']['emb'] ('none': zeros).")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path))
+def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, noise, language, out) -> None:
+    """Record expert demonstrations into OUT/training (train scenes) and OUT/validation; resumable."""
+    from visaflow_envs.calvin.recording import record_split
+
+    language = None if language.lower() in ("", "none") else language
+    splits = [("training", _csv(scenes), per_task)]
+    if _csv(val_scenes):
+        splits.append(("validation", _csv(val_scenes), val_per_task))
+    for split, split_scenes, k in splits:
+        summary = record_split(out, split=split, scenes=split_scenes, per_task=k, tasks=_csv(tasks), seed=seed,
+                               noise=noise, language=language, env_name=env_name)
+        click.echo(f"{split}: {summary['episodes']} episodes, {summary['frames']} frames, "
+                   f"{summary['failed_attempts']} failed attempts re-drawn -> {summary['path']}")
+
+
+@data.command("pack")
+@click.option("--root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path), help="CALVIN dataset root.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path))
+@click.option("--split", "splits", default="training,validation", show_default=True, help="Splits to pack (missing ones are skipped).")
+@click.option("--percent", type=float, default=None, help="Keep the first K per task for this % of CALVIN (5, 10, 50, 100).")
+@click.option("--per-task", type=int, default=None, help="Keep the first K annotated windows per task.")
+@click.option("--shard-frames", default=4096, show_default=True, help="Frames per shard file.")
+def pack(root, out, splits, percent, per_task, shard_frames) -> None:
+    """Convert the annotated windows of a CALVIN dataset to shards (one safetensors file each) + index.json."""
+    from tqdm.auto import tqdm
+
+    from visaflow_core.datasets.calvin import CalvinDataset, pack_calvin, select_split
+
+    for split in _csv(splits):
+        if not (root / split).is_dir():
+            click.echo(f"{split}: not in {root}, skipped")
+            continue
+        total = len(select_split(CalvinDataset(root, split).annotations, percent=percent, per_task=per_task))
+        with tqdm(total=total, desc=f"pack {split}", unit="window", disable=None) as bar:
+            path = pack_calvin(root, out, split=split, percent=percent, per_task=per_task, shard_frames=shard_frames, progress=bar.update)
+        click.echo(f"{split}: {total} windows -> {path}")
+
+
+@data.command("info")
+@click.option("--root", required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--split", default="training", show_default=True)
+@click.option("--packed", is_flag=True, help="ROOT is `visaflow data pack` output.")
+@click.option("--percent", type=float, default=None, help="Count only the first-K-per-task split of this %.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path))
+def info(root, split, packed, percent, json_out) -> None:
+    """Annotated windows per scene and task, and the keys / shapes of the first window."""
+    from collections import Counter
+
+    from visaflow_core.datasets.calvin import CalvinDataset, PackedCalvinDataset, select_split
+
+    ds = PackedCalvinDataset(root, split) if packed else CalvinDataset(root, split)
+    anns = select_split(ds.annotations, percent=percent)
+    if not anns:
+        raise click.ClickException(f"{root}/{split} has no annotations")
+    per_scene = Counter(a.scene for a in anns)
+    tasks_per_scene = {str(s): len({a.task for a in anns if a.scene == s}) for s in per_scene}
+    clip = ds.clip(anns[0])
+    shapes = {"frames": [str(clip.frames.dtype), list(clip.frames.shape)]}
+    shapes.update({k: [str(v.dtype), list(v.shape)] for k, v in clip.extras.items()})
+    if clip.segmentation is not None:
+        shapes["segmentation"] = [str(clip.segmentation.ids.dtype), list(clip.segmentation.ids.shape)]
+    report = {"split": split, "windows": len(anns), "per_scene": {str(k): v for k, v in per_scene.items()},
+              "tasks_per_scene": tasks_per_scene, "per_task": dict(Counter(a.task for a in anns)), "first_window": shapes,
+              "entities": None if clip.segmentation is None else sorted(set(clip.segmentation.names.values()))}
+    click.echo(f"{split}: {len(anns)} annotated windows")
+    for scene, n in sorted(report["per_scene"].items()):
+        click.echo(f"  scene {scene}: {n} windows over {tasks_per_scene[scene]} tasks")
+    for key, (dtype, shape) in shapes.items():
+        click.echo(f"  {key:<12} {dtype:<8} {tuple(shape)}")
+    if json_out is not None:
+        json_out.write_text(json.dumps(report, indent=2))
+
+
+COMMANDS = [data]

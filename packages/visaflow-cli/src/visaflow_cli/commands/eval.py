@@ -1,0 +1,132 @@
+"""`visaflow eval`: CALVIN's multistep protocol on the playtable (or real calvin_env), Franka's on franka."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+
+
+def parse_options(pairs: tuple[str, ...]) -> dict[str, Any]:
+    """("key=value", ...) -> {key: value}; values are parsed as JSON when they parse, else kept as strings."""
+    options: dict[str, Any] = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise click.BadParameter(f"expected KEY=VALUE, got {pair!r}", param_hint="--option")
+        key, value = pair.split("=", 1)
+        try:
+            options[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key.strip()] = value
+    return options
+
+
+def registry_policy_factory(name: str, options: dict[str, Any]) -> Callable[[Any, int], Any]:
+    """policy_factory(env, seed) for a registered policy: the expert gets the env and a per-sequence seed;
+    other policies are built once per process (weights load once) and reset by the protocol per subtask."""
+    from visaflow_core import registry
+
+    cache: dict[str, Any] = {}
+
+    def factory(env, seed: int):
+        if name == "expert":
+            return registry.create("policy", "expert", env=env, seed=seed, **options)
+        if "policy" not in cache:
+            cache["policy"] = registry.create("policy", name, **options)
+        return cache["policy"]
+
+    return factory
+
+
+def franka_policy_factory(name: str, options: dict[str, Any], seed: int) -> Callable[[str], Any]:
+    """policy_factory(setting) as evaluate_franka expects: Franka's scripted expert or a registered policy."""
+    from visaflow_core import registry
+
+    def factory(setting: str):
+        if name == "expert":
+            from visaflow_envs.franka.expert import FrankaExpert
+
+            return FrankaExpert(seed=seed, **options)
+        return registry.create("policy", name, **options)
+
+    return factory
+
+
+def run_evaluation(
+    env_name: str,
+    scene: str,
+    policy_factory: Callable[[Any, int], Any],
+    sequences: int = 1000,
+    seed: int = 0,
+    workers: int = 1,
+    out_dir: str | Path | None = None,
+    videos: int = 3,
+    progress: bool = True,
+    render: bool = True,
+    label: str = "policy",
+    ep_len: int | None = None,
+) -> dict:
+    """Dispatch to the env's protocol -> results dict (the CLI engineer calls this with a prebuilt policy_factory).
+
+    playtable / calvin: policy_factory(env, seed) per sequence; franka: policy_factory(setting) (evaluate_franka).
+    """
+    if env_name == "franka":
+        from visaflow_envs.franka.evaluate import evaluate_franka
+
+        return evaluate_franka(policy_factory, out_dir, seed, progress)
+    from functools import partial
+
+    from visaflow_envs.calvin.evaluate import EP_LEN, evaluate_multistep
+
+    env_factory = partial(_make_env, env_name, scene)
+    return evaluate_multistep(env_factory, policy_factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
+                              videos=videos, progress=progress, ep_len=ep_len or EP_LEN, render=render, label=label)
+
+
+def _make_env(env_name: str, scene: str, render: bool = True):
+    from visaflow_core import registry
+
+    return registry.create("env", env_name, scene=scene, render=render)
+
+
+@click.command("eval")
+@click.option("--env", "env_name", type=click.Choice(["playtable", "calvin", "franka"]), default="playtable", show_default=True)
+@click.option("--scene", default="D", show_default=True, help="Evaluation scene (CALVIN ABC->D evaluates on D).")
+@click.option("--policy", "policy_name", required=True, help="Registered policy name (`visaflow plugins list`), e.g. expert.")
+@click.option("--option", "-o", "policy_options", multiple=True, metavar="KEY=VALUE", help="Policy option (JSON value), repeatable.")
+@click.option("--sequences", default=1000, show_default=True, help="Number of 5-task sequences (CALVIN: 1000).")
+@click.option("--seed", default=0, show_default=True, help="Sequence sampling / layout seed (0 = CALVIN's sequence list).")
+@click.option("--workers", default=1, show_default=True, help="Parallel Ray workers on this machine (1: in process).")
+@click.option("--videos", default=3, show_default=True, help="MP4s of the first N rollouts in RUN_DIR/videos.")
+@click.option("--ep-len", default=None, type=int, help="Steps per subtask (default CALVIN's 360).")
+@click.option("--render/--no-render", default=None, help="Render observations (default: on, off for the state-based expert).")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write the metrics JSON here.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), help="Run folder (results, table, plot, videos).")
+def eval_command(env_name, scene, policy_name, policy_options, sequences, seed, workers, videos, ep_len, render, json_out, out_dir) -> None:
+    """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs."""
+    from visaflow_envs.calvin.metrics import markdown_table
+
+    options = parse_options(policy_options)
+    if env_name == "franka":
+        factory = franka_policy_factory(policy_name, options, seed)
+    else:
+        factory = registry_policy_factory(policy_name, options)
+    render = (policy_name != "expert") if render is None else render
+    results = run_evaluation(env_name, scene, factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
+                             videos=videos, progress=True, render=render, label=policy_name, ep_len=ep_len)
+    if "success_rates" in results and "avg_len" in results:
+        click.echo(markdown_table({policy_name: results}), nl=False)
+        lo, hi = results["ci95"]["avg_len"]
+        click.echo(f"Avg. Len. {results['avg_len']:.2f} (95% CI {lo:.2f}-{hi:.2f}) over {results['sequences']} sequences")
+    if json_out is not None:
+        compact = {k: v for k, v in results.items() if k != "sequence_results"}
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(compact, indent=2))
+        click.echo(f"wrote {json_out}")
+    if out_dir is not None:
+        click.echo(f"run folder {out_dir}")
+
+
+COMMANDS = [eval_command]

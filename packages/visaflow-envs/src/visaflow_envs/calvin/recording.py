@@ -1,0 +1,249 @@
+"""Record scripted-expert demonstrations in CALVIN's on-disk layout (read back by visaflow_core.datasets.calvin).
+
+One episode per (scene, task, repetition): a CALVIN initial state is drawn (seeded) among those from which
+the task needs the fewest preparatory tasks (`sequences.plan_to`; e.g. place_in_drawer first runs
+open_drawer / lift_*), the env is reset to a random layout of it, and the noisy expert runs the
+preparatory tasks and then the task, each checked by the task oracle. The whole episode is stored
+(frames 0..T, the last one showing the result with a hold action); only the task's own part is
+language-annotated, so each split holds exactly len(scenes) x 34 x per_task annotated windows.
+
+Per frame (`episode_%07d.npz`): rgb_static uint8 (200,200,3), rgb_gripper uint8 (84,84,3), actions
+float64 (7,) absolute tcp target (xyz m, euler rad, gripper +1/-1) = obs tcp + rel * (1/50, 1/20),
+rel_actions float64 (7,) the executed relative action, robot_obs (15,), scene_obs (24,), seg_static int16
+(200,200) entity ids. Split files: ep_start_end_ids.npy, scene_info.npy, entities.json (id -> name),
+lang_annotations/auto_lang_ann.npy (['language']['ann'|'task'|'emb'] with `minilm` 384-d embeddings,
+['info']['indx'|'episodes']), recording.json (the resumable manifest).
+
+A demonstration's frames are written only once it succeeded, and the manifest and index files are then
+replaced atomically, so a crash never lists a half-written episode; rerunning skips what is done.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from visaflow_envs.calvin.sequences import TASK_NAMES, initial_states, plan_to
+
+MANIFEST = "recording.json"
+MAX_SUBTASK_STEPS = 360
+FORMAT_VERSION = 1
+
+
+class RecordingError(RuntimeError):
+    """A demonstration could not be recorded."""
+
+
+def _episode_seed(seed: int, split: str, scene: str, task: str, rep: int, attempt: int) -> int:
+    return int(np.random.SeedSequence([seed, sum(map(ord, split)), ord(scene[0]), TASK_NAMES.index(task), rep, attempt]).generate_state(1)[0])
+
+
+@functools.lru_cache(maxsize=None)
+def _start_candidates(task: str) -> tuple[tuple[dict, tuple[str, ...]], ...]:
+    for depth in range(4):  # iterative deepening: only the states with the shortest preparation
+        options = []
+        for state in initial_states():
+            plan = plan_to(state, task, max_depth=depth)
+            if plan is not None and len(plan) == depth:
+                options.append((state, tuple(plan)))
+        if options:
+            return tuple(options)
+    raise RecordingError(f"no CALVIN initial state leads to {task} within 3 preparatory tasks")
+
+
+def _start_state(task: str, rng: np.random.Generator) -> tuple[dict, list[str]]:
+    """A CALVIN initial state needing the fewest preparatory tasks for `task`, and those tasks."""
+    candidates = _start_candidates(task)
+    state, plan = candidates[int(rng.integers(len(candidates)))]
+    return dict(state), list(plan)
+
+
+def _absolute_action(robot_obs: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    from visaflow_envs.playtable.env import MAX_REL_ORN, MAX_REL_POS
+
+    pos = robot_obs[:3] + rel[:3] * MAX_REL_POS
+    euler = (robot_obs[3:6] + rel[3:6] * MAX_REL_ORN + np.pi) % (2 * np.pi) - np.pi
+    return np.concatenate([pos, euler, [1.0 if rel[6] >= 0 else -1.0]])
+
+
+def _frame(obs: dict, rel: np.ndarray) -> dict[str, np.ndarray]:
+    rel = np.clip(np.asarray(rel, dtype=np.float64), -1.0, 1.0)
+    robot_obs = np.asarray(obs["robot_obs"], dtype=np.float64)
+    return {
+        "rgb_static": obs["rgb_static"], "rgb_gripper": obs["rgb_gripper"],
+        "actions": _absolute_action(robot_obs, rel), "rel_actions": rel,
+        "robot_obs": robot_obs, "scene_obs": np.asarray(obs["scene_obs"], dtype=np.float64),
+        "seg_static": np.asarray(obs["seg_static"], dtype=np.int16),
+    }
+
+
+def record_episode(env, task: str, seed: int, noise: float) -> tuple[list[dict], int] | None:
+    """One demonstration of `task` -> (frames, first frame of the task's own part), or None if it failed."""
+    from visaflow_envs.calvin.evaluate import protocol_for
+    from visaflow_envs.experts import ExpertPolicy
+
+    rng = np.random.default_rng(seed)
+    state, prefix = _start_state(task, rng)
+    proto = protocol_for(env)
+    obs, _ = proto.reset(state, seed)
+    expert = ExpertPolicy(env=env, noise=noise, seed=seed)
+    frames: list[dict] = []
+    task_start = 0
+    for sub in [*prefix, task]:
+        if sub == task:
+            task_start = len(frames)
+        instruction = proto.instruction(sub)
+        expert.reset()
+        start_info = proto.info()
+        for _ in range(MAX_SUBTASK_STEPS):
+            action = expert.step(obs, instruction)
+            frames.append(_frame(obs, action))
+            obs, *_ = env.step(action)
+            if proto.success(start_info, proto.info(), sub):
+                break
+        else:
+            return None
+    hold = np.zeros(7)
+    hold[6] = frames[-1]["rel_actions"][6]
+    frames.append(_frame(obs, hold))
+    return frames, task_start
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _save_npy(path: Path, value) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.save(f, value, allow_pickle=True)
+
+    _atomic_write(path, write)
+
+
+class _Embedder:
+    """Instruction -> embedding via the registered `language` encoder (zeros with a warning if missing)."""
+
+    def __init__(self, name: str | None):
+        self.encoder, self.cache = None, {}
+        if name:
+            from visaflow_core import registry
+
+            try:
+                self.encoder = registry.create("language", name)
+            except Exception as exc:  # noqa: BLE001 - any failure degrades to zero embeddings, loudly
+                warnings.warn(f"language encoder {name!r} unavailable ({exc}); writing zero embeddings", stacklevel=2)
+
+    def __call__(self, texts: list[str]) -> np.ndarray:
+        if self.encoder is None:
+            return np.zeros((len(texts), 1, 384), np.float32)
+        missing = sorted({t for t in texts if t not in self.cache})
+        if missing:
+            self.cache.update(zip(missing, np.asarray(self.encoder.encode(missing), dtype=np.float32)))
+        return np.stack([self.cache[t] for t in texts])[:, None, :]
+
+
+def _write_index(split_dir: Path, manifest: dict, embed: _Embedder, entity_names: dict[int, str]) -> None:
+    episodes = manifest["episodes"]
+    ids = np.array([[e["start"], e["end"]] for e in episodes], dtype=np.int64).reshape(-1, 2)
+    _save_npy(split_dir / "ep_start_end_ids.npy", ids)
+    scenes: dict[str, list[int]] = {}
+    for e in episodes:
+        key = f"calvin_scene_{e['scene']}"
+        first, last = scenes.get(key, [e["start"], e["end"]])
+        scenes[key] = [min(first, e["start"]), max(last, e["end"])]
+    _save_npy(split_dir / "scene_info.npy", scenes)
+    anns = [e["instruction"] for e in episodes]
+    lang = {
+        "language": {"ann": anns, "task": [e["task"] for e in episodes], "emb": embed(anns) if anns else np.zeros((0, 1, 384), np.float32)},
+        "info": {"indx": [(e["ann_start"], e["end"]) for e in episodes], "episodes": []},
+    }
+    (split_dir / "lang_annotations").mkdir(exist_ok=True)
+    _save_npy(split_dir / "lang_annotations" / "auto_lang_ann.npy", lang)
+    _atomic_write(split_dir / "entities.json", lambda p: p.write_text(json.dumps({"names": {str(k): v for k, v in entity_names.items()}}, indent=1)))
+    _atomic_write(split_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
+
+
+def record_split(
+    out: str | os.PathLike,
+    split: str = "training",
+    scenes: Sequence[str] = ("A", "B", "C"),
+    per_task: int = 1,
+    tasks: Sequence[str] | None = None,
+    seed: int = 0,
+    noise: float = 0.05,
+    language: str | None = "minilm",
+    env_name: str = "playtable",
+    max_attempts: int = 6,
+    progress: bool = True,
+) -> dict:
+    """Record `per_task` demonstrations of each task in each scene into `out/<split>/` (resumable).
+
+    Returns {"split", "episodes", "frames", "failed_attempts", "path"}.
+    """
+    from tqdm.auto import tqdm
+
+    from visaflow_core import registry
+    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
+
+    tasks = list(TASK_NAMES if tasks is None else tasks)
+    unknown = sorted(set(tasks) - set(TASK_NAMES))
+    if unknown:
+        raise ValueError(f"unknown tasks {unknown}; tasks: {', '.join(TASK_NAMES)}")
+    if per_task < 1:
+        raise ValueError(f"per_task must be >= 1, got {per_task}")
+    split_dir = Path(out) / split
+    split_dir.mkdir(parents=True, exist_ok=True)
+    manifest_path = split_dir / MANIFEST
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {"version": FORMAT_VERSION, "episodes": []}
+    done = {(e["scene"], e["task"], e["rep"]) for e in manifest["episodes"]}
+    next_frame = max((e["end"] + 1 for e in manifest["episodes"]), default=0)
+    todo = [(sc, t, k) for sc in scenes for t in tasks for k in range(per_task) if (sc, t, k) not in done]
+    embed = _Embedder(language)
+    failed = 0
+    bar = tqdm(total=len(todo), desc=f"record {split}", unit="demo", disable=None if progress else True)
+    env, env_scene = None, None
+    try:
+        for scene, task, rep in todo:
+            if env_scene != scene:
+                if env is not None:
+                    env.close()
+                env, env_scene = registry.create("env", env_name, scene=scene, render=True), scene
+            for attempt in range(max_attempts):
+                ep_seed = _episode_seed(seed, split, scene, task, rep, attempt)
+                result = record_episode(env, task, ep_seed, noise)
+                if result is not None:
+                    break
+                failed += 1
+            else:
+                raise RecordingError(f"the expert failed {task} in scene {scene} {max_attempts} times (rep {rep}); lower --noise")
+            frames, task_start = result
+            for i, fr in enumerate(frames):
+                np.savez_compressed(split_dir / f"episode_{next_frame + i:07d}.npz", **fr)
+            rng = np.random.default_rng(ep_seed)
+            paraphrases = TRAIN_INSTRUCTIONS[task]
+            manifest["episodes"].append({
+                "scene": scene, "task": task, "rep": rep, "seed": ep_seed, "start": next_frame,
+                "end": next_frame + len(frames) - 1, "ann_start": next_frame + task_start,
+                "instruction": paraphrases[int(rng.integers(len(paraphrases)))],
+            })
+            next_frame += len(frames)
+            _write_index(split_dir, manifest, embed, env.entity_names)
+            bar.update(1)
+        if not todo:
+            names = registry.create("env", env_name, scene=scenes[0], render=False)
+            _write_index(split_dir, manifest, embed, names.entity_names)
+            names.close()
+    finally:
+        bar.close()
+        if env is not None:
+            env.close()
+    return {"split": split, "episodes": len(manifest["episodes"]), "frames": next_frame, "failed_attempts": failed, "path": str(split_dir)}
