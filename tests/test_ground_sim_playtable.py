@@ -59,6 +59,14 @@ def test_every_playtable_instruction_names_entities_the_env_renders(frame):
             assert entity_ids(seg, phrase), f"{phrase!r} (from {text!r}) is not a playtable entity name"
 
 
+def test_franka_instructions_name_franka_entities():
+    franka = pytest.importorskip("visaflow_envs.franka")
+    seg = EntitySegmentation(np.zeros((4, 4), np.int16), franka.ENTITY_NAMES)
+    for text in franka.INSTRUCTIONS.values():
+        phrases = entities(text, "robot")
+        assert len(phrases) >= 2 and all(entity_ids(seg, p) for p in phrases), (text, phrases)
+
+
 def test_cli_ground_on_a_playtable_frame(frame, tmp_path):
     from click.testing import CliRunner
     from PIL import Image

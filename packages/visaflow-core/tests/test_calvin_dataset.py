@@ -21,7 +21,8 @@ TASKS = ["open_drawer", "turn_on_led", "lift_red_block_table"]
 
 
 def _write_split(split_dir, n_frames=60, windows=((0, 9), (5, 14), (20, 29), (30, 41), (42, 50), (51, 59)), seg=True):
-    """Real CALVIN layout: per-frame npz, ep_start_end_ids.npy, lang_annotations/auto_lang_ann.npy (pickled dict)."""
+    """Real CALVIN layout: per-frame npz, ep_start_end_ids.npy, lang_annotations/auto_lang_ann.npy (pickled dict);
+    seg=True adds visaflow's sidecars (seg_static per frame, entities.json) and scene_info.npy."""
     rng = np.random.default_rng(0)
     split_dir.mkdir(parents=True)
     for i in range(n_frames):
@@ -44,8 +45,8 @@ def _write_split(split_dir, n_frames=60, windows=((0, 9), (5, 14), (20, 29), (30
     }
     (split_dir / "lang_annotations").mkdir()
     np.save(split_dir / "lang_annotations" / "auto_lang_ann.npy", lang, allow_pickle=True)
-    np.save(split_dir / "scene_info.npy", {"calvin_scene_A": [0, 29], "calvin_scene_B": [30, n_frames - 1]}, allow_pickle=True)
     if seg:
+        np.save(split_dir / "scene_info.npy", {"calvin_scene_A": [0, 29], "calvin_scene_B": [30, n_frames - 1]}, allow_pickle=True)
         (split_dir / "entities.json").write_text(json.dumps({"names": {"1": "gripper", "2": "red block", "3": "table"}}))
     return lang
 

@@ -45,6 +45,12 @@ def scene(t: int = 6, size: int = 64, seed: int = 0) -> tuple[np.ndarray, np.nda
 
 
 @pytest.fixture
+def scene_fn():
+    """scene(t, size, seed) -> frames uint8 (T, H, W, 3), ids int16 (T, H, W) with the NAMES layout."""
+    return scene
+
+
+@pytest.fixture
 def make_clip():
     def _make(clip_id: str = "c0", t: int = 6, instruction: str = "lift the red block", seed: int = 0, **kw) -> Clip:
         frames, ids = scene(t, seed=seed)

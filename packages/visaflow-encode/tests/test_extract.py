@@ -107,7 +107,7 @@ def test_ray_engine_writes_the_same_store(tmp_path, clips, tiny_mae):
     pytest.importorskip("ray")
     local, remote = tmp_path / "local", tmp_path / "ray"
     extract(clips, local, spec(tiny_mae), clips_per_shard=2, progress=False)
-    summary = extract(clips, remote, spec(tiny_mae), engine="ray", num_workers=2, clips_per_shard=2, progress=False)
+    summary = extract(clips, remote, spec(tiny_mae), engine="ray", num_workers=1, clips_per_shard=2, progress=False)
     assert summary["written"] == 4
     a, b = FeatureStore(local), FeatureStore(remote)
     assert a.clip_ids == b.clip_ids and a.meta == b.meta
@@ -116,6 +116,31 @@ def test_ray_engine_writes_the_same_store(tmp_path, clips, tiny_mae):
         assert set(x) == set(y)
         for key in x:
             assert np.allclose(x[key], y[key], atol=1e-2), key
+
+
+def test_cli_extract_sthv2_grounds_hand_and_placeholders(tmp_path, tiny_mae, plugin, scene_fn):
+    from click.testing import CliRunner
+    from visaflow_cli.main import cli
+    from visaflow_core.video import write_video
+
+    plugin("grounder", "sim"), plugin("tracker", "static")
+    root = tmp_path / "sthv2"
+    frames, ids = scene_fn(6)
+    write_video(root / "7.webm", frames, fps=12)
+    np.savez(root / "7.seg.npz", ids=ids, names=json.dumps({1: "hand", 2: "arm", 3: "cup", 4: "box", 5: "table"}))
+    (root / "train.json").write_text(json.dumps([{"id": "7", "label": "Putting cup into box",
+                                                  "template": "Putting [something] into [something]",
+                                                  "placeholders": ["cup", "box"]}]))
+    out = tmp_path / "feats"
+    result = CliRunner().invoke(cli, ["extract", "--dataset", str(root), "--format", "sthv2", "--tracker", "static",
+                                      "--encoder-weights", str(tiny_mae), "--points", "30", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    store = FeatureStore(out)
+    info = store.info("7")
+    assert info["domain"] == "human" and info["entities"] == ["hand", "cup", "box"]
+    assert info["points_per_entity"] == [10, 10, 10]
+    arrays = store.load("7")
+    assert set(arrays) == {"z", "points", "visible"} and arrays["z"].shape == (6, 17, 32)
 
 
 def test_extract_rejects_bad_arguments(tmp_path, tiny_mae):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from visaflow_core import EntitySegmentation
 from visaflow_envs.franka import ENTITY_NAMES, FrankaEnv
 from visaflow_envs.franka.tasks import initial_scenes
@@ -25,9 +24,20 @@ def test_observation_shapes_and_dtypes(env):
     assert obs["robot_obs"].shape == (15,) and obs["scene_obs"].shape == (24,)
     assert np.all(obs["scene_obs"][14:] == 0)
     # pointing down from home, fingers open, last action "open"
-    assert abs(abs(obs["robot_obs"][3]) - np.pi) < 0.05 and obs["robot_obs"][6] > 0.07 and obs["robot_obs"][14] == 1.0
+    assert (
+        abs(abs(obs["robot_obs"][3]) - np.pi) < 0.05
+        and obs["robot_obs"][6] > 0.07
+        and obs["robot_obs"][14] == 1.0
+    )
     assert obs["rgb_static"].std() > 10 and obs["rgb_gripper"].std() > 5
-    assert set(info) >= {"robot_obs", "scene_obs", "container_pos", "eggplant_pos", "target_xy", "eggplant_grasped"}
+    assert set(info) >= {
+        "robot_obs",
+        "scene_obs",
+        "container_pos",
+        "eggplant_pos",
+        "target_xy",
+        "eggplant_grasped",
+    }
 
 
 def test_segmentation_names_the_entities(env):
@@ -90,8 +100,10 @@ def test_same_seed_and_actions_give_the_same_rollout(env):
 
 def test_scene_obs_round_trips(env):
     scene = initial_scenes("pick_eggplant")[5]
-    obs, info = env.reset(scene_obs=scene, options={"task": "pick_eggplant"})
-    np.testing.assert_allclose(obs["scene_obs"][[0, 1, 5, 6, 7, 12, 13]], scene[[0, 1, 5, 6, 7, 12, 13]], atol=2e-3)
+    obs, _ = env.reset(scene_obs=scene, options={"task": "pick_eggplant"})
+    np.testing.assert_allclose(
+        obs["scene_obs"][[0, 1, 5, 6, 7, 12, 13]], scene[[0, 1, 5, 6, 7, 12, 13]], atol=2e-3
+    )
     assert env.task == "pick_eggplant"
     robot = obs["robot_obs"].copy()
     robot[7] += 0.2  # turn the base joint: the TCP swings to +y

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from visaflow_core import Policy
 from visaflow_envs.franka import INSTRUCTIONS, SEQUENCE_NAME, TASKS, FrankaEnv, task_success
 from visaflow_envs.franka.check import expert_check, run_sequence, run_subtask
@@ -55,7 +54,9 @@ def test_pick_eggplant_success_check(env):
     inside = _info(env, container, eggplant_xyz=(TARGET_XY[0] + 0.02, TARGET_XY[1], 0.05))
     assert not eggplant_in_container(outside) and eggplant_in_container(inside)
     assert inside["eggplant_pos"][2] < 0.05  # it fell onto the tray's floor
-    assert task_success("pick_eggplant", outside, inside) and not task_success("pick_eggplant", inside, inside)
+    assert task_success("pick_eggplant", outside, inside) and not task_success(
+        "pick_eggplant", inside, inside
+    )
     held = dict(inside, eggplant_grasped=True)
     hovering = dict(inside, eggplant_pos=inside["eggplant_pos"] + np.array([0, 0, 0.1]))
     beside = dict(inside, eggplant_pos=inside["eggplant_pos"] + np.array([0, 0.12, 0]))
@@ -129,10 +130,16 @@ def test_evaluation_writes_json_and_chart(tmp_path):
             return np.array([0, 0, 0, 0, 0, 0, 1.0], dtype=np.float32)
 
     settings = []
-    results = evaluate_franka(lambda s: settings.append(s) or Still(), tmp_path, horizon=3, progress=False, render=False)
+    results = evaluate_franka(
+        lambda s: settings.append(s) or Still(), tmp_path, horizon=3, progress=False, render=False
+    )
     assert settings == [*TASKS, SEQUENCE_NAME]
     assert results["move_container"]["success"] == [False] * 12 and results["pick_eggplant"]["rate"] == 0.0
     seq = results[SEQUENCE_NAME]
-    assert seq["sequence"]["rate"] == 0.0 and seq["product"] == 0.0 and len(seq["subtasks"]["pick_eggplant"]["success"]) == 12
+    assert (
+        seq["sequence"]["rate"] == 0.0
+        and seq["product"] == 0.0
+        and len(seq["subtasks"]["pick_eggplant"]["success"]) == 12
+    )
     assert json.loads((tmp_path / "franka_results.json").read_text()) == results
     assert (tmp_path / "franka_results.png").read_bytes()[:4] == b"\x89PNG"

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 
 import pytest
-
 from visaflow_envs import rendering
 
 

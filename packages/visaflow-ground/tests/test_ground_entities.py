@@ -63,6 +63,11 @@ def test_order_manipulator_alternatives_and_no_object():
     assert entities("", "human") == ["hand"]
 
 
+def test_franka_instructions():
+    assert entities("move the container to the target region") == ["gripper", "container", "target region"]
+    assert entities("pick up the eggplant and put it in the container") == ["gripper", "eggplant", "container"]
+
+
 def test_sthv2_placeholders():
     entry = {"id": "41775", "label": "Moving part of drawer", "template": "Moving part of [something]", "placeholders": ["drawer"]}
     assert sthv2_entities(entry) == ["hand", "drawer"]

@@ -113,6 +113,8 @@ def test_gdino_empty_result_and_batch(gdino, images):
         gdino.box_threshold = 0.35
     batch = gdino.ground_batch([image, image[:, ::-1].copy()], PHRASES)
     assert batch[0] == gdino.ground(image, PHRASES)
+    assert gdino.ground_batch([], PHRASES) == []
+    assert gdino.ground(image, [" gripper "]) == gdino.ground(image, ["gripper"])
     mixed = gdino.ground_batch(list(images), PHRASES)
     assert len(mixed) == 2
     _check_detections(mixed[1], images[1], PHRASES)
@@ -162,6 +164,8 @@ def test_hf_gdino(hf_gdino_dir, images):
     np.testing.assert_allclose(np.sort(ours, 0), np.sort(ref["boxes"].clamp(min=0).numpy().clip(max=[160, 120, 160, 120]), 0), atol=1e-3)
     batch = grounder.ground_batch([image, image], PHRASES)
     assert batch[0] == batch[1] == dets
+    mixed = grounder.ground_batch(list(images), PHRASES)  # padded together, boxes per frame
+    _check_detections(mixed[1], images[1], PHRASES)
     grounder.box_threshold = 1.0
     assert grounder.ground(image, PHRASES) == [] and grounder.last_missing == PHRASES
 

@@ -37,7 +37,7 @@ def test_registry_names():
 def test_sim_grounder_boxes_and_missing(scene, caplog):
     image, seg = scene
     grounder = registry.create("grounder", "sim")
-    with caplog.at_level(logging.WARNING, logger="visaflow_ground"):
+    with caplog.at_level(logging.INFO, logger="visaflow_ground"):
         dets = grounder.ground(image, ["gripper", "red block", "pink block"], segmentation=seg)
     assert dets == [Detection((10, 2, 20, 10), 1.0, "gripper"), Detection((30, 20, 36, 25), 1.0, "red block")]
     assert grounder.last_missing == ["pink block"]
@@ -60,6 +60,9 @@ def test_sim_segmenter_by_phrase_and_by_overlap(scene):
     masks = segmenter.segment(image, np.array([[28, 18, 38, 27]], np.float32), segmentation=seg)
     np.testing.assert_array_equal(masks[0], seg.ids == 3)
     assert segmenter.segment(image, np.zeros((0, 4)), segmentation=seg).shape == (0, 40, 60)
+    clipped = registry.create("segmenter", "sim", clip_to_box=True).segment(
+        image, np.array([[10, 2, 20, 6]], np.float32), segmentation=seg, phrases=["gripper"])
+    np.testing.assert_array_equal(clipped[0], seg.ids == 1)
 
 
 def test_box_segmenter_and_box_masks(scene):

@@ -16,7 +16,7 @@ def test_torchrun_two_processes_on_cpu(tmp_path, human_store, tiny_minilm_dir):
            "-m", "visaflow_policy.trainer", "pretrain", "--store", str(human_store), "--out", str(out),
            "--max-steps", "6", "--batch-size", "8", "--checkpoint-every", "3", "--language-weights", str(tiny_minilm_dir)]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     info = json.loads((out / "run.json").read_text())
     assert info["world_size"] == 2 and info["steps"] == 6

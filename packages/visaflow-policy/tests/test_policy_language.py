@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from visaflow_core import WeightsNotFoundError, registry
 
 
@@ -31,7 +30,7 @@ def _tiny_clip(path):
         vocab.setdefault(ch + "</w>", len(vocab))
     for w in words:
         vocab.setdefault(w + "</w>", len(vocab))
-    (path / "vocab.json").write_text(json.dumps(vocab))
+    path.mkdir()
     merges, seen = ["#version: 0.2"], set()
     for w in words:  # merge each word left to right: o p -> op, op e -> ope, ...
         parts = list(w[:-1]) + [w[-1] + "</w>"]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from visaflow_policy import VisaFlowConfig, VisaFlowPolicy
 from visaflow_policy.geometry import ee_to_world_action, euler_to_matrix, matrix_to_euler, world_to_ee_actions
 from visaflow_policy.modeling import pool_obs_targets

@@ -7,13 +7,12 @@ import json
 import pytest
 import torch
 from safetensors.torch import load_file
-
 from visaflow_policy import NonFiniteLossError, TrainConfig, finetune, pretrain
 from visaflow_policy.datasets import WindowDataset, open_stores
 
 
 def _train(stage, **overrides):
-    base = dict(batch_size=16, warmup_epochs=0.5, progress_bar=False, log_every=5, eval_windows=96)
+    base = {"batch_size": 16, "warmup_epochs": 0.5, "progress_bar": False, "log_every": 5, "eval_windows": 96}
     return TrainConfig.for_stage(stage, **{**base, **overrides})
 
 
@@ -43,7 +42,7 @@ def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store
 
 def test_killed_and_resumed_run_matches_uninterrupted(tmp_path, robot_store, tiny_config, tiny_language):
     cfg = tiny_config.replace(dropout=0.1)  # dropout and CVAE sampling both draw from the RNG
-    kw = dict(max_steps=16, checkpoint_every=100, eval_windows=8)
+    kw = {"max_steps": 16, "checkpoint_every": 100, "eval_windows": 8}
     full = finetune(robot_store, tmp_path / "full", config=cfg, language=tiny_language, train=_train("finetune", **kw))
     assert full["steps_per_epoch"] == 12  # 8 clips x 24 windows / 16: the stop below is mid-epoch 0
     stopped = finetune(robot_store, tmp_path / "resumed", config=cfg, language=tiny_language,

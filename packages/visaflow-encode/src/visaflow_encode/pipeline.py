@@ -213,6 +213,30 @@ class FlowPipeline:
         info["visible_fraction"] = float(tracks.visible.mean()) if tracks.visible.size else 0.0
         return {"z": z, "points": tracks.points, "visible": tracks.visible}, info
 
+    def timings(self, clip: Clip, repeats: int = 3) -> dict[str, float]:
+        """Seconds per stage on `clip` (best of `repeats`) and the overhead of the full pipeline over
+        encoding the raw frames: overhead = (ground + track + mask + modulate + encode) / encode(raw) - 1."""
+        import time
+
+        def best(fn):
+            times, out = [], None
+            for _ in range(repeats):
+                start = time.perf_counter()
+                out = fn()
+                times.append(time.perf_counter() - start)
+            return min(times), out
+
+        frames = clip.frames
+        t_ground, (queries, _) = best(lambda: self.queries(frames[0], clip.instruction, clip.domain, clip.segmentation))
+        t_track, tracks = best(lambda: self.tracker.track(frames, queries))
+        t_mask, m = best(lambda: amplification_mask(tracks.points, tracks.visible, frames.shape[1:3], self.radius))
+        t_mod, modulated = best(lambda: modulate(frames, m, self.alpha))
+        t_enc, _ = best(lambda: self.encoder.encode(modulated))
+        t_raw, _ = best(lambda: self.encoder.encode(frames))
+        total = t_ground + t_track + t_mask + t_mod + t_enc
+        return {"ground_s": t_ground, "track_s": t_track, "mask_s": t_mask, "modulate_s": t_mod, "encode_s": t_enc,
+                "encode_raw_s": t_raw, "total_s": total, "overhead": total / t_raw - 1.0}
+
     def config(self) -> dict[str, Any]:
         """The settings that change z (stored as feature-store meta)."""
         return {"radius": self.radius, "alpha": self.alpha, "num_points": self.num_points,

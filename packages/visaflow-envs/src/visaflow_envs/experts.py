@@ -292,8 +292,7 @@ class ExpertPolicy:
                 phases = self._pick(name, 0.10)
             if task == "place_in_slider":
                 def where(st):
-                    side = self._free_slot(st)
-                    x, y = spec.slider_slot(side)
+                    x, y = self._free_slider_spot(st)
                     held = self._held_block(st)
                     hz = st["blocks"][held]["half"][2] if held else 0.0225
                     return np.array([x, y, S.PLANK_TOP + hz + 0.012]), NEUTRAL_YAW
@@ -335,12 +334,13 @@ class ExpertPolicy:
         """Gripper yaw (fingers opening along x, hand clear of the drawer walls) closest to the current one."""
         return float(min((NEUTRAL_YAW + k * math.pi for k in range(-2, 3)), key=lambda g: abs(_wrap(g - s["yaw"]))))
 
-    def _free_slot(self, s: dict) -> str:
+    def _free_slider_spot(self, s: dict) -> tuple[float, float]:
+        """(x, y) on the shelf: a free slot (left, then right), else the gap between the two slots."""
         for side in ("left", "right"):
             x, y = self.spec.slider_slot(side)
             if all(np.linalg.norm(b["pos"][:2] - (x, y)) > 0.07 or self._held(s, n) for n, b in s["blocks"].items()):
-                return side
-        return "left"
+                return x, y
+        return self.spec.slider_x, self.spec.slider_slot("left")[1]
 
     def _free_table_spot(self, s: dict, exclude: str) -> np.ndarray:
         (x0, x1), (y0, y1) = S.TABLE_REGION

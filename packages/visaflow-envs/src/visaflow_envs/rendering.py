@@ -30,7 +30,14 @@ def probe(backend: str, timeout: float = 60.0) -> tuple[bool, str]:
     """Render an 8x8 image with `backend` in a fresh interpreter -> (works, last line of its stderr)."""
     env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
     try:
-        proc = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(
+            [sys.executable, "-c", _PROBE],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            check=False,
+        )
     except subprocess.TimeoutExpired:
         return False, f"timed out after {timeout:.0f} s"
     lines = proc.stderr.strip().splitlines()

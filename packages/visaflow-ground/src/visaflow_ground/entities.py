@@ -3,7 +3,7 @@
 Entity names follow the shared visaflow vocabulary, so the `sim` grounder finds them in the renderer's
 segmentation: "gripper" / "robot arm" / "hand" for manipulators and CALVIN's objects "red block",
 "blue block", "pink block", "block" (any block), "drawer", "drawer handle", "slider", "button", "led",
-"switch", "lightbulb". Support surfaces ("table") are never returned: they are background.
+"switch", "lightbulb", and the Franka scene's "container", "eggplant", "target region". Support surfaces ("table") are never returned: they are background.
 """
 
 from __future__ import annotations
@@ -28,6 +28,10 @@ _VOCABULARY: tuple[tuple[str, str], ...] = (
     (r"(?:led light|led lamp|led|green light|green lamp)", "led"),
     (r"button", "button"),
     (r"(?:tower of blocks|stacked blocks?|top block|blocks?|cubes?|grasped object|object)", "block"),
+    # the MuJoCo Franka scene (envs `franka`)
+    (r"(?:container|bowl|basket)s?", "container"),
+    (r"(?:eggplant|aubergine)s?", "eggplant"),
+    (r"(?:target region|target area|target)", "target region"),
 )
 _PATTERNS = tuple((re.compile(rf"\b{p}\b"), name) for p, name in _VOCABULARY)
 _ARTICLE = re.compile(r"^(?:a|an|the|some|one|two|few|several)\s+")

@@ -52,6 +52,7 @@ class _BatchGrounder:
 
     def ground(self, image: np.ndarray, phrases: list[str], **context: Any) -> list[Detection]:
         """image uint8 (H, W, 3) -> detections (pixel xyxy), at most max_per_phrase per phrase, best first."""
+        phrases = check_phrases(phrases)
         return record_missing(self, self.ground_batch([image], phrases)[0], phrases)
 
 
@@ -90,6 +91,7 @@ class HFGroundingDinoGrounder(_BatchGrounder):
 
     def ground_batch(self, images: Sequence[np.ndarray], phrases: list[str]) -> list[list[Detection]]:
         """B images uint8 (H, W, 3) -> per image, detections in its pixel xyxy."""
+        phrases = check_phrases(phrases)
         if not images:
             return []
         probs, boxes, spans = self.raw(images, phrases)
@@ -139,6 +141,7 @@ class Owlv2Grounder(_BatchGrounder):
 
     def ground_batch(self, images: Sequence[np.ndarray], phrases: list[str]) -> list[list[Detection]]:
         """B images uint8 (H, W, 3) -> per image, detections in its pixel xyxy."""
+        phrases = check_phrases(phrases)
         if not images:
             return []
         scores, boxes = self.raw(images, phrases)

@@ -2,7 +2,7 @@
 
 `Grounder.ground()` returns `list[Detection]` (the contract); an entity with no detection is not an
 error. Every visaflow-ground grounder records the phrases it could not find in `grounder.last_missing`
-after each call, and `missing_phrases(detections, phrases)` computes the same for any grounder.
+after each call (and logs it at INFO), and `missing_phrases(detections, phrases)` computes the same for any grounder.
 `ground_and_segment` bundles detections, masks and the warnings in a `GroundingResult`; callers decide
 what to do with missing entities (the flow pipeline falls back to the rest, or to a whole-image grid).
 """
@@ -36,12 +36,12 @@ def missing_warning(missing: Sequence[str], grounder: str) -> str:
 
 
 def record_missing(grounder: Any, detections: list[Detection], phrases: Sequence[str]) -> list[Detection]:
-    """Set `grounder.last_missing` / `last_warnings`, log a warning when something is missing, return detections."""
+    """Set `grounder.last_missing` / `last_warnings` (also logged at INFO on `visaflow_ground`), return detections."""
     missing = missing_phrases(detections, phrases)
     grounder.last_missing = missing
     grounder.last_warnings = [missing_warning(missing, type(grounder).__name__)] if missing else []
     for w in grounder.last_warnings:
-        log.warning(w)
+        log.info(w)
     return detections
 
 

@@ -50,7 +50,7 @@ class VisaFlowAgent:
 
     @classmethod
     def from_pretrained(cls, run_dir: str | os.PathLike, featurizer: Any = None, language: Any = None,
-                        **options: Any) -> "VisaFlowAgent":
+                        **options: Any) -> VisaFlowAgent:
         """Load `run_dir` (a finished run folder or a `checkpoints/STEP` folder)."""
         return cls(run_dir, featurizer, language=language, **options)
 

@@ -79,14 +79,14 @@ class VisaFlowConfig:
         """lang, state, CLS, resampled latents, [ACT], [OBS] x fwd_n, [PROG]."""
         return 3 + self.resampler_latents + 1 + self.fwd_n + 1
 
-    def replace(self, **changes: Any) -> "VisaFlowConfig":
+    def replace(self, **changes: Any) -> VisaFlowConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "VisaFlowConfig":
+    def from_dict(cls, data: dict[str, Any]) -> VisaFlowConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -100,7 +100,7 @@ class VisaFlowConfig:
         return path
 
     @classmethod
-    def load(cls, directory: str | os.PathLike) -> "VisaFlowConfig":
+    def load(cls, directory: str | os.PathLike) -> VisaFlowConfig:
         path = Path(directory) / CONFIG_NAME
         if not path.is_file():
             raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a VisaFlowPolicy checkpoint folder")
@@ -109,7 +109,7 @@ class VisaFlowConfig:
         return cls.from_dict(data)
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "VisaFlowConfig":
+    def preset(cls, name: str, **overrides: Any) -> VisaFlowConfig:
         """`tiny` or `gr1`, with field overrides."""
         if name not in PRESETS:
             raise ValueError(f"unknown VisaFlowConfig preset {name!r}; presets: {', '.join(PRESETS)}")
@@ -118,9 +118,9 @@ class VisaFlowConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {},
-    "gr1": dict(
-        hidden=384, layers=12, heads=12, history=10, dropout=0.1,
-        resampler_depth=3, resampler_heads=4, resampler_dim_head=128, resampler_latents=9,
-        chunk=5, fwd_n=3, obs_grid=3, cvae_latent=32, cvae_dim=128, cvae_layers=4, cvae_heads=4,
-    ),
+    "gr1": {
+        "hidden": 384, "layers": 12, "heads": 12, "history": 10, "dropout": 0.1,
+        "resampler_depth": 3, "resampler_heads": 4, "resampler_dim_head": 128, "resampler_latents": 9,
+        "chunk": 5, "fwd_n": 3, "obs_grid": 3, "cvae_latent": 32, "cvae_dim": 128, "cvae_layers": 4, "cvae_heads": 4,
+    },
 }

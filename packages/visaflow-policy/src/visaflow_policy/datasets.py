@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,14 +41,15 @@ def open_stores(store_dirs: str | os.PathLike | Sequence[str | os.PathLike]):
 
 
 def z_shape(stores) -> tuple[int, int]:
-    """(n_tokens, D) shared by every store (from the meta, else the first clip); errors on a mismatch."""
+    """(n_tokens, D) shared by every store (meta n_tokens + D or dim, else the first clip); errors on a mismatch."""
     shapes = {}
     for store in stores:
         if not len(store):
             raise ValueError(f"feature store {store.root} holds no clips")
         meta = store.meta
-        if "n_tokens" in meta and "D" in meta:
-            shapes[str(store.root)] = (int(meta["n_tokens"]), int(meta["D"]))
+        dim = meta.get("D", meta.get("dim"))
+        if meta.get("n_tokens") and dim:
+            shapes[str(store.root)] = (int(meta["n_tokens"]), int(dim))
         else:
             z = store.load(store.clip_ids[0], keys=["z"])["z"]
             shapes[str(store.root)] = tuple(int(s) for s in z.shape[1:])
@@ -114,7 +116,7 @@ class WindowDataset(torch.utils.data.Dataset):
         if c in self._cache:
             self._cache.move_to_end(c)
             return self._cache[c]
-        store, cid, info = self.clips[c]
+        store, cid, _ = self.clips[c]
         keys = ["z"] if self.stage == "pretrain" else None
         arrays = store.load(cid, keys=keys)
         z = torch.from_numpy(np.ascontiguousarray(arrays["z"], dtype=np.float32))

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -164,7 +165,7 @@ class VisaFlowPolicy(nn.Module):
 
     def attention_mask(self, valid: torch.Tensor, state_valid: torch.Tensor) -> torch.Tensor:
         """valid bool (B, h) steps present, state_valid bool (B,) -> mask bool (B, 1, L, L), True = attend."""
-        b, steps = valid.shape
+        steps = valid.shape[1]
         n = steps * self.config.tokens_per_step
         time, query, state = (v[:n].to(valid.device) for v in self._layout.values())
         allowed = (~query)[None, :] & (time[None, :] <= time[:, None])
@@ -266,7 +267,7 @@ class VisaFlowPolicy(nn.Module):
         return directory
 
     @classmethod
-    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> "VisaFlowPolicy":
+    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> VisaFlowPolicy:
         """Load a folder written by `save_pretrained`."""
         from safetensors.torch import load_file
 

@@ -26,7 +26,7 @@ class PerceiverAttention(nn.Module):
         b, n_lat = latents.shape[:2]
         q = self.to_q(latents)
         k, v = self.to_kv(torch.cat([x, latents], dim=1)).chunk(2, dim=-1)
-        split = lambda t: t.view(b, t.shape[1], self.heads, self.dim_head).transpose(1, 2)  # noqa: E731
+        split = lambda t: t.view(b, t.shape[1], self.heads, self.dim_head).transpose(1, 2)
         out = F.scaled_dot_product_attention(split(q), split(k), split(v))
         return self.to_out(out.transpose(1, 2).reshape(b, n_lat, -1))
 

@@ -22,9 +22,10 @@ import random
 import shutil
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -68,7 +69,7 @@ class TrainConfig:
     loss: LossWeights = field(default_factory=LossWeights)
 
     @classmethod
-    def for_stage(cls, stage: str, **overrides: Any) -> "TrainConfig":
+    def for_stage(cls, stage: str, **overrides: Any) -> TrainConfig:
         """GR-MG defaults: stage 1 (video, forward prediction only) lr 3.6e-4; stage 2 lr 1e-3."""
         base = {"pretrain": {"lr": 3.6e-4}, "finetune": {"lr": 1e-3}}
         if stage not in base:
@@ -84,7 +85,7 @@ class TrainConfig:
 class _Dist:
     rank: int = 0
     world: int = 1
-    device: torch.device = torch.device("cpu")
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
     @property
     def main(self) -> bool:

@@ -23,7 +23,8 @@ def parse_options(pairs: tuple[str, ...], flag: str) -> dict[str, Any]:
     return out
 
 
-def iter_dataset(dataset: Path, fmt: str, split: str, percent: float | None):
+def iter_dataset(dataset: Path, fmt: str, split: str, percent: float | None, stride: int = 1,
+                 max_frames: int | None = None, size: int | None = None):
     """(clips iterator, count) of a CALVIN-format or Something-Something-V2-format dataset folder."""
     if fmt == "calvin":
         from visaflow_core.datasets.calvin import CalvinDataset, select_split
@@ -35,8 +36,8 @@ def iter_dataset(dataset: Path, fmt: str, split: str, percent: float | None):
 
     if percent is not None:
         raise click.BadParameter("--percent applies to --format calvin only", param_hint="--percent")
-    ds = SthV2Dataset(dataset, split)
-    return ds.iter_clips(), (len(ds) if hasattr(ds, "__len__") else None)
+    ds = SthV2Dataset(dataset, split, stride=stride, max_frames=max_frames, size=size)
+    return ds.iter_clips(), len(ds)
 
 
 @click.command("extract")
@@ -63,6 +64,9 @@ def iter_dataset(dataset: Path, fmt: str, split: str, percent: float | None):
 @click.option("--workers", type=int, default=2, show_default=True, help="Ray workers (engine ray).")
 @click.option("--address", default=None, help="Ray cluster address (engine ray; default: start a local Ray).")
 @click.option("--percent", type=float, default=None, help="CALVIN: first K annotations per task for this % of ABC.")
+@click.option("--stride", type=int, default=1, show_default=True, help="sthv2: keep every n-th frame.")
+@click.option("--max-frames", type=int, default=None, help="sthv2: cap clip length (after the stride).")
+@click.option("--size", type=int, default=None, help="sthv2: resize frames to SIZE x SIZE.")
 @click.option("--clips-per-shard", type=int, default=32, show_default=True)
 @click.option("--z-dtype", type=click.Choice(["float16", "float32"]), default="float16", show_default=True)
 @click.option("--extras", default=None, help="Comma-separated clip extras to store [every non-image extra].")
@@ -71,7 +75,7 @@ def extract_cmd(dataset: Path, fmt: str, split: str | None, grounder: str, segme
                 encoder_weights: str | None, grounder_option, segmenter_option, tracker_option, encoder_option,
                 radius: float | None, alpha: float | None, points: int | None, no_segmentation: bool,
                 no_manipulator: bool, out: Path, engine: str, workers: int, address: str | None,
-                percent: float | None, clips_per_shard: int, z_dtype: str, extras: str | None,
+                percent: float | None, stride: int, max_frames: int | None, size: int | None, clips_per_shard: int, z_dtype: str, extras: str | None,
                 threads: int | None) -> None:
     """Ground, segment, track, amplify and encode every clip into a sharded feature store.
 
@@ -101,11 +105,14 @@ def extract_cmd(dataset: Path, fmt: str, split: str | None, grounder: str, segme
         "use_segmentation": not no_segmentation, "manipulator": not no_manipulator, "entities": entities,
     }
     split = split or ("training" if fmt == "calvin" else "train")
-    clips, total = iter_dataset(dataset, fmt, split, percent)
+    if fmt == "calvin" and (stride != 1 or max_frames is not None or size is not None):
+        raise click.BadParameter("--stride, --max-frames and --size apply to --format sthv2 only", param_hint="--format")
+    clips, total = iter_dataset(dataset, fmt, split, percent, stride, max_frames, size)
     summary = extract(clips, out, spec, engine=engine, num_workers=workers, address=address,
                       clips_per_shard=clips_per_shard, z_dtype=z_dtype, total=total,
                       extras=None if extras is None else [e.strip() for e in extras.split(",") if e.strip()],
-                      meta={"dataset": str(dataset.resolve()), "format": fmt, "split": split, "percent": percent})
+                      meta={"dataset": str(dataset.resolve()), "format": fmt, "split": split, "percent": percent,
+                            "stride": stride, "max_frames": max_frames, "size": size})
     click.echo(f"{out}: {summary['stored']} clips ({summary['written']} new, {summary['skipped']} already stored, "
                f"{summary['warnings']} warnings) in {summary['seconds']:.1f} s")
 

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from tqdm.auto import tqdm
 
@@ -12,7 +13,9 @@ from visaflow_envs.franka.tasks import EPISODE_LENGTH, INSTRUCTIONS, SEQUENCE, S
 SCENES = (None, "D", "default", "franka")
 
 
-def run_subtask(env, policy, task: str, horizon: int = EPISODE_LENGTH, on_step: Callable[[dict], None] | None = None) -> tuple[bool, int]:
+def run_subtask(
+    env, policy, task: str, horizon: int = EPISODE_LENGTH, on_step: Callable[[dict], None] | None = None
+) -> tuple[bool, int]:
     """Run `policy` on `task` from the env's current state for at most `horizon` steps -> (success, steps).
 
     The subtask is judged against the state at its start (``env.begin_subtask``); policy.reset() is called first.
@@ -22,7 +25,7 @@ def run_subtask(env, policy, task: str, horizon: int = EPISODE_LENGTH, on_step: 
     obs = env.observe()
     instruction = INSTRUCTIONS[task]
     for t in range(1, horizon + 1):
-        obs, _, terminated, truncated, info = env.step(policy.step(obs, instruction))
+        obs, _, terminated, truncated, _ = env.step(policy.step(obs, instruction))
         if on_step is not None:
             on_step(obs)
         if terminated:
@@ -43,7 +46,9 @@ def run_sequence(env, policy, horizon: int = EPISODE_LENGTH) -> list[bool]:
     return results + [False] * (len(SEQUENCE) - len(results))
 
 
-def expert_check(scene: str | None = None, episodes: int = 12, seed: int = 0, progress: bool = True, noise: float = 0.0) -> dict[str, Any]:
+def expert_check(
+    scene: str | None = None, episodes: int = 12, seed: int = 0, progress: bool = True, noise: float = 0.0
+) -> dict[str, Any]:
     """Expert success rate per task from `episodes` seeded layouts (seeds seed .. seed+episodes-1).
 
     -> {"move_container": rate, "pick_eggplant": rate, "move_container->pick_eggplant": rate}.

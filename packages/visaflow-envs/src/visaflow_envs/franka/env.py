@@ -14,7 +14,7 @@ joints, last gripper action), scene_obs float64 (24,) in :data:`SCENE_OBS_LAYOUT
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar, Self
 
 import numpy as np
 
@@ -74,7 +74,7 @@ class FrankaEnv:
     ``max_episode_steps`` (steps after which ``truncated`` is True).
     """
 
-    entity_names = ENTITY_NAMES
+    entity_names: ClassVar[dict[int, str]] = dict(ENTITY_NAMES)
 
     def __init__(
         self,
@@ -89,7 +89,6 @@ class FrankaEnv:
 
         if render:
             _check_gl(mujoco_backend())
-
         if image_size <= 0 or gripper_size <= 0:
             raise ValueError(f"image sizes must be positive, got {image_size} and {gripper_size}")
         self._mj = mujoco
@@ -120,7 +119,10 @@ class FrankaEnv:
     def _entity_of_geoms(self) -> np.ndarray:
         """geom id -> entity id (ENTITY_NAMES), 0 for geoms outside every entity (floor)."""
         m = self._mj
-        gripper_meshes = {m.mj_name2id(self.model, m.mjtObj.mjOBJ_MESH, n) for n in ("hand_viz", "hand_col", "finger_viz", "finger_col")}
+        gripper_meshes = {
+            m.mj_name2id(self.model, m.mjtObj.mjOBJ_MESH, n)
+            for n in ("hand_viz", "hand_col", "finger_viz", "finger_col")
+        }
         finger_bodies = {self.model.body(n).id for n in ("panda0_leftfinger", "panda0_rightfinger")}
         robot_bodies = {i for i in range(self.model.nbody) if self.model.body(i).name.startswith("panda0_")}
         by_name = {v: k for k, v in ENTITY_NAMES.items()}
@@ -128,7 +130,10 @@ class FrankaEnv:
         for g in range(self.model.ngeom):
             body = int(self.model.geom_bodyid[g])
             name = self.model.body(body).name
-            if body in finger_bodies or (self.model.geom_type[g] == m.mjtGeom.mjGEOM_MESH and self.model.geom_dataid[g] in gripper_meshes):
+            if body in finger_bodies or (
+                self.model.geom_type[g] == m.mjtGeom.mjGEOM_MESH
+                and self.model.geom_dataid[g] in gripper_meshes
+            ):
                 out[g] = by_name["gripper"]
             elif body in robot_bodies:
                 out[g] = by_name["robot arm"]
@@ -180,19 +185,32 @@ class FrankaEnv:
             scene_obs = tasks.sample_scene(self._rng, task)
         scene_obs = np.asarray(scene_obs, dtype=float)
         if scene_obs.shape != (SCENE_OBS_DIM,) or not np.isfinite(scene_obs).all():
-            raise ValueError(f"scene_obs must be finite ({SCENE_OBS_DIM},) in SCENE_OBS_LAYOUT, got {scene_obs.shape}")
+            raise ValueError(
+                f"scene_obs must be finite ({SCENE_OBS_DIM},) in SCENE_OBS_LAYOUT, got {scene_obs.shape}"
+            )
         joints, width, grip = HOME_JOINTS.copy(), 2 * GRIPPER_OPEN, 1.0
         if robot_obs is not None:
             robot_obs = np.asarray(robot_obs, dtype=float)
             if robot_obs.shape != (15,) or not np.isfinite(robot_obs).all():
                 raise ValueError(f"robot_obs must be finite (15,) in CALVIN's layout, got {robot_obs.shape}")
-            joints, width, grip = robot_obs[7:14].copy(), float(np.clip(robot_obs[6], 0.0, 2 * GRIPPER_OPEN)), float(robot_obs[14])
+            joints, width, grip = (
+                robot_obs[7:14].copy(),
+                float(np.clip(robot_obs[6], 0.0, 2 * GRIPPER_OPEN)),
+                float(robot_obs[14]),
+            )
         self._mj.mj_resetData(self.model, self.data)
         self.data.qpos[:7] = joints
         self.data.qpos[7:9] = width / 2
         L = SCENE_OBS_LAYOUT
-        self._set_free(self._container_q, self._container_v, scene_obs[L["container_pos"]], scene_obs[L["container_euler"]])
-        self._set_free(self._eggplant_q, self._eggplant_v, scene_obs[L["eggplant_pos"]], scene_obs[L["eggplant_euler"]])
+        self._set_free(
+            self._container_q,
+            self._container_v,
+            scene_obs[L["container_pos"]],
+            scene_obs[L["container_euler"]],
+        )
+        self._set_free(
+            self._eggplant_q, self._eggplant_v, scene_obs[L["eggplant_pos"]], scene_obs[L["eggplant_euler"]]
+        )
         self.model.geom_pos[self._target_geom, :2] = scene_obs[L["target_xy"]]
         self._q_cmd = joints.copy()
         self.data.ctrl[:7] = joints
@@ -221,7 +239,9 @@ class FrankaEnv:
         """
         action = np.asarray(action, dtype=float).reshape(-1)
         if action.shape != (7,) or not np.isfinite(action).all():
-            raise ValueError(f"action must be a finite 7-d relative action (dx, dy, dz, droll, dpitch, dyaw, gripper), got {action.shape}")
+            raise ValueError(
+                f"action must be a finite 7-d relative action (dx, dy, dz, droll, dpitch, dyaw, gripper), got {action.shape}"
+            )
         action = np.clip(action, -1.0, 1.0)
         # CALVIN's relative control: the new TCP goal is the measured pose plus the scaled delta
         pos = np.clip(self.data.site_xpos[self._tcp] + action[:3] * MAX_REL_POS, *WORKSPACE)
@@ -262,7 +282,10 @@ class FrankaEnv:
 
     def _touching(self, body: str) -> bool:
         """Whether both fingers touch `body`."""
-        fingers = {self.model.body("panda0_leftfinger").id: "l", self.model.body("panda0_rightfinger").id: "r"}
+        fingers = {
+            self.model.body("panda0_leftfinger").id: "l",
+            self.model.body("panda0_rightfinger").id: "r",
+        }
         target = self.model.body(body).id
         seen = set()
         for c in self.data.contact[: self.data.ncon]:
@@ -296,7 +319,11 @@ class FrankaEnv:
         if key not in self._renderers:
             r = self._mj.Renderer(self.model, size, size)
             flags = r.scene.flags
-            for flag in (self._mj.mjtRndFlag.mjRND_SHADOW, self._mj.mjtRndFlag.mjRND_REFLECTION, self._mj.mjtRndFlag.mjRND_SKYBOX):
+            for flag in (
+                self._mj.mjtRndFlag.mjRND_SHADOW,
+                self._mj.mjtRndFlag.mjRND_REFLECTION,
+                self._mj.mjtRndFlag.mjRND_SKYBOX,
+            ):
                 flags[flag] = 0
             if key == "seg":
                 r.enable_segmentation_rendering()
@@ -332,7 +359,7 @@ class FrankaEnv:
             r.close()
         self._renderers.clear()
 
-    def __enter__(self) -> "FrankaEnv":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

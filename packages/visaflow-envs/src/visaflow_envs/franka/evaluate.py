@@ -13,8 +13,9 @@ Three settings, 12 fixed initial layouts each (:func:`visaflow_envs.franka.tasks
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -60,7 +61,13 @@ def evaluate_franka(
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed) if jitter > 0 else None
     env = FrankaEnv(render=render, seed=seed)
-    results: dict[str, Any] = {"env": "franka", "positions": N_POSITIONS, "horizon": horizon, "seed": seed, "jitter": jitter}
+    results: dict[str, Any] = {
+        "env": "franka",
+        "positions": N_POSITIONS,
+        "horizon": horizon,
+        "seed": seed,
+        "jitter": jitter,
+    }
     bar = tqdm(total=N_POSITIONS * (len(TASKS) + 1), desc="franka eval", disable=not progress)
     try:
         for task in TASKS:
@@ -115,7 +122,11 @@ def plot_results(results: dict[str, Any], path: str | Path) -> Path:
     left.set_ylabel(f"success rate ({n} initial positions)")
     seq = results[SEQUENCE_NAME]
     labels = ["Subtask 1\nMoveContainer", "Subtask 2\nPickEggplant", "whole\nsequence"]
-    values = [seq["subtasks"][SEQUENCE[0]]["rate"], seq["subtasks"][SEQUENCE[1]]["rate"], seq["sequence"]["rate"]]
+    values = [
+        seq["subtasks"][SEQUENCE[0]]["rate"],
+        seq["subtasks"][SEQUENCE[1]]["rate"],
+        seq["sequence"]["rate"],
+    ]
     right.bar(labels, values, color=["#4a7ab7", "#7b4a9e", "#d9a520"])
     right.set_title(f"long-horizon (product of subtasks {seq['product']:.1%})")
     for ax, vals in ((left, single), (right, values)):

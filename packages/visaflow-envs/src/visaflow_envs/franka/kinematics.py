@@ -46,7 +46,9 @@ class PandaIK:
     A null-space term pulls toward `rest` so the elbow stays up; joints are kept inside their limits.
     """
 
-    def __init__(self, model, site: str, rest: np.ndarray, damping: float = 0.05, iterations: int = 8) -> None:
+    def __init__(
+        self, model, site: str, rest: np.ndarray, damping: float = 0.05, iterations: int = 8
+    ) -> None:
         import mujoco
 
         self._mujoco = mujoco

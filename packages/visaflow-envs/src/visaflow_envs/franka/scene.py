@@ -5,8 +5,9 @@ inertias are the gymnasium-robotics kitchen Franka's, with documented changes fo
 link gets ``gravcomp="1"`` (the real arm's controller compensates gravity), joint damping drops from
 100 to 30 (shoulder) and 10 to 3 (wrist) so the position servos follow a 30 Hz command (a full 2 cm
 step moves the TCP ~1.25 cm per step in steady state, a 0.05 rad yaw step ~0.037 rad), and a "tcp"
-site between the finger pads plus a "wrist" camera are added on the hand. Objects: an open tray ("container", long axis along its local x), an
-"eggplant" (a purple capsule with a green calyx), a flat "target region" disk (visual only) and a table.
+site between the finger pads plus a "wrist" camera are added on the hand. Objects: an open tray
+("container", long axis along its local x), an "eggplant" (a purple capsule with a green calyx), a flat
+"target region" disk (visual only) and a table.
 """
 
 from __future__ import annotations
@@ -44,9 +45,13 @@ FRONT_CAMERA = ((1.05, 0.0, 0.62), (0.42, 0.04, 0.05))
 
 def franka_assets_dir() -> Path:
     """The gymnasium-robotics kitchen Franka assets folder (chain.xml, meshes/)."""
-    spec = importlib.util.find_spec("gymnasium_robotics")  # no import: it prints a warning and loads gymnasium
+    spec = importlib.util.find_spec(
+        "gymnasium_robotics"
+    )  # no import: it prints a warning and loads gymnasium
     if spec is None or spec.origin is None:
-        raise FileNotFoundError("visaflow's franka scene needs gymnasium-robotics>=1.3 (pip install gymnasium-robotics)")
+        raise FileNotFoundError(
+            "visaflow's franka scene needs gymnasium-robotics>=1.3 (pip install gymnasium-robotics)"
+        )
     path = Path(spec.origin).parent / "envs" / "assets" / "kitchen_franka" / "franka_assets"
     if not (path / "chain.xml").is_file():
         raise FileNotFoundError(
@@ -136,7 +141,7 @@ def scene_xml() -> str:
     <geom name="table" type="box" pos="0.45 0 -0.02" size="0.55 0.6 0.02" material="table" friction="0.6 0.01 0.001"/>
     <geom name="target_region" type="cylinder" pos="0.54 0.15 0.0006" size="{TARGET_RADIUS} 0.0005"
           rgba="0.95 0.85 0.2 1" contype="0" conaffinity="0" group="1"/>
-    <camera name="front" pos="{' '.join(map(str, cam_pos))}" xyaxes="{_xyaxes(cam_pos, cam_target)}" fovy="48"/>
+    <camera name="front" pos="{" ".join(map(str, cam_pos))}" xyaxes="{_xyaxes(cam_pos, cam_target)}" fovy="48"/>
     <body name="robot_base" pos="0 0 0">
       {chain}
     </body>

@@ -53,7 +53,9 @@ def task_of_instruction(instruction: str) -> str:
     for task, sentence in INSTRUCTIONS.items():
         if text == sentence:
             return task
-    raise ValueError(f"no franka task has the instruction {instruction!r}; known: {sorted(INSTRUCTIONS.values())}")
+    raise ValueError(
+        f"no franka task has the instruction {instruction!r}; known: {sorted(INSTRUCTIONS.values())}"
+    )
 
 
 def container_in_target(info: dict[str, Any]) -> bool:
@@ -68,7 +70,9 @@ def eggplant_in_container(info: dict[str, Any]) -> bool:
     rot = euler_to_mat(info["container_euler"])
     local = rot.T @ (info["eggplant_pos"] - info["container_pos"])
     hx, hy = CONTAINER_HALF
-    inside = abs(local[0]) <= hx and abs(local[1]) <= hy and 0.0 < local[2] <= CONTAINER_WALL + CONTAINER_THICK
+    inside = (
+        abs(local[0]) <= hx and abs(local[1]) <= hy and 0.0 < local[2] <= CONTAINER_WALL + CONTAINER_THICK
+    )
     return bool(inside and not info["eggplant_grasped"])
 
 
@@ -82,7 +86,9 @@ def task_success(task: str, start_info: dict[str, Any], end_info: dict[str, Any]
     return all(_CONDITIONS[t](end_info) and not _CONDITIONS[t](start_info) for t in names)
 
 
-def make_scene_obs(container: tuple[float, float, float], eggplant: tuple[float, float, float], target_xy=TARGET_XY) -> np.ndarray:
+def make_scene_obs(
+    container: tuple[float, float, float], eggplant: tuple[float, float, float], target_xy=TARGET_XY
+) -> np.ndarray:
     """container (x, y, yaw), eggplant (x, y, yaw), target (x, y) -> scene_obs (24,) resting on the table."""
     out = np.zeros(24)
     out[0:3] = (container[0], container[1], 0.001)
@@ -100,7 +106,11 @@ def sample_scene(rng: np.random.Generator, task: str | None) -> np.ndarray:
     pick_eggplant: the container starts in the target region. The eggplant lies near the robot (x 0.30-0.33 m).
     """
     if task == "pick_eggplant":
-        container = (TARGET_XY[0] + rng.uniform(-0.025, 0.025), TARGET_XY[1] + rng.uniform(-0.025, 0.025), rng.uniform(-0.25, 0.25))
+        container = (
+            TARGET_XY[0] + rng.uniform(-0.025, 0.025),
+            TARGET_XY[1] + rng.uniform(-0.025, 0.025),
+            rng.uniform(-0.25, 0.25),
+        )
     else:
         container = (rng.uniform(0.51, 0.58), rng.uniform(-0.16, -0.08), rng.uniform(-0.25, 0.25))
     eggplant = (rng.uniform(0.30, 0.33), rng.uniform(-0.12, 0.22), rng.uniform(-np.pi / 2, np.pi / 2))
@@ -119,7 +129,11 @@ def initial_scenes(task: str) -> list[np.ndarray]:
         col, row = i % 3, i // 3
         yaw = (-0.2, 0.0, 0.2)[(col + row) % 3]
         if task == "pick_eggplant":
-            container = (TARGET_XY[0] + (-0.02, 0.0, 0.02)[col], TARGET_XY[1] + (-0.02, -0.007, 0.007, 0.02)[row], yaw)
+            container = (
+                TARGET_XY[0] + (-0.02, 0.0, 0.02)[col],
+                TARGET_XY[1] + (-0.02, -0.007, 0.007, 0.02)[row],
+                yaw,
+            )
         else:
             container = ((0.52, 0.545, 0.57)[col], (-0.15, -0.12, -0.10, -0.08)[row], yaw)
         eggplant = ((0.30, 0.315, 0.33)[row % 3], -0.1 + 0.03 * i, -1.4 + 0.25 * i)

@@ -214,10 +214,12 @@ def plan_lift(rng, n, style) -> Plan:
     return Plan("Lifting [something] up completely without letting it drop down", [name], [obj], hand)
 
 
-def _container_pair(rng, n):
+def _container_pair(rng):
+    """A small object and a container it fits into, side by side: names, specs and resting positions."""
     name = _pick(rng, "put")
     spec = scene.movable(name, rng)
-    cname = [c for c in scene.CONTAINERS if c != name][rng.integers(len(scene.CONTAINERS) - (name in scene.CONTAINERS))]
+    choices = [c for c in scene.CONTAINERS if c != name]
+    cname = choices[rng.integers(len(choices))]
     cont = scene.container(cname, rng, inner_half=max(spec.half) + 0.008)
     side = 1 if rng.random() < 0.5 else -1
     gap = max(spec.half) + max(cont.half) + rng.uniform(0.06, 0.1)
@@ -228,7 +230,7 @@ def _container_pair(rng, n):
 
 
 def plan_put_into(rng, n, style) -> Plan:
-    name, spec, cname, cont, obj_pos, cont_pos = _container_pair(rng, n)
+    name, spec, cname, cont, obj_pos, cont_pos = _container_pair(rng)
     obj = ObjectTrack.still(spec, n, obj_pos, rng.uniform(-0.5, 0.5))
     box = ObjectTrack.still(cont, n, cont_pos, rng.uniform(-0.3, 0.3))
     yaw = rng.uniform(-0.3, 0.3)
@@ -250,7 +252,7 @@ def plan_put_into(rng, n, style) -> Plan:
 
 
 def plan_take_out(rng, n, style) -> Plan:
-    name, spec, cname, cont, obj_pos, cont_pos = _container_pair(rng, n)
+    name, spec, cname, cont, obj_pos, cont_pos = _container_pair(rng)
     inside = cont_pos + np.array([0, 0, cont.info["floor"] + 0.002])
     obj = ObjectTrack.still(spec, n, inside, rng.uniform(-0.5, 0.5))
     box = ObjectTrack.still(cont, n, cont_pos, rng.uniform(-0.3, 0.3))
@@ -276,6 +278,8 @@ def plan_open_close(rng, n, style, opening: bool) -> Plan:
     name = scene.OPENABLES[rng.integers(len(scene.OPENABLES))]
     spec = scene.openable(name, rng)
     travel = spec.info["travel"]
+    if not opening and spec.joint == "revolute":
+        travel = min(travel, 1.6)  # a lid to close stands about upright, within reach from the front
     q0, q1 = (0.0, travel) if opening else (travel, 0.0)
     base = np.array([rng.uniform(-0.05, 0.05), rng.uniform(0.04, 0.12), 0.0])
     obj = ObjectTrack.still(spec, n, base, 0.0, joint=q0)
@@ -295,15 +299,17 @@ def plan_open_close(rng, n, style, opening: bool) -> Plan:
         for t in range(tc, n):
             obj.joint[t] = q0 + (contact[1] - hand.pos[min(t, te), 1])
     else:
-        # fingertips at the lid's front edge; the hand follows the edge and tilts half as much as the lid
-        quat0 = palm_down(rng.uniform(-0.15, 0.15), 0.5)
+        # fingertips at the lid's front edge; the hand follows the edge and tilts a little with the lid,
+        # so the forearm keeps rising towards the actor below the camera's line of sight
+        quat0 = palm_down(rng.uniform(-0.15, 0.15), 0.15)
         offset = np.array([0, -0.07 * s, 0.012])
+        share = 0.15
 
         def edge(theta):
             return joint_pos + quat_to_mat(axis_angle([-1, 0, 0], theta)) @ handle
 
         def at(theta):
-            tilt = axis_angle([-1, 0, 0], theta / 2)
+            tilt = axis_angle([-1, 0, 0], theta * share)
             return edge(theta) + quat_to_mat(tilt) @ offset, quat_mul(tilt, quat0)
 
         # opening, the fingers lift the edge until the lid stands about upright and it falls open alone

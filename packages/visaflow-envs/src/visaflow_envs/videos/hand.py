@@ -134,7 +134,6 @@ class Hand:
             linkParentIndices=parents, linkJointTypes=types, linkJointAxis=axes, physicsClientId=client,
         )
         self.skin_links = [-1, 0, *range(2, n)]
-        self.half = half
 
     def set_pose(self, pos: np.ndarray, quat: np.ndarray, curl: float, thumb: float | None = None) -> None:
         """Palm centre pos (3,) m, orientation quat (4,), finger curl in [0, 1] (1 = fist), thumb curl."""

@@ -168,7 +168,7 @@ def container(name: str, rng: np.random.Generator, inner_half: float) -> ObjectS
             rr = r * 0.85
             parts.append(Part("box", (wall_t, rr * np.tan(np.pi / n) * 1.15, h / 2),
                               (rr * np.cos(a), rr * np.sin(a), h / 2), tuple(orn), colour))
-        return ObjectSpec(name, parts, (r, r), h, kind="container", info={"floor": 0.006, "inner": r * 0.6})
+        return ObjectSpec(name, parts, (r, r), h, kind="container", info={"floor": 0.006})
     hx = max(inner_half + 0.015, u(0.07, 0.1))
     hy = max(inner_half + 0.015, u(0.06, 0.09))
     h = u(0.05, 0.075) if name == "box" else u(0.06, 0.09)
@@ -176,7 +176,7 @@ def container(name: str, rng: np.random.Generator, inner_half: float) -> ObjectS
         _rgba([0.6, 0.42, 0.2] + rng.normal(0, 0.08, 3))
     parts = _open_box(hx, hy, h, wall_t, colour)
     return ObjectSpec(name, parts, (hx, hy), h, kind="container", textured=name == "basket",
-                      info={"floor": wall_t, "inner": min(hx, hy) - 2 * wall_t})
+                      info={"floor": wall_t})
 
 
 def _open_box(hx, hy, h, t, colour) -> list[Part]:
@@ -211,8 +211,7 @@ def openable(name: str, rng: np.random.Generator) -> ObjectSpec:
         link.append(Part("box", (0.004, 0.008, 0.006), (-0.036, -dy - 0.016, dh * 1.0), rgba=(0.75, 0.75, 0.78, 1)))
         return ObjectSpec(name, parts, (hx, hy), h, kind="openable", link_parts=link, joint="prismatic",
                           joint_pos=(0, 0, t + 0.002), joint_axis=(0, -1, 0), entity_links=(0,),
-                          info={"travel": u(0.08, min(0.14, 1.6 * hy)), "handle": (0, -dy - 0.022, dh),
-                                "front": -dy - 0.012})
+                          info={"travel": u(0.08, min(0.14, 1.6 * hy)), "handle": (0, -dy - 0.022, dh)})
     if name == "box":
         hx, hy, h = u(0.06, 0.09), u(0.05, 0.08), u(0.05, 0.08)
         colour = _rgba([0.72, 0.55, 0.33] + rng.normal(0, 0.04, 3)) if rng.random() < 0.5 else _any_colour(rng)

@@ -1,0 +1,91 @@
+"""The multistep protocol on the playtable with the scripted expert: in process, over Ray, and from the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from visaflow_core.video import video_info
+from visaflow_envs.calvin.evaluate import evaluate_multistep, protocol_for
+from visaflow_envs.experts import ExpertPolicy
+from visaflow_envs.playtable import PlaytableEnv
+
+STATE = {"led": 0, "lightbulb": 0, "slider": "right", "drawer": "closed", "red_block": "table",
+         "blue_block": "slider_left", "pink_block": "table", "grasped": 0}
+SEQUENCES = [(STATE, ("turn_on_led", "open_drawer")), ({**STATE, "led": 1, "drawer": "open"}, ("turn_off_led", "close_drawer"))]
+
+
+def make_env(render: bool):
+    return PlaytableEnv(scene="D", render=render)
+
+
+def make_expert(env, seed: int):
+    return ExpertPolicy(env=env, seed=seed)
+
+
+def _outcome(results):
+    return [(r["completed"], [(s["task"], s["success"], s["steps"]) for s in r["subtasks"]]) for r in results["sequence_results"]]
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    return out, evaluate_multistep(make_env, make_expert, SEQUENCES, seed=3, workers=1, out_dir=out, videos=1,
+                                   progress=False, ep_len=150, render=False, label="expert")
+
+
+def test_expert_completes_and_outputs_are_written(local_run):
+    out, res = local_run
+    assert res["sequences"] == 2 and res["avg_len"] == 2.0
+    assert res["success_rates"][:2] == [1.0, 1.0] and res["success_rates"][2:] == [0.0, 0.0, 0.0]
+    assert set(res["per_task"]) == {"turn_on_led", "open_drawer", "turn_off_led", "close_drawer"}
+    assert json.loads((out / "results.json").read_text())["avg_len"] == 2.0
+    md = (out / "results.md").read_text()
+    assert "| Method | 1 | 2 | 3 | 4 | 5 | Avg. Len. |" in md and "| expert | 100.0% | 100.0% | 0.0% |" in md
+    assert (out / "success_rates.png").stat().st_size > 1000
+    info = video_info(out / "videos" / "rollout_000.mp4")
+    steps = sum(s["steps"] for s in res["sequence_results"][0]["subtasks"])
+    assert info["frames"] == steps + 1 and (info["width"], info["height"]) == (200, 200)
+    assert res["sequence_results"][1]["video"] is None
+
+
+def test_same_seed_same_numbers_in_process_and_over_ray(local_run):
+    _, res = local_run
+    again = evaluate_multistep(make_env, make_expert, SEQUENCES, seed=3, workers=1, videos=0, progress=False, ep_len=150, render=False)
+    assert _outcome(again) == _outcome(res)
+    ray_res = evaluate_multistep(make_env, make_expert, SEQUENCES, seed=3, workers=2, videos=0, progress=False, ep_len=150, render=False)
+    assert _outcome(ray_res) == _outcome(res)
+
+
+def test_failed_subtask_stops_the_sequence():
+    res = evaluate_multistep(make_env, make_expert, [(STATE, ("open_drawer", "turn_on_led"))], seed=0, videos=0,
+                             progress=False, ep_len=5, render=False)
+    assert res["avg_len"] == 0.0
+    assert [s["task"] for s in res["sequence_results"][0]["subtasks"]] == ["open_drawer"]
+
+
+def test_unsupported_env_and_missing_calvin_errors():
+    with pytest.raises(TypeError, match="multistep_protocol"):
+        protocol_for(object())
+    from visaflow_core import registry
+    from visaflow_envs.calvin.real_env import CalvinNotInstalledError
+
+    with pytest.raises(CalvinNotInstalledError, match="--env playtable"):
+        registry.create("env", "calvin", scene="D")
+    with pytest.raises(ValueError, match="workers"):
+        evaluate_multistep(make_env, make_expert, SEQUENCES, workers=0)
+
+
+def test_eval_cli_writes_json(tmp_path):
+    from click.testing import CliRunner
+
+    from visaflow_cli.main import cli
+
+    json_out = tmp_path / "m.json"
+    result = CliRunner().invoke(cli, ["eval", "--env", "playtable", "--scene", "D", "--policy", "expert", "--sequences", "1",
+                                      "--seed", "0", "--ep-len", "40", "--videos", "0", "--json", str(json_out), "--out", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads(json_out.read_text())
+    assert {"success_rates", "avg_len", "ci95", "sequences", "per_task"} <= set(metrics) and metrics["sequences"] == 1
+    assert "| expert |" in result.output and (tmp_path / "run" / "results.md").is_file()

@@ -1,0 +1,89 @@
+"""Demonstrations recorded in CALVIN's layout, read back (npz and packed), resumed after a crash."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from visaflow_cli.main import cli
+from visaflow_core.datasets.calvin import CalvinDataset, PackedCalvinDataset
+from visaflow_envs.calvin.recording import record_split
+from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    result = CliRunner().invoke(cli, ["data", "generate", "--env", "playtable", "--scenes", "A", "--per-task", "1",
+                                      "--tasks", "turn_on_led", "--val-scenes", "D", "--val-per-task", "1",
+                                      "--language", "none", "--seed", "0", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_layout_keys_and_shapes(recorded):
+    split = recorded / "training"
+    ids = np.load(split / "ep_start_end_ids.npy")
+    lang = np.load(split / "lang_annotations" / "auto_lang_ann.npy", allow_pickle=True).item()
+    assert ids.shape == (1, 2) and ids[0, 0] == 0
+    assert lang["language"]["task"] == ["turn_on_led"] and lang["language"]["emb"].shape == (1, 1, 384)
+    (start, end), = lang["info"]["indx"]
+    assert ids[0, 1] == end and 0 <= start < end
+    with np.load(split / f"episode_{start:07d}.npz") as f:
+        shapes = {k: (f[k].dtype, f[k].shape) for k in f.files}
+    assert shapes == {
+        "rgb_static": (np.uint8, (200, 200, 3)), "rgb_gripper": (np.uint8, (84, 84, 3)),
+        "actions": (np.float64, (7,)), "rel_actions": (np.float64, (7,)), "robot_obs": (np.float64, (15,)),
+        "scene_obs": (np.float64, (24,)), "seg_static": (np.int16, (200, 200)),
+    }
+    names = json.loads((split / "entities.json").read_text())["names"]
+    assert {"gripper", "robot arm", "button", "led", "table"} <= set(names.values())
+    assert np.load(split / "scene_info.npy", allow_pickle=True).item() == {"calvin_scene_A": [0, int(end)]}
+
+
+def test_read_back_as_clips(recorded):
+    ds = CalvinDataset(recorded, "training")
+    (ann,) = ds.annotations
+    assert ann.task == "turn_on_led" and ann.scene == "A" and ann.instruction in TRAIN_INSTRUCTIONS["turn_on_led"]
+    clip = ds.clip(ann)
+    assert clip.frames.shape == (ann.length, 200, 200, 3) and clip.extras["robot_obs"].shape == (ann.length, 15)
+    assert np.abs(clip.extras["rel_actions"]).max() <= 1.0
+    # the LED turns on within the annotated window (scene_obs[5] is its logical state)
+    assert clip.extras["scene_obs"][0, 5] == 0 and clip.extras["scene_obs"][-1, 5] == 1
+    seg = clip.segmentation.frame(0)
+    assert seg.mask("gripper").any() and seg.mask("button").any()
+    (val,) = CalvinDataset(recorded, "validation").annotations
+    assert val.scene == "D"
+
+
+def test_resume_after_a_crash_and_pack(recorded, tmp_path):
+    split = recorded / "training"
+    end = int(np.load(split / "ep_start_end_ids.npy")[-1, 1])
+    first_frame = (split / "episode_0000000.npz").read_bytes()
+    # a crash mid-episode leaves frames past the last listed episode; they are not listed and get overwritten
+    np.savez(split / f"episode_{end + 1:07d}.npz", junk=np.zeros(1))
+    assert len(CalvinDataset(recorded, "training")) == 1
+    summary = record_split(recorded, "training", scenes=("A",), per_task=2, tasks=["turn_on_led"], language=None, progress=False)
+    assert summary["episodes"] == 2
+    assert (split / "episode_0000000.npz").read_bytes() == first_frame
+    with np.load(split / f"episode_{end + 1:07d}.npz") as f:
+        assert "rgb_static" in f.files
+    ds = CalvinDataset(recorded, "training")
+    assert [a.task for a in ds.annotations] == ["turn_on_led"] * 2 and ds.episodes.tolist()[1][0] == end + 1
+    # nothing left to do: a rerun records nothing
+    assert record_split(recorded, "training", scenes=("A",), per_task=2, tasks=["turn_on_led"], language=None, progress=False)["episodes"] == 2
+
+    result = CliRunner().invoke(cli, ["data", "pack", "--root", str(recorded), "--out", str(tmp_path / "packed")])
+    assert result.exit_code == 0, result.output
+    packed = PackedCalvinDataset(tmp_path / "packed", "training")
+    for ann in ds.annotations:
+        a, b = ds.clip(ann), packed.clip(ann)
+        np.testing.assert_array_equal(a.frames, b.frames)
+        for key in a.extras:
+            np.testing.assert_array_equal(a.extras[key], b.extras[key])
+        np.testing.assert_array_equal(a.segmentation.ids, b.segmentation.ids)
+    info = CliRunner().invoke(cli, ["data", "info", "--root", str(tmp_path / "packed"), "--packed"])
+    assert info.exit_code == 0 and "scene A: 2 windows over 1 tasks" in info.output
