@@ -27,9 +27,18 @@ def _calvin(**options):
 
 
 def _expert(**options):
+    """The scripted expert of whichever env is passed as `env` (playtable by default)."""
+    if type(options.get("env")).__name__ == "FrankaEnv":
+        return _franka_expert(**options)
     from visaflow_envs.experts import ExpertPolicy
 
     return ExpertPolicy(**options)
+
+
+def _franka_expert(**options):
+    from visaflow_envs.franka.expert import FrankaExpert
+
+    return FrankaExpert(**options)
 
 
 @hookimpl
@@ -42,3 +51,4 @@ def register_envs(register):
 @hookimpl
 def register_policies(register):
     register("expert", _expert)
+    register("franka-expert", _franka_expert)
