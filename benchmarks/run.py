@@ -1,11 +1,13 @@
 """Run visaflow's performance benchmarks side by side and print a table of ratios.
 
-    uv run python benchmarks/run.py [--only NAME[,NAME]] [--json OUT]
+    uv run python benchmarks/run.py [--only NAME[,NAME]] [--json OUT] [--quick]
 
-Each benchmark lives in `bench_<name>.py` and exposes `run() -> dict` with keys: what (str),
+Each benchmark lives in `bench_<name>.py` and exposes `run(quick=False) -> dict` with keys: what (str),
 baseline / candidate (labels), baseline_value / candidate_value (numbers), unit, ratio, target (str),
-met (bool), and optional notes. Both sides are measured in the same process, one after the other, since
-these machines are noisy; the ratio is what is compared with the target.
+met (bool, or None where the figure is reported without a target), and optional notes and details.
+Both sides are measured in the same process, one after the other, since these machines are noisy; the
+ratio is what is compared with the target. `--quick` runs every benchmark at a tiny size (a smoke test
+of the harness: its numbers mean nothing). The JSON records the machine and its load average.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import os
 import platform
 import sys
 import time
+import traceback
 from pathlib import Path
 
 HERE = Path(__file__).parent
@@ -25,6 +28,8 @@ ORDER = ["mask", "extract", "control", "store", "env", "eval", "stream", "train"
 
 def machine() -> dict:
     info = {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count()}
+    if hasattr(os, "getloadavg"):
+        info["loadavg"] = [round(x, 2) for x in os.getloadavg()]
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -43,48 +48,59 @@ def machine() -> dict:
 
 
 def load(name: str):
+    """Import benchmarks/bench_<name>.py (its folder goes on sys.path for the shared `_common` helpers)."""
     path = HERE / f"bench_{name}.py"
     spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
     module = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(HERE))
+    if str(HERE) not in sys.path:
+        sys.path.insert(0, str(HERE))
     spec.loader.exec_module(module)
     return module
 
 
 def fmt(value) -> str:
+    if value is None:
+        return "-"
     if isinstance(value, float):
         return f"{value:.4g}"
     return str(value)
+
+
+def table(results: list[dict]) -> list[str]:
+    """The printed table, one line per benchmark (the same lines go into benchmarks/README.md)."""
+    header = ["name", "baseline", "candidate", "unit", "ratio", "target", "met"]
+    rows = [header] + [[fmt(r.get(h)) if h not in ("baseline", "candidate")
+                        else f"{r.get(h, '')}: {fmt(r.get(h + '_value'))}" for h in header] for r in results]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--only", help="comma-separated benchmark names: " + ",".join(ORDER))
     parser.add_argument("--json", type=Path, help="write results and machine info here")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes: checks that every benchmark runs")
     args = parser.parse_args(argv)
     names = ORDER if not args.only else [n.strip() for n in args.only.split(",")]
     unknown = [n for n in names if n not in ORDER]
     if unknown:
         parser.error(f"unknown benchmark(s) {unknown}; choose from {ORDER}")
-    results, started = [], time.time()
+    results, started, before = [], time.time(), machine()
+    print(f"machine: {before.get('cpu', '?')}, {before['cpus']} cpus, load {before.get('loadavg')}", file=sys.stderr)
     for name in names:
         t0 = time.time()
         print(f"[{name}] running ...", file=sys.stderr, flush=True)
         try:
-            row = load(name).run()
+            row = load(name).run(quick=args.quick)
         except Exception as exc:  # one failing benchmark must not hide the others
+            traceback.print_exc()
             row = {"what": name, "error": f"{type(exc).__name__}: {exc}", "met": False}
         row = {"name": name, **row, "seconds": round(time.time() - t0, 1)}
         results.append(row)
         print(f"[{name}] {row.get('ratio', row.get('error'))} in {row['seconds']} s", file=sys.stderr, flush=True)
-    header = ["name", "baseline", "candidate", "unit", "ratio", "target", "met"]
-    table = [header] + [[fmt(r.get(h, "")) if h != "baseline" and h != "candidate"
-                         else f"{r.get(h, '')}: {fmt(r.get(h + '_value', ''))}" for h in header] for r in results]
-    widths = [max(len(row[i]) for row in table) for i in range(len(header))]
-    for i, row in enumerate(table):
-        print("  ".join(cell.ljust(w) for cell, w in zip(row, widths)))
-        if i == 0:
-            print("  ".join("-" * w for w in widths))
+    print("\n".join(table(results)))
     for r in results:
         if r.get("error"):
             print(f"{r['name']}: ERROR {r['error']}")
@@ -94,8 +110,22 @@ def main(argv: list[str] | None = None) -> int:
     print(f"total {total} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"machine": machine(), "seconds": total, "results": results}, indent=2))
-    return 0
+        after = machine()
+        info = {**after, "loadavg_start": before.get("loadavg"), "loadavg_end": after.get("loadavg")}
+        info.pop("loadavg", None)
+        args.json.write_text(json.dumps({"machine": info, "quick": args.quick, "seconds": total, "results": results},
+                                        indent=2, default=_json_default))
+    return 1 if any(r.get("error") for r in results) else 0  # a missed target is a result, not a failure
+
+
+def _json_default(value):
+    import numpy as np
+
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
 
 
 if __name__ == "__main__":

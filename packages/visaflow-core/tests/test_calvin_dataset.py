@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from visaflow_core.datasets.calvin import (
     CalvinAnnotation,
     CalvinDataset,

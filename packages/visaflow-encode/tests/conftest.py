@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from visaflow_core import Clip, EntitySegmentation
 
 NAMES = {1: "gripper", 2: "robot arm", 3: "red block", 4: "blue block", 5: "table"}

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from visaflow_core import WeightsNotFoundError, registry
 
 
@@ -28,7 +27,8 @@ def test_mae_tokens_are_cls_plus_patches_in_order(tiny_mae):
         patches = emb.patch_embeddings(px) + emb.position_embeddings[:, 1:]
         seq = torch.cat([emb.cls_token + emb.position_embeddings[:, :1], patches], dim=1)
         for layer in model.encoder.layer:
-            seq = layer(seq)[0] if isinstance(layer(seq), tuple) else layer(seq)
+            out = layer(seq)
+            seq = out[0] if isinstance(out, tuple) else out
         ref = model.layernorm(seq)
     assert np.allclose(z[0], ref[0].numpy(), atol=1e-5)
 
@@ -46,7 +46,7 @@ def test_mae_timm_backend(tmp_path):
     import timm
     from safetensors.torch import save_file
 
-    kwargs = dict(img_size=32, patch_size=8, depth=1)
+    kwargs = {"img_size": 32, "patch_size": 8, "depth": 1}
     model = timm.create_model("vit_tiny_patch16_224", pretrained=False, **kwargs)
     save_file(model.state_dict(), tmp_path / "vit.safetensors")
     enc = registry.create("encoder", "mae", backend="timm", timm_model="vit_tiny_patch16_224",

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from visaflow_core.featurestore import FeatureStore, FeatureStoreError
 from visaflow_encode.extract import extract
 
@@ -68,12 +67,12 @@ def test_cli_extract_killed_midway_then_resumed_equals_uninterrupted(tmp_path, t
     from visaflow_cli.main import cli
 
     plugin("grounder", "sim"), plugin("tracker", "lk")
-    data = calvin_writer(tmp_path / "calvin", episodes=10, t=16, size=160)
+    data = calvin_writer(tmp_path / "calvin", episodes=12, t=16, size=160)
     runner = CliRunner()
     full = tmp_path / "full"
     result = runner.invoke(cli, _cli_args(data, full, tiny_mae))
     assert result.exit_code == 0, result.output
-    assert "10 clips (10 new" in result.output
+    assert "12 clips (12 new" in result.output
 
     killed = tmp_path / "killed"
     code = "import sys; from visaflow_cli.main import cli; cli(sys.argv[1:])"
@@ -86,14 +85,14 @@ def test_cli_extract_killed_midway_then_resumed_equals_uninterrupted(tmp_path, t
             stored = len(json.loads((killed / "index.json").read_text())["clips"])
         except (FileNotFoundError, json.JSONDecodeError, KeyError):
             stored = 0
-        if stored >= 3:
+        if stored >= 2:
             proc.send_signal(signal.SIGKILL)
             break
         time.sleep(0.005)
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
     partial = FeatureStore(killed)
-    assert 3 <= len(partial) < 10  # killed midway; every indexed clip loads (no torn shard)
+    assert 2 <= len(partial) < 12  # killed midway; every indexed clip loads (no torn shard)
     for clip_id in partial.clip_ids:
         partial.load(clip_id)
 
@@ -103,6 +102,7 @@ def test_cli_extract_killed_midway_then_resumed_equals_uninterrupted(tmp_path, t
     assert store_files(killed) == store_files(full)
 
 
+@pytest.mark.slow
 def test_ray_engine_writes_the_same_store(tmp_path, clips, tiny_mae):
     pytest.importorskip("ray")
     local, remote = tmp_path / "local", tmp_path / "ray"

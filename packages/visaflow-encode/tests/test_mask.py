@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from visaflow_encode import amplification_mask, modulate
 from visaflow_encode.mask import amplification_mask_naive, benchmark, modulate_naive
 

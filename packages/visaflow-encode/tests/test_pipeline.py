@@ -2,9 +2,15 @@
 
 import numpy as np
 import pytest
-
-from visaflow_core import EntitySegmentation, Featurizer, registry
-from visaflow_encode import FlowPipeline, StreamingFlow, amplification_mask, default_entities, grid_points, modulate
+from visaflow_core import Featurizer, registry
+from visaflow_encode import (
+    FlowPipeline,
+    StreamingFlow,
+    amplification_mask,
+    default_entities,
+    grid_points,
+    modulate,
+)
 
 
 def test_default_entities_parse_names_from_the_instruction():
@@ -67,7 +73,7 @@ def test_offline_features_and_ablations(sim, plugin, encoder, make_clip):
     clip = make_clip()
     static = plugin("tracker", "static")
     pipe = FlowPipeline(*sim, static, encoder, radius=3, alpha=1.0, num_points=32)
-    arrays, info = pipe(clip)
+    arrays, _ = pipe(clip)
     assert arrays["z"].shape == (6, 17, 32) and arrays["z"].dtype == np.float32
     assert arrays["points"].shape == (6, 32, 2) and arrays["visible"].shape == (6, 32)
     # w/o Trace: static tracking holds the frame-0 points, so the frame-0 mask is held

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-
 from visaflow_core import registry
 from visaflow_core.video import write_video
 from visaflow_encode.pretrain_mae import load_frames

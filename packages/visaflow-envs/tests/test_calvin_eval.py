@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from visaflow_core.video import video_info
 from visaflow_envs.calvin.evaluate import evaluate_multistep, protocol_for
 from visaflow_envs.experts import ExpertPolicy
@@ -79,7 +78,6 @@ def test_unsupported_env_and_missing_calvin_errors():
 
 def test_eval_cli_writes_json(tmp_path):
     from click.testing import CliRunner
-
     from visaflow_cli.main import cli
 
     json_out = tmp_path / "m.json"

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from visaflow_cli.main import cli
 from visaflow_core.datasets.calvin import CalvinDataset, PackedCalvinDataset
 from visaflow_envs.calvin.recording import record_split

@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections import Counter
 
 import pytest
-
 from visaflow_envs.calvin.sequences import (
     TASK_CATEGORIES,
     TASK_NAMES,
@@ -52,7 +51,7 @@ def test_sequences_chain_are_distinct_and_seeded():
     seqs = get_sequences(40, seed=0)
     assert len(seqs) == 40
     for state, tasks in seqs:
-        assert len(tasks) == 5 and len(set(TASK_CATEGORIES[t] for t in tasks)) == 5
+        assert len(tasks) == 5 and len({TASK_CATEGORIES[t] for t in tasks}) == 5
         assert is_valid_sequence(state, tasks)
     assert seqs == get_sequences(40, seed=0)
     assert seqs != get_sequences(40, seed=1)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from visaflow_core import registry
 from visaflow_envs.experts import ExpertPolicy
 from visaflow_envs.playtable import PlaytableEnv

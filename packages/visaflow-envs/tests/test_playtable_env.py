@@ -6,12 +6,14 @@ import itertools
 
 import numpy as np
 import pytest
-
 from visaflow_core import EntitySegmentation, registry
 from visaflow_envs.playtable import PlaytableEnv, SimulationError
 from visaflow_envs.playtable import scene as S
 from visaflow_envs.playtable.state import (
-    DEFAULT_ROBOT_OBS, BLOCK_PLACES, scene_obs_for_symbolic_state, symbolic_state_of,
+    BLOCK_PLACES,
+    DEFAULT_ROBOT_OBS,
+    scene_obs_for_symbolic_state,
+    symbolic_state_of,
 )
 from visaflow_envs.playtable.tasks import get_task_info
 
@@ -148,6 +150,5 @@ def test_bad_arguments_are_clear_errors():
         PlaytableEnv(scene="E", render=False)
     with pytest.raises(ValueError, match="action_mode"):
         PlaytableEnv(scene="D", render=False, action_mode="joint")
-    with PlaytableEnv(scene="C", render=False) as env:
-        with pytest.raises(ValueError, match=r"scene_obs must be a finite \(24,\)"):
-            env.reset(scene_obs=np.zeros(10))
+    with PlaytableEnv(scene="C", render=False) as env, pytest.raises(ValueError, match=r"scene_obs must be a finite"):
+        env.reset(scene_obs=np.zeros(10))

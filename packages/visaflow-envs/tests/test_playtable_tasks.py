@@ -7,9 +7,11 @@ import math
 
 import numpy as np
 import pytest
-
 from visaflow_envs.playtable.instructions import (
-    EARLIER_VALIDATION_INSTRUCTION, TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION, task_for_instruction,
+    EARLIER_VALIDATION_INSTRUCTION,
+    TRAIN_INSTRUCTIONS,
+    VALIDATION_INSTRUCTION,
+    task_for_instruction,
 )
 from visaflow_envs.playtable.tasks import TASK_NAMES, get_task_info, get_task_info_for_set
 

@@ -14,7 +14,8 @@ def test_torchrun_two_processes_on_cpu(tmp_path, human_store, tiny_minilm_dir):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--standalone",
            "-m", "visaflow_policy.trainer", "pretrain", "--store", str(human_store), "--out", str(out),
-           "--max-steps", "6", "--batch-size", "8", "--checkpoint-every", "3", "--language-weights", str(tiny_minilm_dir)]
+           "--max-steps", "6", "--batch-size", "8", "--checkpoint-every", "3", "--eval-windows", "16",
+           "--language-weights", str(tiny_minilm_dir)]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]

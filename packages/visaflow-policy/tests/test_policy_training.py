@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -22,6 +23,7 @@ def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store
                     train=_train("pretrain", max_steps=120, lr=1e-3))
     start, end = info["eval_start"]["obs"], info["eval_end"]["obs"]
     assert end <= 0.5 * start, (start, end)
+    assert "| obs |" in (run1 / "summary.md").read_text()
     assert (run1 / "model.safetensors").is_file() and (run1 / "checkpoints" / "last" / "trainer_state.pt").is_file()
     metrics = [json.loads(line) for line in (run1 / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in metrics][-1] == 120 and metrics[-1]["obs"] < metrics[0]["obs"]
@@ -34,6 +36,11 @@ def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store
     assert info2["eval_end"]["act"] < info2["eval_start"]["act"]
     assert info2["eval_end"]["loss"] < info2["eval_start"]["loss"]
     assert json.loads((run2 / "train_config.json").read_text())["init"] == str(run1)
+
+    wider = finetune(robot_store, tmp_path / "chunk5", init=run1, config=tiny_config.replace(chunk=5),
+                     language=tiny_language, train=_train("finetune", max_steps=2))
+    assert "action_head.dec_queries" in wider["init"]["mismatched"] and "action_head.dec_queries" in wider["init"]["new"]
+    assert wider["init"]["loaded"] == info2["init"]["loaded"] - len(wider["init"]["mismatched"])
 
     scratch = finetune(robot_store, tmp_path / "scratch", init=None, config=tiny_config, language=tiny_language,
                        train=_train("finetune", max_steps=5))
@@ -79,3 +86,12 @@ def test_dataset_windows_targets_and_errors(tmp_path, human_store, robot_store, 
         WindowDataset(open_stores([human_store]), cfg, tiny_language, "finetune")
     with pytest.raises(ValueError, match="no usable clips"):
         WindowDataset(stores, cfg, tiny_language, "pretrain", domain="human")
+
+
+def test_bf16_autocast_and_checkpoint_rotation(tmp_path, robot_store, tiny_config, tiny_language):
+    info = finetune(robot_store, tmp_path / "bf16", config=tiny_config, language=tiny_language,
+                    train=_train("finetune", max_steps=6, bf16=True, checkpoint_every=2, keep_checkpoints=2))
+    assert math.isfinite(info["eval_end"]["loss"]) and info["eval_end"]["loss"] < info["eval_start"]["loss"]
+    names = sorted(p.name for p in (tmp_path / "bf16" / "checkpoints").iterdir())
+    assert names == ["0000004", "0000006", "last"]
+    assert (tmp_path / "bf16" / "checkpoints" / "last").resolve().name == "0000006"

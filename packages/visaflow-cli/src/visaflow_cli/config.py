@@ -33,14 +33,53 @@ DEFAULTS: dict[str, Any] = {
     "data": {
         "source": None,  # Something-Something-V2-layout folder (human videos)
         "source_format": "sthv2",
-        "robot": None,  # CALVIN-layout folder (robot demos)
+        "source_split": "train",
+        "source_stride": 1,
+        "source_max_frames": None,
+        "source_size": None,
+        "robot": None,  # CALVIN-layout folder (robot demos), or a list of them
         "robot_format": "calvin",
+        "robot_split": "training",
         "percent": 10,
     },
+    "extract": {"engine": "local", "workers": 2, "z_dtype": "float16", "threads": None},
     "policy": {"config": "tiny", "overrides": {}},
     "pretrain": {"steps": 2000, "batch_size": 32, "lr": 3.6e-4},
     "finetune": {"steps": 4000, "batch_size": 32, "lr": 1e-3},
     "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360},
+    "report": {"fig5_clips": 4, "fig5_rows": 4, "overlay_arms": 1},
+}
+
+#: `visaflow demo`: everything generated here, sized for <= 30 minutes on a 2-core CPU (see the README).
+DEMO: dict[str, Any] = {
+    "demo": {
+        "videos": 120, "video_size": 200, "video_frames": [24, 32],
+        "scenes": ["A", "B", "C"], "per_task": 1, "tasks": None, "noise": 0.05, "record_workers": 2,
+        "mae": {"epochs": 4, "batch_size": 64, "max_frames": 4000, "lr": 1.5e-3,
+                "config": {"image_size": 96, "hidden_size": 128, "num_hidden_layers": 3, "num_attention_heads": 4,
+                           "intermediate_size": 512}},
+    },
+    "flow": {"points": 128},
+    "pretrain": {"steps": 600, "batch_size": 32},
+    "finetune": {"steps": 1200, "batch_size": 32},
+    "eval": {"sequences": 10, "workers": 2, "videos": 1, "ep_len": 360},
+}
+
+#: `visaflow demo --quick`: the same path at toy size (< 5 minutes on 2 cores; run by the tests).
+DEMO_QUICK: dict[str, Any] = {
+    "demo": {
+        "videos": 6, "video_size": 200, "video_frames": [12, 16],
+        "scenes": ["A", "B", "C"], "per_task": 1, "tasks": ["open_drawer", "turn_on_led"], "record_workers": 1,
+        "mae": {"epochs": 1, "batch_size": 32, "max_frames": 256,
+                "config": {"image_size": 64, "hidden_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
+                           "intermediate_size": 256, "decoder_hidden_size": 64, "decoder_num_hidden_layers": 1,
+                           "decoder_intermediate_size": 128}},
+    },
+    "flow": {"points": 32},
+    "pretrain": {"steps": 20, "batch_size": 8},
+    "finetune": {"steps": 30, "batch_size": 8},
+    "eval": {"sequences": 2, "workers": 1, "videos": 1, "ep_len": 12},
+    "report": {"fig5_clips": 2, "fig5_rows": 3},
 }
 
 

@@ -17,12 +17,13 @@ import json
 import os
 import time
 from collections import deque
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
-
 from visaflow_core import Clip
+
 from visaflow_encode.pipeline import FlowPipeline
 
 RESERVED = ("z", "points", "visible")
@@ -105,9 +106,6 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
     for engine="local" (spec then only describes it in the store meta). address: a Ray cluster
     address (None starts a local Ray). progress None: a bar only on a terminal.
     """
-    from tqdm.auto import tqdm
-    from visaflow_core.featurestore import FeatureStoreWriter
-
     if engine not in ("local", "ray"):
         raise ValueError(f"engine must be 'local' or 'ray', got {engine!r}")
     if z_dtype not in Z_DTYPES:
@@ -116,68 +114,73 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
         raise ValueError("pass spec= (FlowPipeline.from_registry arguments); engine='ray' needs it for its workers")
     extras = None if extras is None else list(extras)
     start = time.perf_counter()
-    workers: list[Any] = []
     if engine == "local":
         pipeline = pipeline if pipeline is not None else FlowPipeline.from_registry(**spec)
-        config = pipeline.config()
-    else:
-        if address is None:
-            # Ray >= 2.45 would re-run every worker through `uv run` with the working tree uploaded when the
-            # driver runs under uv; local workers share this interpreter and environment, so skip that.
-            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
-        import ray
+        return _write(clips, out, pipeline.config(), lambda clip: clip_record(pipeline, clip, z_dtype, extras), None,
+                      spec, z_dtype, meta, clips_per_shard, progress, total, start, engine)
+    if num_workers < 1:
+        raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+    if address is None:
+        # Ray >= 2.45 would re-run every worker through `uv run` with the working tree uploaded when the
+        # driver runs under uv; local workers share this interpreter and environment, so skip that.
+        os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+    import ray
 
-        if num_workers < 1:
-            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
-        if not ray.is_initialized():
-            ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                     configure_logging=False, **({} if address else {"num_cpus": num_workers}))
+    started_ray = not ray.is_initialized()
+    if started_ray:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False,
+                 **({} if address else {"num_cpus": num_workers}))
+    try:
         actor = ray.remote(num_cpus=1)(_Worker)
         workers = [actor.remote(spec, 1) for _ in range(num_workers)]
-        config = ray.get(workers[0].config.remote())
+        submitted = [0]
+
+        def submit(clip: Clip):
+            submitted[0] += 1
+            return workers[(submitted[0] - 1) % len(workers)].run.remote(clip, z_dtype, extras)
+
+        return _write(clips, out, ray.get(workers[0].config.remote()), submit, (ray.get, 2 * num_workers),
+                      spec, z_dtype, meta, clips_per_shard, progress, total, start, engine)
+    finally:
+        if started_ray:
+            ray.shutdown()
+
+
+def _write(clips, out, config, compute, remote, spec, z_dtype, meta, clips_per_shard, progress, total, start, engine):
+    """Skip stored clips, compute the rest and add them in input order.
+
+    compute(clip) returns a record, or a Ray reference when remote = (get, max_in_flight).
+    """
+    from tqdm.auto import tqdm
+    from visaflow_core.featurestore import FeatureStoreWriter
+
     store_meta = {"pipeline": config, "spec": _spec_meta(spec or {}), "z_dtype": z_dtype,
                   "n_tokens": config.get("n_tokens"), "D": config.get("dim"),
                   "radius": config["radius"], "alpha": config["alpha"], **(meta or {})}
     if total is None and hasattr(clips, "__len__"):
-        total = len(clips)  # type: ignore[arg-type]
+        total = len(clips)
     summary = {"written": 0, "skipped": 0, "warnings": 0, "engine": engine}
     bar = tqdm(total=total, unit="clip", desc="extract", disable=None if progress is None else not progress)
+    pending: deque = deque()  # (clip_id, record or reference) in input order, so shards match on every engine
 
-    def write(writer, clip_id: str, record) -> None:
-        arrays, info = record
-        writer.add(clip_id, arrays, info)
-        summary["written"] += 1
-        summary["warnings"] += len(info.get("warnings", []))
-        bar.update(1)
+    def drain(writer, keep: int) -> None:
+        while len(pending) > keep:
+            clip_id, record = pending.popleft()
+            arrays, info = remote[0](record) if remote else record
+            writer.add(clip_id, arrays, info)
+            summary["written"] += 1
+            summary["warnings"] += len(info.get("warnings", []))
+            bar.update(1)
 
     with FeatureStoreWriter(out, store_meta, clips_per_shard=clips_per_shard) as writer:
-        if engine == "local":
-            for clip in clips:
-                if writer.has(clip.clip_id):
-                    summary["skipped"] += 1
-                    bar.update(1)
-                    continue
-                write(writer, clip.clip_id, clip_record(pipeline, clip, z_dtype, extras))
-        else:
-            import ray
-
-            pending: deque = deque()  # (clip_id, ref) in input order, so shards match a local run
-            submitted = 0
-            for clip in clips:
-                if writer.has(clip.clip_id):
-                    summary["skipped"] += 1
-                    bar.update(1)
-                    continue
-                pending.append((clip.clip_id, workers[submitted % len(workers)].run.remote(clip, z_dtype, extras)))
-                submitted += 1
-                if len(pending) >= 2 * len(workers):
-                    clip_id, ref = pending.popleft()
-                    write(writer, clip_id, ray.get(ref))
-            while pending:
-                clip_id, ref = pending.popleft()
-                write(writer, clip_id, ray.get(ref))
-            for w in workers:
-                ray.kill(w)
+        for clip in clips:
+            if writer.has(clip.clip_id) or any(c == clip.clip_id for c, _ in pending):
+                summary["skipped"] += 1
+                bar.update(1)
+                continue
+            pending.append((clip.clip_id, compute(clip)))
+            drain(writer, remote[1] - 1 if remote else 0)
+        drain(writer, 0)
     bar.close()
     summary["seconds"] = time.perf_counter() - start
     summary["stored"] = summary["written"] + summary["skipped"]

@@ -46,7 +46,7 @@ def amplification_mask(points: np.ndarray, visible: np.ndarray, size: tuple[int,
     t_idx, n_idx = np.nonzero(visible)
     # A window of k pixels per axis starting one pixel before floor(p - r) covers every pixel centre
     # within r of p (floor(a) + floor(2r) + 1 >= floor(a + 2r)), with a pixel of margin each side.
-    k = int(math.floor(2.0 * radius)) + 4
+    k = math.floor(2.0 * radius) + 4
     hp, wp = h + 2 * k, w + 2 * k  # a k-pixel border takes the parts of windows that fall off the image
     buffer = np.zeros(t_count * hp * wp, dtype=bool)
     if len(t_idx):

@@ -19,12 +19,13 @@ points a tracker loses are marked invisible and do not light the mask.
 from __future__ import annotations
 
 import re
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
-
 from visaflow_core import Clip, EntitySegmentation, Tracks, registry
 from visaflow_core.contracts import check_image, check_video
+
 from visaflow_encode.mask import amplification_mask, modulate
 
 #: Default mask radius r in pixels of the input frame (200x200 rgb_static: one 16-px ViT patch is 14 px there).
@@ -109,7 +110,7 @@ class FlowPipeline:
     def from_registry(cls, grounder: str = "sim", segmenter: str = "sim", tracker: str = "lk", encoder: str = "mae",
                       grounder_options: dict | None = None, segmenter_options: dict | None = None,
                       tracker_options: dict | None = None, encoder_options: dict | None = None,
-                      **kwargs: Any) -> "FlowPipeline":
+                      **kwargs: Any) -> FlowPipeline:
         """Build every stage by plugin name (`registry.create(kind, name, **options)`); kwargs go to __init__."""
         use_seg = kwargs.get("use_segmentation", True)
         return cls(
@@ -177,7 +178,7 @@ class FlowPipeline:
             info["entities"] = ["<whole image>"]
         shares = [self.num_points // len(masks) + (i < self.num_points % len(masks)) for i in range(len(masks))]
         points = [grid_points(m, n) for m, n in zip(masks, shares)]
-        info["points_per_entity"] = [int(len(p)) for p in points]
+        info["points_per_entity"] = [len(p) for p in points]
         xy = np.concatenate(points) if points else np.zeros((0, 2), np.float32)
         return np.concatenate([np.zeros((len(xy), 1), np.float32), xy], axis=1), info
 

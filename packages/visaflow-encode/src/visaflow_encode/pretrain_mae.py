@@ -14,8 +14,9 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -141,7 +142,7 @@ def pretrain_mae(frames: np.ndarray, out: str | Path, config: dict[str, Any] | N
     ViTImageProcessor(size={"height": cfg.image_size, "width": cfg.image_size}, image_mean=list(IMAGENET_MEAN),
                       image_std=list(IMAGENET_STD)).save_pretrained(out)
     (out / "training.json").write_text(json.dumps({
-        "frames": int(len(frames)), "frame_size": list(frames.shape[1:3]), "epochs": epochs, "batch_size": batch_size,
+        "frames": len(frames), "frame_size": list(frames.shape[1:3]), "epochs": epochs, "batch_size": batch_size,
         "lr": lr, "weight_decay": weight_decay, "seed": seed, "bf16": use_bf16, "seconds": time.perf_counter() - start,
         "history": history,
     }, indent=1))

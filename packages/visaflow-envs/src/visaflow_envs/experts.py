@@ -1,17 +1,18 @@
 """`ExpertPolicy`: scripted experts for the 34 playtable tasks, as a visaflow Policy.
 
-Each task is a short plan of motion primitives (reach, grasp, lift, place, push, rotate, pull handle,
-slide, press, flip) built from the live state when the plan starts, so the expert also works when a
-subtask starts wherever the previous one ended. A phase is a tcp goal (xyz, yaw with the gripper
-pointing down) and a gripper command; the relative action drives the tcp towards it (CALVIN scaling,
-clipped to (-1, 1)). A failed grasp is detected and the plan rebuilt (up to two retries).
+Each task is a short plan of motion primitives (reach, grasp, lift, carry, place, push, rotate, hook /
+push a handle, slide a door or switch, press) built from the live state when each phase starts, so the
+expert also works when a subtask starts wherever the previous one ended (it first lets go of a block
+the new task does not use and rises clear of the desk). A phase is a tcp goal (xyz, yaw with the
+gripper pointing down) and a gripper command; the relative action drives the tcp towards it (CALVIN
+scaling, clipped to (-1, 1)). A failed grasp is detected and the plan rebuilt (up to two retries).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -22,6 +23,7 @@ from visaflow_envs.playtable.instructions import task_for_instruction
 OPEN, CLOSE = 1.0, -1.0
 SAFE_Z = 0.62
 NEUTRAL_YAW = math.pi / 2
+USES_HELD_BLOCK = ("place_in_slider", "place_in_drawer", "stack_block")
 
 
 @dataclass
@@ -118,7 +120,7 @@ class ExpertPolicy:
             b = s["blocks"][name]
             memo["yaw"] = self._grasp_yaw(b, prefer_yaw)
             memo["pos"] = b["pos"].copy()
-            z = max(b["pos"][2] + 0.10, s["tcp"][2] if s["tcp"][2] < SAFE_Z + 0.05 else SAFE_Z)
+            z = max(b["pos"][2] + 0.10, SAFE_Z - 0.04)
             return np.array([b["pos"][0], b["pos"][1], z]), memo["yaw"]
 
         def at(s):
@@ -131,7 +133,7 @@ class ExpertPolicy:
 
         return [
             Phase("reach", above, OPEN, tol=0.012, max_steps=80),
-            Phase("descend", at, OPEN, tol=0.005, max_steps=40, speed=0.5),
+            Phase("descend", at, OPEN, tol=0.005, max_steps=50, speed=0.6),
             Phase("grasp", at, CLOSE, tol=1.0, min_steps=10, max_steps=10),
             Phase("lift", lifted, CLOSE, tol=0.01, max_steps=40, speed=0.5,
                   check=lambda s: self._held(s, name)),
@@ -171,8 +173,14 @@ class ExpertPolicy:
             memo["p1"] = memo["p0"] + np.asarray(delta(s), dtype=np.float64)
             return np.array([memo["p0"][0], memo["p0"][1], approach_z]), yaw
 
+        def high(s):
+            p, _ = above(s)
+            return np.array([p[0], p[1], max(approach_z, SAFE_Z - 0.04)]), yaw
+
         return [
-            Phase("approach", above, CLOSE, tol=0.012, max_steps=80),
+            Phase("transit", high, CLOSE, tol=0.015, max_steps=80),
+            Phase("approach", lambda s: (np.array([memo["p0"][0], memo["p0"][1], approach_z]), yaw), CLOSE, tol=0.012,
+                  max_steps=40),
             Phase("lower", lambda s: (memo["p0"], yaw), CLOSE, tol=0.006, max_steps=40, speed=0.5),
             Phase("push", lambda s: (memo["p1"], yaw), CLOSE, tol=0.006, max_steps=60, speed=speed),
             Phase("back off", lambda s: (memo["p1"] + back, yaw), CLOSE, tol=0.01, max_steps=20),
@@ -184,11 +192,14 @@ class ExpertPolicy:
     @staticmethod
     def _clear(s: dict, grip: float) -> list[Phase]:
         """Rise straight up first when the tcp starts low (e.g. where the previous subtask ended)."""
-        if s["tcp"][2] >= SAFE_Z - 0.07:
-            return []
-        goal = np.array([s["tcp"][0], s["tcp"][1], SAFE_Z - 0.02])
-        return [Phase("clear", lambda st: (goal, float(s["yaw"])), OPEN if grip > 0 else CLOSE, tol=0.02,
-                      max_steps=30, speed=0.6)]
+        here = (s["tcp"].copy(), float(s["yaw"]))
+        phases = [] if grip < 0 or s["width"] > 0.075 else [
+            Phase("let go", lambda st: here, OPEN, tol=1.0, min_steps=8, max_steps=8)]
+        if s["tcp"][2] < SAFE_Z - 0.07:
+            goal = np.array([s["tcp"][0], s["tcp"][1], SAFE_Z - 0.02])
+            phases.append(Phase("clear", lambda st: (goal, here[1]), OPEN if grip > 0 else CLOSE, tol=0.02,
+                                max_steps=30, speed=0.6))
+        return phases
 
     def _table_blocks(self, s: dict) -> list[str]:
         return [n for n, b in s["blocks"].items() if abs(b["pos"][2] - (S.TABLE_Z + b["half"][2])) < 0.01
@@ -256,7 +267,7 @@ class ExpertPolicy:
 
             return self._push_along(start, lambda st: np.array([0, st["joints"]["drawer"] + 0.004, 0]),
                                     NEUTRAL_YAW, S.HANDLE_Z + 0.09, np.array([0, -0.03, 0]), speed=0.5)
-        if task.startswith("turn_on_led") or task.startswith("turn_off_led"):
+        if task in ("turn_on_led", "turn_off_led"):
             led0 = s["led"]
             top = S.TABLE_Z + 0.035
             xy = (spec.button_x, S.BUTTON_Y)
@@ -302,7 +313,11 @@ class ExpertPolicy:
                     held = self._held_block(st)
                     hz = st["blocks"][held]["half"][2] if held else 0.0225
                     y = S.DESK_FRONT_Y - q / 2 - 0.02
-                    return np.array([spec.drawer_x, y, S.DRAWER_FLOOR_Z + hz + 0.03]), self._fingers_along_x_yaw(st)
+                    others = [b["pos"][:2] for n, b in st["blocks"].items() if n != held
+                              and b["pos"][2] < S.TABLE_Z - 0.05 and abs(b["pos"][0] - spec.drawer_x) < S.DRAWER_HALF_W]
+                    x = max((spec.drawer_x + dx for dx in (0.0, -0.06, 0.06)),
+                            key=lambda x: min((np.linalg.norm(o - (x, y)) for o in others), default=1.0) + 0.01 * (x == spec.drawer_x))
+                    return np.array([x, y, S.DRAWER_FLOOR_Z + hz + 0.03]), self._fingers_along_x_yaw(st)
             return phases + self._place(where)
         if task == "stack_block":
             table = self._table_blocks(s) or list(S.BLOCKS)
@@ -360,7 +375,10 @@ class ExpertPolicy:
         if task != self.task:
             self.reset()
             self.task = task
-            self.phases = self._clear(s, float(obs["robot_obs"][14])) + self._plan(task, s)
+            grip = float(obs["robot_obs"][14])
+            if grip < 0 and task not in USES_HELD_BLOCK:  # e.g. a rotate judged done before the release
+                grip = OPEN
+            self.phases = self._clear(s, grip) + self._plan(task, s)
         while self.index < len(self.phases):
             ph = self.phases[self.index]
             if self.target is None:

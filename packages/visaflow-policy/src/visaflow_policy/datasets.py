@@ -116,8 +116,10 @@ class WindowDataset(torch.utils.data.Dataset):
         if c in self._cache:
             self._cache.move_to_end(c)
             return self._cache[c]
-        store, cid, _ = self.clips[c]
-        keys = ["z"] if self.stage == "pretrain" else None
+        store, cid, info = self.clips[c]
+        keys = ["z"]
+        if self.stage == "finetune":
+            keys += ["robot_obs", "actions" if "actions" in info["keys"] else "rel_actions"]
         arrays = store.load(cid, keys=keys)
         z = torch.from_numpy(np.ascontiguousarray(arrays["z"], dtype=np.float32))
         cfg = self.config

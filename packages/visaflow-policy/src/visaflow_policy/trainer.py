@@ -256,11 +256,17 @@ def _untrained_modules(model: VisaFlowPolicy) -> list[str]:
     return sorted(k for k, u in used.items() if not u)
 
 
-def _resolve_config(config: VisaFlowConfig | str | None, init: Path | None) -> VisaFlowConfig:
-    if init is not None:
-        return VisaFlowConfig.load(init)
+def _summary(info: dict[str, Any]) -> str:
+    """Markdown table of every loss term at the start and the end of the run."""
+    start, end = info.get("eval_start") or {}, info["eval_end"]
+    rows = [f"| {k} | {start.get(k, float('nan')):.4g} | {v:.4g} |" for k, v in end.items()]
+    return (f"# visaflow {info['stage']}: {info['steps']} steps, {info['windows']} windows of {info['clips']} clips\n\n"
+            "| loss term | start | end |\n|---|---|---|\n" + "\n".join(rows) + "\n")
+
+
+def _resolve_config(config: VisaFlowConfig | str | None, init_config: VisaFlowConfig | None) -> VisaFlowConfig:
     if config is None:
-        return VisaFlowConfig.preset("tiny")
+        return init_config if init_config is not None else VisaFlowConfig.preset("tiny")
     return VisaFlowConfig.preset(config) if isinstance(config, str) else config
 
 
@@ -278,8 +284,9 @@ def run_training(
 ) -> dict[str, Any]:
     """Train g_psi for `stage` on the feature stores; writes the run folder and returns the run info.
 
-    config: a VisaFlowConfig or preset name (ignored when `init` is given: the architecture is the
-    stage-1 checkpoint's). language: a LanguageEncoder object (default: built from config.language).
+    config: a VisaFlowConfig or preset name; None = the `init` checkpoint's architecture (else tiny).
+    With `init`, every tensor whose name and shape match is loaded and the rest reported.
+    language: a LanguageEncoder object (default: built from config.language).
     """
     train = train or TrainConfig.for_stage(stage)
     out_dir = Path(out_dir)
@@ -294,15 +301,17 @@ def run_training(
 
     stores = open_stores(store_dirs)
     n_tokens, z_dim = z_shape(stores)
-    cfg = _resolve_config(config, init_dir)
+    init_cfg = VisaFlowConfig.load(init_dir) if init_dir is not None else None
+    cfg = _resolve_config(config, init_cfg)
     if language is None:
         language = create_language_encoder(cfg.language, **cfg.language_options)
     else:
         cfg = cfg.replace(language=getattr(language, "name", cfg.language))
     lang_dim = int(np.asarray(language.encode(["probe"])).shape[-1])
-    if init_dir is not None and (cfg.z_tokens, cfg.z_dim, cfg.lang_dim) != (n_tokens, z_dim, lang_dim):
+    if init_cfg is not None and (init_cfg.z_tokens, init_cfg.z_dim, init_cfg.lang_dim) != (n_tokens, z_dim, lang_dim):
         raise ValueError(
-            f"the stage-1 checkpoint {init_dir} expects z ({cfg.z_tokens}, {cfg.z_dim}) and language {cfg.lang_dim}-d, "
+            f"the stage-1 checkpoint {init_dir} expects z ({init_cfg.z_tokens}, {init_cfg.z_dim}) and language "
+            f"{init_cfg.lang_dim}-d, "
             f"the stores give z ({n_tokens}, {z_dim}) and the language encoder {lang_dim}-d; extract both stages' "
             f"features with the same encoder and use the same language encoder"
         )
@@ -445,6 +454,7 @@ def run_training(
             if info["eval_start"] is None:  # resumed: keep the start evaluation of the first launch
                 info["eval_start"] = previous.get("eval_start")
             (out_dir / "run.json").write_text(json.dumps(info, indent=2))
+            (out_dir / "summary.md").write_text(_summary(info))
     elif d.main:
         (out_dir / "run.json").write_text(json.dumps({**info, "eval_start": eval_start}, indent=2))
     _barrier(d)
@@ -458,9 +468,12 @@ def pretrain(store_dirs, out_dir, config: VisaFlowConfig | str | None = "tiny", 
                         train=train or TrainConfig.for_stage("pretrain"), **options)
 
 
-def finetune(store_dirs, out_dir, init: str | os.PathLike | None = None, config: VisaFlowConfig | str | None = "tiny",
+def finetune(store_dirs, out_dir, init: str | os.PathLike | None = None, config: VisaFlowConfig | str | None = None,
              train: TrainConfig | None = None, **options: Any) -> dict[str, Any]:
-    """Stage 2 (Eq. 4) on robot features; `init` = a stage-1 run folder (None: from scratch)."""
+    """Stage 2 (Eq. 4) on robot features; `init` = a stage-1 run folder (None: from scratch).
+
+    config None: the stage-1 architecture (tiny from scratch); a different config loads what matches.
+    """
     return run_training("finetune", store_dirs, out_dir, config=config, init=init,
                         train=train or TrainConfig.for_stage("finetune"), **options)
 
@@ -471,7 +484,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("stage", choices=["pretrain", "finetune"])
     p.add_argument("--store", action="append", required=True, help="feature-store folder (repeatable)")
     p.add_argument("--out", required=True)
-    p.add_argument("--preset", default="tiny", help="model preset when not initialised from a checkpoint")
+    p.add_argument("--preset", default=None, help="model preset (default: the --init checkpoint's, else tiny)")
     p.add_argument("--init", default=None, help="stage-1 run folder (finetune)")
     p.add_argument("--epochs", type=float, default=None)
     p.add_argument("--max-steps", type=int, default=None)
@@ -481,15 +494,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--bf16", action="store_true")
     p.add_argument("--per-task", type=int, default=None)
     p.add_argument("--checkpoint-every", type=int, default=None)
+    p.add_argument("--eval-windows", type=int, default=None, help="windows of the start/end evaluation")
     p.add_argument("--language", default=None, help="language encoder name (default: the preset's, minilm)")
     p.add_argument("--language-weights", default=None, help="local folder or hub id of the language encoder")
     a = p.parse_args(argv)
     overrides = {k: v for k, v in {"epochs": a.epochs, "max_steps": a.max_steps, "batch_size": a.batch_size,
-                                   "lr": a.lr, "seed": a.seed, "checkpoint_every": a.checkpoint_every}.items()
+                                   "lr": a.lr, "seed": a.seed, "checkpoint_every": a.checkpoint_every,
+                                   "eval_windows": a.eval_windows}.items()
                  if v is not None}
     cfg = TrainConfig.for_stage(a.stage, bf16=a.bf16, **overrides)
-    model_cfg = VisaFlowConfig.preset(a.preset)
-    if a.language or a.language_weights:
+    model_cfg = VisaFlowConfig.preset(a.preset or "tiny") if a.preset or not a.init else None
+    if model_cfg is not None and (a.language or a.language_weights):
         model_cfg = model_cfg.replace(language=a.language or model_cfg.language,
                                       language_options={"weights": a.language_weights} if a.language_weights else {})
     info = run_training(a.stage, a.store, a.out, config=model_cfg, train=cfg, init=a.init, per_task=a.per_task)

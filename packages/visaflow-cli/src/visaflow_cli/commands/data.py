@@ -53,7 +53,6 @@ def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, 
 def pack(root, out, splits, percent, per_task, shard_frames) -> None:
     """Convert the annotated windows of a CALVIN dataset to shards (one safetensors file each) + index.json."""
     from tqdm.auto import tqdm
-
     from visaflow_core.datasets.calvin import CalvinDataset, pack_calvin, select_split
 
     for split in _csv(splits):

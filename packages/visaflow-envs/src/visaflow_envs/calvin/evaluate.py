@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -170,7 +171,7 @@ def _start_ray(ray, workers: int, attempts: int = 2) -> None:
         try:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
             return
-        except Exception as exc:  # noqa: BLE001 - Ray raises a bare Exception on a startup timeout
+        except Exception as exc:  # Ray raises a bare Exception when its raylet does not come up in time
             ray.shutdown()
             if attempt == attempts - 1:
                 raise RuntimeError(f"Ray could not start a local cluster ({exc}); retry, or evaluate in process with --workers 1") from exc
@@ -258,7 +259,7 @@ def write_outputs(results: dict, out: Path, label: str) -> None:
     tmp.write_text(json.dumps(results, indent=2, default=_json_default))
     os.replace(tmp, out / "results.json")
     ci = results["ci95"]
-    lines = [metrics.markdown_table({label: results}), "",
+    lines = [metrics.markdown_table({label: results}).rstrip("\n"), "",
              f"{results['sequences']} sequences, seed {results['seed']}, EP_LEN {results['ep_len']}.", "",
              "95% intervals (Wilson for rates, normal for Avg. Len.): "
              + ", ".join(f"{i + 1}: {100 * lo:.1f}-{100 * hi:.1f}%" for i, (lo, hi) in enumerate(ci["success_rates"]))

@@ -8,7 +8,7 @@ normal approximation (1.96 standard errors of the mean, clipped to [0, 5]) for A
 from __future__ import annotations
 
 import math
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -29,9 +29,9 @@ class CalvinNotInstalledError(ImportError):
 
 def _import_calvin():
     try:
-        from calvin_env.envs.play_table_env import get_env
         import calvin_agent
         from calvin_agent.evaluation.utils import get_env_state_for_initial_condition
+        from calvin_env.envs.play_table_env import get_env
     except ImportError as exc:
         raise CalvinNotInstalledError(f"{exc}.\n{INSTALL_HINT}") from exc
     return get_env, Path(calvin_agent.__file__).resolve().parent.parent / "conf", get_env_state_for_initial_condition
@@ -42,7 +42,7 @@ class _CalvinProtocol:
 
     recoverable: tuple[type[BaseException], ...] = ()
 
-    def __init__(self, env: "CalvinEnv"):
+    def __init__(self, env: CalvinEnv):
         self.env = env
 
     def reset(self, state: dict, seed: int):
@@ -67,7 +67,7 @@ class CalvinEnv:
     CALVIN's renderer always draws images, so `render` is accepted for interface parity only.
     """
 
-    entity_names: dict[int, str] = {}
+    entity_names: ClassVar[dict[int, str]] = {}  # CALVIN renders no entity segmentation
 
     def __init__(self, dataset_path: str | os.PathLike | None = None, scene: str = "D", render: bool = True, show_gui: bool = False):
         get_env, self._conf_dir, self._initial_condition = _import_calvin()

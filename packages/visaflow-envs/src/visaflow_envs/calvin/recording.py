@@ -24,8 +24,8 @@ import functools
 import json
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -44,7 +44,7 @@ def _episode_seed(seed: int, split: str, scene: str, task: str, rep: int, attemp
     return int(np.random.SeedSequence([seed, sum(map(ord, split)), ord(scene[0]), TASK_NAMES.index(task), rep, attempt]).generate_state(1)[0])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _start_candidates(task: str) -> tuple[tuple[dict, tuple[str, ...]], ...]:
     for depth in range(4):  # iterative deepening: only the states with the shortest preparation
         options = []
@@ -190,8 +190,8 @@ def record_split(
     Returns {"split", "episodes", "frames", "failed_attempts", "path"}.
     """
     from tqdm.auto import tqdm
-
     from visaflow_core import registry
+
     from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
 
     tasks = list(TASK_NAMES if tasks is None else tasks)

@@ -204,7 +204,7 @@ def plan_to(state: dict, task: str, max_depth: int = 4) -> list[str] | None:
     Used to record demonstrations of tasks whose precondition an initial state lacks (e.g. lift a block
     first, then place_in_slider). Returns [] when `task` applies already, None when unreachable.
     """
-    key = lambda s: tuple(sorted(s.items()))  # noqa: E731
+    key = lambda s: tuple(sorted(s.items()))
     queue, seen = deque([(state, [])]), {key(state)}
     while queue:
         current, plan = queue.popleft()

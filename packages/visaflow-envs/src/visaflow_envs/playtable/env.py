@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from . import scene as S
+from .state import NEUTRAL_JOINTS
 
 PHYSICS_HZ = 240
 CONTROL_HZ = 30
@@ -32,7 +33,6 @@ ARM_FORCES = [87.0] * 4 + [12.0] * 3
 GRIPPER_FORCE = 40.0
 LOWER = [-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671]
 UPPER = [2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671]
-REST = [-0.35, 0.45, 0.3, -1.9, -0.15, 2.35, 0.8]
 NEUTRAL_TCP = (0.0, -0.22, 0.72)
 NEUTRAL_EULER = (math.pi, 0.0, math.pi / 2)
 WORKSPACE = ((-0.6, 0.6), (-0.75, 0.35), (0.3, 1.1))  # tcp target box
@@ -60,8 +60,6 @@ class PlaytableEnv:
     1/20 rad, gripper > 0 open; "absolute": tcp xyz (m), euler xyz (rad), gripper.
     """
 
-    entity_names = dict(ENTITY_NAMES)
-
     def __init__(self, scene: str = "D", render: bool = True, seed: int | None = None,
                  action_mode: str = "relative", depth: bool = False, max_episode_steps: int | None = None):
         import pybullet as p
@@ -70,6 +68,7 @@ class PlaytableEnv:
         if action_mode not in ("relative", "absolute"):
             raise ValueError(f"action_mode must be 'relative' or 'absolute', got {action_mode!r}")
         self.spec = S.get_scene(scene)
+        self.entity_names: dict[int, str] = dict(ENTITY_NAMES)
         self.scene = self.spec.name
         self.render_enabled = bool(render)
         self.depth = bool(depth)
@@ -81,6 +80,7 @@ class PlaytableEnv:
         self._rng = np.random.default_rng(seed)
         self._build(pybullet_data.getDataPath())
         self._steps = 0
+        self._shown: tuple[int, int] | None = None
         self._led = 0
         self._button_down = False
         self._gripper_action = 1.0
@@ -102,6 +102,7 @@ class PlaytableEnv:
         self._call(p.setPhysicsEngineParameter, numSolverIterations=50, deterministicOverlappingPairs=1)
         self.floor = self._call(p.loadURDF, f"{data_path}/plane.urdf", basePosition=(0, 0, 0))
         self.desk = self._load("desk", S.desk_urdf(spec))
+        self._texture_desk()
         self.plank = self._load("plank", S.plank_urdf(spec))
         self.drawer = self._load("drawer", S.drawer_urdf(spec))
         self.slider = self._load("slider", S.slider_urdf(spec))
@@ -129,6 +130,18 @@ class PlaytableEnv:
         self.body_names.update({uid: name for name, uid in self.blocks.items()})
         self._seg_lut = self._segmentation_lut()
 
+    def _texture_desk(self) -> None:
+        """Put the scene's procedural wood texture on the desk and the drawer."""
+        import struct
+
+        path = f"{self._tmp}/wood_{self.scene}.tga"
+        tex = S.wood_texture(self.spec.desk_rgb, seed="ABCD".index(self.scene))
+        header = struct.pack("<BBBHHBHHHHBB", 0, 0, 2, 0, 0, 0, 0, 0, tex.shape[1], tex.shape[0], 24, 0x20)
+        with open(path, "wb") as f:  # uncompressed TGA (BGR, top-left origin): no imaging library needed
+            f.write(header + np.ascontiguousarray(tex[..., ::-1]).tobytes())
+        self._wood = self._call(self._p.loadTexture, path)
+        self._call(self._p.changeVisualShape, self.desk, -1, textureUniqueId=self._wood, rgbaColor=(1, 1, 1, 1))
+
     def _segmentation_lut(self) -> dict[int, np.ndarray]:
         """body uid -> int16 lookup from (link index + 1) to entity id."""
         inv = {v: k for k, v in ENTITY_NAMES.items()}
@@ -147,7 +160,7 @@ class PlaytableEnv:
         sol = self._call(p.calculateInverseKinematics, self.robot, TCP_LINK, pos.tolist(), orn,
                          lowerLimits=LOWER + [0.0, 0.0], upperLimits=UPPER + [0.04, 0.04],
                          jointRanges=[u - lo for lo, u in zip(LOWER, UPPER)] + [0.04, 0.04],
-                         restPoses=REST + [0.04, 0.04], maxNumIterations=iterations, residualThreshold=1e-5)
+                         restPoses=list(NEUTRAL_JOINTS) + [0.04, 0.04], maxNumIterations=iterations, residualThreshold=1e-5)
         return [float(np.clip(v, lo, u)) for v, lo, u in zip(sol[:7], LOWER, UPPER)]
 
     # ------------------------------------------------------------------ state
@@ -203,7 +216,7 @@ class PlaytableEnv:
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, scene_obs=None, robot_obs=None, options: dict | None = None):
         """Reset to scene_obs (24,) / robot_obs (15,) if given, else a random valid scene; -> (obs, info)."""
-        from .state import NEUTRAL_JOINTS, random_scene_obs
+        from .state import random_scene_obs
 
         options = dict(options or {})
         scene_obs = options.pop("scene_obs", scene_obs)
@@ -314,7 +327,7 @@ class PlaytableEnv:
     # ------------------------------------------------------------------ observations
     def _light_colours(self, force: bool = False) -> None:
         state = (self._led, self._lightbulb())
-        if not self.render_enabled or (not force and state == getattr(self, "_shown", None)):
+        if not self.render_enabled or (not force and state == self._shown):
             return
         self._shown = state
         led = (0.1, 1.0, 0.2, 1) if self._led else (0.1, 0.3, 0.1, 1)
@@ -384,10 +397,8 @@ class PlaytableEnv:
         self.close()
 
     def __del__(self):
-        try:
+        if getattr(self, "_cid", None) is not None and self._p.isConnected(physicsClientId=self._cid):
             self.close()
-        except Exception:
-            pass
 
 
 def _wrap(angles: np.ndarray) -> np.ndarray:

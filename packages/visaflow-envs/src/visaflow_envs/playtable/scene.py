@@ -197,9 +197,8 @@ def switch_urdf(spec: SceneSpec) -> str:
     """Slide switch on the desk (prismatic along +y, 0 = off end) and the yellow lightbulb it drives."""
     track = _box((0.05, 0.11, 0.008), (0, 0.03, TABLE_Z + 0.004), (0.2, 0.2, 0.2, 1), name="track")
     knob = _box((0.035, 0.022, 0.045), (0, 0, TABLE_Z + 0.008 + 0.0225), (0.9, 0.9, 0.9, 1), name="knob")
-    bulb = ('<visual><origin xyz="0 {y:.4f} {z:.4f}"/><geometry><sphere radius="0.03"/></geometry>'
-            '<material name="bulb"><color rgba="0.45 0.42 0.2 1"/></material></visual>').format(
-        y=DESK_BACK_Y - 0.015 - (SWITCH_Y), z=TABLE_Z + 0.3)
+    bulb = (f'<visual><origin xyz="0 {DESK_BACK_Y - 0.015 - (SWITCH_Y):.4f} {TABLE_Z + 0.3:.4f}"/><geometry><sphere radius="0.03"/></geometry>'
+            '<material name="bulb"><color rgba="0.45 0.42 0.2 1"/></material></visual>')
     return _robot("switch", [
         _link("base", track),
         _link("knob", knob, mass=0.05),
@@ -213,6 +212,17 @@ def block_urdf(name: str, size) -> str:
     """A free block (0.1 kg) of the given (dx, dy, dz) size."""
     body = _box(size, (0, 0, 0), BLOCK_COLORS[name], name=name)
     return _robot(name, [_link("base", body, mass=0.1)])
+
+
+def wood_texture(rgb, seed: int, size: int = 256) -> np.ndarray:
+    """uint8 (size, size, 3) procedural wood grain around colour rgb (0-1), deterministic in seed."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size] / size
+    warp = sum(rng.uniform(0.01, 0.04) * np.sin(2 * np.pi * (f * x + rng.uniform())) for f in (1, 2, 5))
+    rings = np.sin(2 * np.pi * (18 * (y + warp) + 0.6 * np.sin(2 * np.pi * 3 * x)))
+    grain = 0.82 + 0.10 * rings + 0.05 * rng.standard_normal((size, size)) * (np.abs(rings) < 0.3)
+    img = np.clip(np.asarray(rgb)[None, None, :] * grain[..., None], 0, 1)
+    return (255 * img).astype(np.uint8)
 
 
 def write_urdf(folder: str, name: str, text: str) -> str:

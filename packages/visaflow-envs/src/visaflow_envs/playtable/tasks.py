@@ -7,8 +7,8 @@ block ``pos`` (3,), ``orn`` quaternion xyzw (4,) and ``contacts`` (names of touc
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from functools import partial
-from typing import Callable, Iterable
 
 import numpy as np
 

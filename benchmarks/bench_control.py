@@ -1,0 +1,103 @@
+"""control: closed-loop step latency of the default CPU config vs the 33.3 ms budget of 30 Hz control, on 2 cores.
+
+One step = `env.step(action)` (8 physics substeps at 240 Hz + IK + rendering rgb_static 200x200 with its
+segmentation and rgb_gripper 84x84, pybullet TinyRenderer) + `agent.step(obs, instruction)` (the
+`visaflow` agent: StreamingFlow with sim grounding, 256 lk points, Eq. 1 + 2, the SMALL_CONFIG MAE, then
+the `tiny` policy transformer). The policy is untrained (latency does not depend on its weights) and its
+actions drive the env. Reported: the median step over 60 steps after 5 warm-up steps, and the breakdown
+(render timed by extra render calls at the same state, featurizer by a timing wrapper around it).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from _common import INSTRUCTION, SCRATCH, language, load_text, small_mae, threads
+
+BUDGET_MS = 1000.0 / 30.0
+
+
+class TimedFeaturizer:
+    """A visaflow_core.Featurizer that delegates to `inner` and records the seconds of each step call."""
+
+    def __init__(self, inner):
+        self.inner, self.seconds = inner, []
+
+    def reset(self, frame, instruction, **context):
+        return self.inner.reset(frame, instruction, **context)
+
+    def step(self, frame, **context):
+        start = time.perf_counter()
+        z = self.inner.step(frame, **context)
+        self.seconds.append(time.perf_counter() - start)
+        return z
+
+
+def _agent(env, language):
+    from visaflow_core import registry
+    from visaflow_encode.pipeline import FlowPipeline, StreamingFlow
+    from visaflow_policy import VisaFlowAgent, VisaFlowConfig, VisaFlowPolicy
+
+    encoder = registry.create("encoder", "mae", weights=str(small_mae()))
+    pipe = FlowPipeline(registry.create("grounder", "sim"), registry.create("segmenter", "sim"),
+                        registry.create("tracker", "lk"), encoder)
+    run_dir = SCRATCH / "policy-tiny"
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=encoder.n_tokens, z_dim=encoder.dim,
+                                lang_dim=int(np.asarray(language.encode(["probe"])).shape[-1]))
+    VisaFlowPolicy(cfg).save_pretrained(run_dir)
+    featurizer = TimedFeaturizer(StreamingFlow(pipe))
+    return VisaFlowAgent(run_dir, featurizer, language=language, entity_names=env.entity_names), featurizer
+
+
+def run(quick: bool = False) -> dict:
+    from visaflow_envs.playtable import PlaytableEnv, SimulationError
+
+    warmup, steps = (1, 3) if quick else (5, 60)
+    with threads(2):
+        env = PlaytableEnv(scene="D", seed=0)
+        try:
+            agent, featurizer = _agent(env, language())
+            obs, _ = env.reset(seed=0)
+            action = agent.step(obs, INSTRUCTION)  # grounds on the first frame
+            env_s, agent_s, render_s, resets = [], [], [], 0
+            for i in range(warmup + steps):
+                t0 = time.perf_counter()
+                try:
+                    obs, *_ = env.step(action)
+                except SimulationError:  # an untrained policy may push the arm into a bad state: start over
+                    obs, _ = env.reset(seed=i)
+                    agent.reset()
+                    resets += 1
+                t1 = time.perf_counter()
+                action = agent.step(obs, INSTRUCTION)
+                t2 = time.perf_counter()
+                env.render_static()
+                env.render_gripper()
+                t3 = time.perf_counter()
+                if i >= warmup:
+                    env_s.append(t1 - t0)
+                    agent_s.append(t2 - t1)
+                    render_s.append(t3 - t2)
+        finally:
+            env.close()
+    flow_s = featurizer.seconds[-steps:]
+    total = np.array(env_s) + np.array(agent_s)
+    med = lambda xs: float(np.median(xs)) * 1e3  # noqa: E731
+    step_ms = med(total)
+    breakdown = {"env_step_ms": med(env_s), "render_both_cameras_ms": med(render_s),
+                 "physics_ik_ms": med(env_s) - med(render_s), "agent_step_ms": med(agent_s),
+                 "streaming_flow_ms": med(flow_s), "policy_forward_ms": med(agent_s) - med(flow_s),
+                 "p90_step_ms": float(np.percentile(total, 90)) * 1e3, "resets": resets}
+    return {
+        "what": f"closed-loop step latency, median of {steps} steps",
+        "baseline": "30 Hz budget", "baseline_value": BUDGET_MS,
+        "candidate": "step", "candidate_value": step_ms,
+        "unit": "ms", "ratio": step_ms / BUDGET_MS, "target": "<= 1 (33.3 ms)", "met": step_ms <= BUDGET_MS,
+        "details": breakdown,
+        "notes": (f"render both cameras {breakdown['render_both_cameras_ms']:.1f} ms + physics/IK "
+                  f"{breakdown['physics_ik_ms']:.1f} ms + streaming flow {breakdown['streaming_flow_ms']:.1f} ms + "
+                  f"policy {breakdown['policy_forward_ms']:.1f} ms (+ agent glue); p90 {breakdown['p90_step_ms']:.1f} ms; "
+                  f"2 threads; {load_text()}"),
+    }

@@ -1,0 +1,58 @@
+"""env: playtable steps/s with both cameras vs 30 Hz real time, on one core (target >= 2x).
+
+`PlaytableEnv(scene="D")` driven by the scripted expert through `TASKS` in turn (open the drawer, turn on
+the LED, ...): each step is IK + 8 physics substeps at 240 Hz + rgb_static 200x200 with segmentation +
+rgb_gripper 84x84 (pybullet TinyRenderer, CPU). The process is pinned to one core with torch/OpenCV at
+1 thread. The same loop without rendering (`render=False`) is timed too for the breakdown.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from _common import load_text, threads
+
+TASKS = ["open_drawer", "turn_on_led", "move_slider_left", "turn_on_lightbulb",
+         "close_drawer", "turn_off_led", "move_slider_right", "turn_off_lightbulb"]
+
+
+def _steps_per_s(render: bool, steps: int) -> float:
+    from visaflow_envs.experts import ExpertPolicy
+    from visaflow_envs.playtable import PlaytableEnv
+    from visaflow_envs.playtable.instructions import VALIDATION_INSTRUCTION
+
+    env = PlaytableEnv(scene="D", render=render, seed=0)
+    try:
+        obs, _ = env.reset(seed=0)
+        expert = ExpertPolicy(env=env, seed=0)
+        task, done = 0, 0
+        start = time.perf_counter()
+        while done < steps:
+            action = expert.step(obs, VALIDATION_INSTRUCTION[TASKS[task % len(TASKS)]])
+            if expert.task_done:
+                task += 1
+            obs, *_ = env.step(action)
+            done += 1
+        return steps / (time.perf_counter() - start)
+    finally:
+        env.close()
+
+
+def run(quick: bool = False) -> dict:
+    steps = 5 if quick else 150
+    cores = {sorted(os.sched_getaffinity(0))[0]} if hasattr(os, "sched_getaffinity") else None
+    with threads(1, cores):
+        rendered = _steps_per_s(True, steps)
+        physics = _steps_per_s(False, steps)
+    render_ms = 1e3 / rendered - 1e3 / physics
+    return {
+        "what": f"playtable steps/s, both cameras, {steps} expert steps",
+        "baseline": "real time", "baseline_value": 30.0,
+        "candidate": "playtable", "candidate_value": rendered,
+        "unit": "steps/s", "ratio": rendered / 30.0, "target": ">= 2x", "met": rendered / 30.0 >= 2,
+        "details": {"steps_per_s_rendered": rendered, "steps_per_s_no_render": physics, "render_ms_per_step": render_ms},
+        "notes": (f"{1e3 / rendered:.1f} ms/step = physics+IK {1e3 / physics:.1f} ms ({physics:.0f} steps/s without "
+                  f"cameras) + rendering both cameras {render_ms:.1f} ms; pinned to core {sorted(cores or [])}, 1 thread; "
+                  f"{load_text()}"),
+    }

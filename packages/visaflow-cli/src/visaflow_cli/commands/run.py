@@ -1,0 +1,349 @@
+"""`visaflow pretrain | finetune | run | ablate | scale | demo`: the paper's experiments composed by plugin name.
+
+Configuration: the defaults (visaflow_cli.config), then `--config FILE.toml`, then the flags, then
+`--set section.key=value` overrides. Everything is checked (plugin names, weights, data folders) before
+any long work starts; the run folder (`--out`) is resumable: rerunning skips finished stages.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+
+COMMON_HELP = "Plugins by name (`visaflow plugins list`); options per stage with -o STAGE.KEY=VALUE."
+STAGES = ("grounder", "segmenter", "tracker", "encoder", "language")
+
+
+def common_options(fn):
+    """--grounder --segmenter --tracker --encoder --language --env --scene -o --source --robot --config --set
+    --device --seed --out."""
+    options = [
+        click.option("--grounder", default=None, help="Grounder plugin [sim]."),
+        click.option("--segmenter", default=None, help="Segmenter plugin [sim]."),
+        click.option("--tracker", default=None, help="Tracker plugin [lk]."),
+        click.option("--encoder", default=None, help="Frozen encoder plugin [mae]."),
+        click.option("--language", default=None, help="Language encoder plugin [minilm]."),
+        click.option("--env", "env_name", default=None, help="Evaluation env [playtable]."),
+        click.option("--scene", default=None, help="Evaluation scene [D]."),
+        click.option("-o", "--option", "stage_options", multiple=True, metavar="STAGE.KEY=VALUE",
+                     help="A plugin option, e.g. -o grounder.checkpoint=W/groundingdino_swint_ogc.pth "
+                          "-o tracker.weights=facebook/cotracker3 -o encoder.weights=facebook/vit-mae-base."),
+        click.option("--source", default=None, help="Human videos in Something-Something-V2 layout [data.source]."),
+        click.option("--robot", multiple=True, help="Robot demos in CALVIN layout (repeatable) [data.robot]."),
+        click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                     help="TOML file over the defaults."),
+        click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                     help="Override, e.g. --set finetune.steps=500 (applied last)."),
+        click.option("--device", default=None, help="torch device [cpu]."),
+        click.option("--seed", type=int, default=None, help="Seed of training and evaluation [0]."),
+        click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+                     help="Run folder (resumable) [runs/<command>]."),
+    ]
+    for option in reversed(options):
+        fn = option(fn)
+    return fn
+
+
+def build_config(base: dict[str, Any] | None, *, config_file=None, overrides=(), grounder=None, segmenter=None, tracker=None,
+                 encoder=None, language=None, env_name=None, scene=None, stage_options=(), source=None, robot=(),
+                 device=None, seed=None, **_: Any) -> dict[str, Any]:
+    """Defaults (or `base`) -> TOML file -> flags -> --set overrides."""
+    from visaflow_cli.config import ConfigError, parse_override, resolve, set_path
+
+    try:
+        config = resolve(config_file, (), base=base)
+        flow = config["flow"]
+        for key, value in (("grounder", grounder), ("segmenter", segmenter), ("tracker", tracker), ("encoder", encoder)):
+            if value is not None:
+                flow[key] = value
+        if language is not None:
+            config["language"]["name"] = language
+        for key, value in (("env", env_name), ("scene", scene)):
+            if value is not None:
+                config["eval"][key] = value
+        for text in stage_options:
+            path, value = parse_override(text)
+            if len(path) < 2 or path[0] not in STAGES:
+                raise ConfigError(f"-o {text!r}: expected STAGE.KEY=VALUE with STAGE one of {', '.join(STAGES)}")
+            section = ["language", "options"] if path[0] == "language" else ["flow", f"{path[0]}_options"]
+            set_path(config, section + path[1:], value)
+        if source is not None:
+            config["data"]["source"] = source
+        if robot:
+            config["data"]["robot"] = list(robot)
+        if device is not None:
+            config["device"] = device
+        if seed is not None:
+            config["seed"] = seed
+        for text in overrides:
+            set_path(config, *parse_override(text))
+    except ConfigError as exc:
+        raise click.UsageError(str(exc)) from exc
+    return config
+
+
+def _setup(fn):
+    """Turn SetupError / ConfigError into a clean CLI error."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from visaflow_cli.compose import SetupError
+
+        try:
+            return fn(*args, **kwargs)
+        except SetupError as exc:
+            raise click.ClickException(str(exc)) from exc
+    return wrapper
+
+
+def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: list[str] = ()) -> None:
+    """Training curves, Fig. 5, overlay rollouts, results.json/md, and the table on stdout."""
+    import functools as ft
+
+    from visaflow_cli.compose import make_env, robot_roots, slug
+    from visaflow_cli.report import fig5, overlay_rollouts, training_curves, write_results
+
+    run, config = exp.run, exp.config
+    train_dirs = {p.name: p for p in sorted(run.path("train").glob("*")) if p.is_dir()}
+    training_curves(train_dirs, run.path("training_curves.png"))
+    extra: dict[str, Any] = {"fig5": {}, "videos": {}}
+    rep = config.get("report", {})
+    first = next(iter(exp.arms))
+    if robot_roots(config):
+        clips, _ = exp._clips("robot")
+        bank = [c for _, c in zip(range(int(rep.get("fig5_clips", 4))), clips)]
+        arm = first
+        extra["fig5"][arm] = exp.run.stage(
+            f"fig5-{slug(arm)}",
+            lambda: fig5(run.path("train", f"finetune-{slug(arm)}"), run.path("features", f"robot-{exp.arms[arm]['variant']}"),
+                         bank, exp.language, run.path(f"fig5_{slug(arm)}.png"), rows=int(rep.get("fig5_rows", 4))),
+            key=run.done(f"finetune-{slug(arm)}")["key"])
+    ev = config["eval"]
+    for arm in list(exp.arms)[: int(rep.get("overlay_arms", 1))]:
+        if int(ev["videos"]) < 1:
+            break
+        extra["videos"][arm] = run.stage(
+            f"overlay-{slug(arm)}",
+            lambda: {"videos": overlay_rollouts(ft.partial(make_env, ev["env"], ev["scene"]),
+                                                exp.agent_factory(arm, overlay=True), int(ev["videos"]),
+                                                int(config["seed"]), int(ev["ep_len"]), run.root, slug(arm))},
+            key=run.done(f"eval-{slug(arm)}")["key"])["videos"]
+    extra["stage_seconds"] = {p.stem: json.loads(p.read_text()).get("seconds")
+                              for p in sorted(run.path("stages").glob("*.json"))}
+    extra["wall_s"] = round(time.time() - started, 1)
+    arm_notes = [f"- {arm}: flow variant `{spec['variant']}`, "
+                 + ("stage 1 on human video then " if spec.get("pretrain") or spec.get("init") else "no stage 1, ")
+                 + "stage 2 on robot demos" + (f" (first-K-per-task rule of {spec['percent']:g}%)" if spec.get("percent") else "")
+                 for arm, spec in exp.arms.items()]
+    table = write_results(run.root, experiment, rows, config, extra, notes=["Arms:"] + arm_notes + [""] + list(notes))
+    click.echo("")
+    click.echo(table, nl=False)
+    click.echo(f"\n{experiment}: {extra['wall_s'] / 60:.1f} min; run folder {run.root} (results.md, results.json, "
+               f"success_rates.png, training_curves.png, fig5_*.png, videos/)")
+
+
+def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=None, notes: list[str] = ()) -> None:
+    from visaflow_cli.compose import Experiment, validate
+    from visaflow_cli.runs import Run
+
+    started = time.time()
+    config = build_config(base, **kwargs)
+    plugins = validate(config, [a["variant"] for a in arms.values()],
+                       source=any(a.get("pretrain") and not a.get("init") for a in arms.values()))
+    run = Run(kwargs["out"] or Path("runs") / name, config)
+    exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
+    rows = exp.run_all()
+    finish(exp, name, rows, started, notes)
+
+
+@click.command("pretrain")
+@common_options
+@click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default="full",
+              show_default=True, help="Flow variant of the features (ablation switches).")
+@_setup
+def pretrain_cmd(variant: str, **kwargs) -> None:
+    """Stage 1 (Eq. 3): extract ViSA-Flow features of the human videos and pre-train g_psi on them."""
+    from visaflow_cli.compose import Experiment, validate
+    from visaflow_cli.runs import Run
+
+    config = build_config(None, **kwargs)
+    plugins = validate(config, [variant], source=True, robot=False, evaluate=False)
+    run = Run(kwargs["out"] or Path("runs") / "pretrain", config)
+    exp = Experiment(run, config, {}, echo=click.echo, plugins=plugins)
+    out = exp.pretrain(variant)
+    click.echo(f"stage-1 model: {out} (next: visaflow finetune --init {out} --robot DIR)")
+
+
+@click.command("finetune")
+@common_options
+@click.option("--init", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="Stage-1 model folder (from `visaflow pretrain`); omitted: from scratch.")
+@click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default="full",
+              show_default=True, help="Flow variant of the features (use the stage-1 model's).")
+@click.option("--evaluate/--no-evaluate", default=False, show_default=True, help="Run CALVIN's protocol afterwards.")
+@_setup
+def finetune_cmd(init: Path | None, variant: str, evaluate: bool, **kwargs) -> None:
+    """Stage 2 (Eq. 4): extract the robot demos' features and fine-tune g_psi (optionally evaluate it)."""
+    from visaflow_cli.compose import Experiment, validate
+    from visaflow_cli.runs import Run
+
+    started = time.time()
+    config = build_config(None, **kwargs)
+    plugins = validate(config, [variant], source=False, robot=True, evaluate=evaluate)
+    run = Run(kwargs["out"] or Path("runs") / "finetune", config)
+    arms = {"ViSA-Flow" if init else "w/o pre": {"variant": variant, "pretrain": False,
+                                                 "init": str(init.resolve()) if init else None}}
+    exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
+    arm = next(iter(arms))
+    if evaluate:
+        finish(exp, "finetune", {arm: exp.evaluate(arm)}, started)
+    else:
+        click.echo(f"stage-2 model: {exp.finetune(arm)}")
+
+
+@click.command("run")
+@common_options
+@_setup
+def run_cmd(**kwargs) -> None:
+    """extract -> stage 1 -> stage 2 -> evaluate, in one resumable run folder.
+
+    \b
+    e.g. visaflow run --grounder gdino --segmenter sam --tracker cotracker --encoder mae \\
+           -o grounder.checkpoint=W/groundingdino_swint_ogc.pth -o segmenter.checkpoint=W/sam_vit_b_01ec64.pth \\
+           -o tracker.weights=W/scaled_offline.pth -o encoder.weights=facebook/vit-mae-base \\
+           --source SSV2 --robot task_ABC_D --out runs/gdino
+    """
+    from visaflow_cli.compose import ARMS, EXPERIMENTS
+
+    _experiment("run", {a: ARMS[a] for a in EXPERIMENTS["run"]}, kwargs)
+
+
+@click.command("ablate")
+@common_options
+@_setup
+def ablate_cmd(**kwargs) -> None:
+    """Table II: full, w/o pre, w/o Seg, w/o Trace, w/o Hand (w/o pre reuses the full features)."""
+    from visaflow_cli.compose import ARMS, EXPERIMENTS
+
+    _experiment("ablate", {a: ARMS[a] for a in EXPERIMENTS["ablate"]}, kwargs)
+
+
+@click.command("scale")
+@common_options
+@click.option("--fractions", default="5,10,50", show_default=True,
+              help="Percentages of CALVIN ABC (first-K-per-task rule: 5% -> 26, 10% -> 52, 50% -> 262 per task).")
+@_setup
+def scale_cmd(fractions: str, **kwargs) -> None:
+    """Table III: the full method with 5 / 10 / 50% of the robot demos (one extraction, one stage 1)."""
+    from visaflow_cli.compose import scale_arms
+
+    try:
+        values = sorted({float(v) for v in fractions.split(",") if v.strip()})
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated percentages, got {fractions!r}", param_hint="--fractions")
+    if not values or any(not 0 < v <= 100 for v in values):
+        raise click.BadParameter("percentages must be in (0, 100]", param_hint="--fractions")
+    _experiment("scale", scale_arms(values), kwargs)
+
+
+def _record_scene(args: tuple) -> dict:
+    """One training scene's expert demonstrations (a process of its own)."""
+    out, scene, per_task, tasks, seed, noise = args
+    from visaflow_envs.calvin.recording import record_split
+
+    return record_split(out, split="training", scenes=[scene], per_task=per_task, tasks=tasks, seed=seed, noise=noise,
+                        language=None, progress=False)
+
+
+@click.command("demo")
+@click.option("--quick", is_flag=True, help="Toy size (< 5 minutes on 2 cores): 2 tasks, 2 sequences, EP_LEN 12.")
+@common_options
+@_setup
+def demo_cmd(quick: bool, **kwargs) -> None:
+    """The whole method on CPU with nothing to download: hand videos, playtable demos of scenes A, B, C, a small
+    MAE pre-trained here, sim grounding + LK tracking, stage 1, stage 2, and CALVIN's protocol on scene D for
+    ViSA-Flow, w/o pre and a no-flow (GR-1-style) baseline."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from tqdm.auto import tqdm
+
+    from visaflow_cli.compose import ARMS, EXPERIMENTS, Experiment, validate
+    from visaflow_cli.config import DEFAULTS, DEMO, DEMO_QUICK, deep_merge
+    from visaflow_cli.runs import Run
+
+    started = time.time()
+    out = (kwargs["out"] or Path("runs") / ("demo-quick" if quick else "demo")).resolve()
+    base = deep_merge(DEFAULTS, DEMO_QUICK if quick else DEMO)
+    d = base["demo"]
+    base["data"]["source"] = str(out / "data" / "hand")
+    base["data"]["robot"] = [str(out / "data" / f"robot-{s}") for s in d["scenes"]]
+    base["flow"]["encoder_options"] = {"weights": str(out / "mae")}
+    config = build_config(base, **kwargs)
+    d = config["demo"]
+    own_mae = config["flow"]["encoder"] == "mae" and config["flow"]["encoder_options"].get("weights") == str(out / "mae")
+    arms = {a: ARMS[a] for a in EXPERIMENTS["demo"]}
+    plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False, defer_encoder=own_mae)
+    run = Run(out, config)
+    seed = int(config["seed"])
+
+    def videos():
+        from visaflow_envs.videos import generate_videos
+
+        size = int(d["video_size"])
+        s = generate_videos(out / "data" / "hand", int(d["videos"]), seed=seed, size=(size, size),
+                            frames=tuple(d["video_frames"]), progress=None)
+        click.echo(f"hand videos: {s['n']} clips in {s['seconds']:.1f} s")
+        return {"n": s["n"], "seconds": s["seconds"]}
+
+    def robot():
+        jobs = [(str(out / "data" / f"robot-{s}"), s, int(d["per_task"]), d.get("tasks"), seed, float(d.get("noise", 0.05)))
+                for s in d["scenes"]]
+        workers = max(1, min(int(d.get("record_workers", 1)), len(jobs)))
+        results = []
+        with tqdm(total=len(jobs), desc="record scenes", unit="scene", disable=None) as bar:
+            if workers == 1:
+                for job in jobs:
+                    results.append(_record_scene(job))
+                    bar.update(1)
+            else:
+                with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+                    for r in pool.map(_record_scene, jobs):
+                        results.append(r)
+                        bar.update(1)
+        click.echo("robot demos: " + ", ".join(f"{s}: {r['episodes']} episodes / {r['frames']} frames"
+                                               for s, r in zip(d["scenes"], results)))
+        return {"scenes": {s: r for s, r in zip(d["scenes"], results)}}
+
+    def mae():
+        import numpy as np
+
+        from visaflow_encode.pretrain_mae import load_frames, pretrain_mae
+
+        m = d["mae"]
+        cap = int(m["max_frames"])
+        roots = [out / "data" / "hand"] + [out / "data" / f"robot-{s}" for s in d["scenes"]]
+        frames = np.concatenate([load_frames(r, max_frames=cap // len(roots), seed=seed) for r in roots])
+        pretrain_mae(frames, out / "mae", m.get("config", {}), epochs=int(m["epochs"]), batch_size=int(m["batch_size"]),
+                     lr=float(m.get("lr", 1e-3)), seed=seed, log=click.echo)
+        return {"frames": int(len(frames))}
+
+    run.stage("demo-videos", videos, key={k: d[k] for k in ("videos", "video_size", "video_frames")} | {"seed": seed})
+    run.stage("demo-robot", robot, key={k: d.get(k) for k in ("scenes", "per_task", "tasks", "noise")} | {"seed": seed})
+    if own_mae:
+        run.stage("demo-mae", mae, key={"mae": d["mae"], "seed": seed, "videos": run.done("demo-videos")["key"],
+                                        "robot": run.done("demo-robot")["key"]})
+    plugins.update(validate(config, [a["variant"] for a in arms.values()], evaluate=False))
+    exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
+    rows = exp.run_all()
+    notes = [f"Demo data: {d['videos']} generated hand videos; {d['per_task']} expert demo(s) per task and scene "
+             f"({', '.join(d['scenes'])}; tasks: {'all 34' if not d.get('tasks') else ', '.join(d['tasks'])}), "
+             f"10% rule applied (first 52 per task, i.e. all of them at this size); MAE pre-trained here."]
+    finish(exp, "demo-quick" if quick else "demo", rows, started, notes)
+
+
+COMMANDS = [pretrain_cmd, finetune_cmd, run_cmd, ablate_cmd, scale_cmd, demo_cmd]

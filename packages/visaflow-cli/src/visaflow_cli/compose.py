@@ -1,0 +1,457 @@
+"""Composition by plugin name: flow specs, early validation, the experiment stages and their arms.
+
+An experiment is a set of *arms* (rows of a results table). Each arm names a flow *variant* (which
+features it trains on) and whether it starts from stage 1:
+
+    extract(human, variant) -> pretrain(variant) --init--> finetune(arm) <- extract(robot, variant)
+                                                                |
+                                                          evaluate(arm) -> results
+
+Every step is a `Run.stage` (resumable: a finished stage with the same inputs is skipped) and writes
+under the run folder: features/<domain>-<variant>/, train/pretrain-<variant>/, train/finetune-<arm>/,
+eval/<arm>/. Arms that share a variant share its extractions and its stage-1 model.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import json
+import logging
+import os
+import re
+import shutil
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+
+log = logging.getLogger("visaflow")
+
+#: Switches on the one ViSA-Flow path (visaflow_encode.pipeline), per flow variant.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "full": {},
+    "no_seg": {"use_segmentation": False},  # w/o Seg: grid points over the whole image
+    "no_trace": {"tracker": "static"},  # w/o Trace: the frame-0 mask held
+    "no_hand": {"manipulator": False},  # w/o Hand: no manipulator entity
+    # no flow at all (GR-1-style features z = phi(o_t)): alpha 0 makes Eq. 2 the identity; the grid and
+    # the static tracker keep the (unused) tracking free
+    "no_flow": {"use_segmentation": False, "tracker": "static", "alpha": 0.0},
+}
+
+#: Arms: the flow variant they train on and whether stage 2 starts from that variant's stage-1 model.
+ARMS: dict[str, dict[str, Any]] = {
+    "ViSA-Flow": {"variant": "full", "pretrain": True},
+    "w/o pre": {"variant": "full", "pretrain": False},
+    "w/o Seg": {"variant": "no_seg", "pretrain": True},
+    "w/o Trace": {"variant": "no_trace", "pretrain": True},
+    "w/o Hand": {"variant": "no_hand", "pretrain": True},
+    "no-flow (GR-1-style)": {"variant": "no_flow", "pretrain": True},
+}
+
+EXPERIMENTS: dict[str, list[str]] = {
+    "run": ["ViSA-Flow"],
+    "ablate": ["ViSA-Flow", "w/o pre", "w/o Seg", "w/o Trace", "w/o Hand"],
+    "demo": ["ViSA-Flow", "w/o pre", "no-flow (GR-1-style)"],
+}
+
+#: config key (flow.<key>) -> registry kind
+FLOW_KINDS = {"grounder": "grounder", "segmenter": "segmenter", "tracker": "tracker", "encoder": "encoder"}
+
+
+class SetupError(RuntimeError):
+    """Something the run needs is missing; raised before any long work, listing every problem."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = problems
+        lines = "\n".join(f"  - {p}" for p in problems)
+        super().__init__(f"cannot start: {len(problems)} problem(s) found before any work was done:\n{lines}")
+
+
+def scale_arms(fractions: Iterable[float]) -> dict[str, dict[str, Any]]:
+    """Table III arms: the full method with the first-K-per-task rule of each percentage of CALVIN ABC."""
+    return {f"{p:g}%": {"variant": "full", "pretrain": True, "percent": float(p)} for p in fractions}
+
+
+def slug(name: str) -> str:
+    """Folder-safe arm name: 'w/o Seg' -> 'wo-seg'."""
+    return re.sub(r"[^a-z0-9%.]+", "-", name.lower().replace("w/o", "wo")).strip("-").replace("%", "pct")
+
+
+def flow_spec(config: dict[str, Any], variant: str = "full") -> dict[str, Any]:
+    """`FlowPipeline.from_registry` keyword arguments of a variant (JSON-able; no entity parser yet)."""
+    from visaflow_encode.pipeline import DEFAULT_ALPHA, DEFAULT_NUM_POINTS, DEFAULT_RADIUS
+
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown flow variant {variant!r}; variants: {', '.join(VARIANTS)}")
+    f = config["flow"]
+    spec = {
+        "grounder": f["grounder"], "segmenter": f["segmenter"], "tracker": f["tracker"], "encoder": f["encoder"],
+        "grounder_options": copy.deepcopy(f.get("grounder_options", {})),
+        "segmenter_options": copy.deepcopy(f.get("segmenter_options", {})),
+        "tracker_options": copy.deepcopy(f.get("tracker_options", {})),
+        "encoder_options": copy.deepcopy(f.get("encoder_options", {})),
+        "radius": DEFAULT_RADIUS if f.get("radius") is None else float(f["radius"]),
+        "alpha": DEFAULT_ALPHA if f.get("alpha") is None else float(f["alpha"]),
+        "num_points": DEFAULT_NUM_POINTS if f.get("points") is None else int(f["points"]),
+        "use_segmentation": bool(f.get("use_segmentation", True)),
+        "manipulator": bool(f.get("manipulator", True)),
+    }
+    spec.update(VARIANTS[variant])
+    if spec["tracker"] == "static":
+        spec["tracker_options"] = {}
+    if config.get("device", "cpu") != "cpu" and "device" not in spec["encoder_options"]:
+        spec["encoder_options"]["device"] = config["device"]
+    return spec
+
+
+def _plugins_of(spec: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    """(kind, name, options) of every plugin a spec builds."""
+    keys = ["tracker", "encoder"] + (["grounder", "segmenter"] if spec["use_segmentation"] else [])
+    return [(FLOW_KINDS[k], spec[k], spec[f"{k}_options"]) for k in keys]
+
+
+def _plugin_key(kind: str, name: str, options: dict[str, Any]) -> str:
+    return json.dumps([kind, name, options], sort_keys=True, default=str)
+
+
+def build_pipeline(spec: dict[str, Any], plugins: dict[str, Any] | None = None):
+    """A FlowPipeline for `spec`, reusing already built plugin objects from `plugins` (filled in place)."""
+    from visaflow_core import registry
+    from visaflow_encode.pipeline import FlowPipeline
+    from visaflow_ground import entities
+
+    plugins = {} if plugins is None else plugins
+
+    def get(key: str):
+        if not (key in ("grounder", "segmenter") and not spec["use_segmentation"]):
+            k = _plugin_key(FLOW_KINDS[key], spec[key], spec[f"{key}_options"])
+            if k not in plugins:
+                plugins[k] = registry.create(FLOW_KINDS[key], spec[key], **spec[f"{key}_options"])
+            return plugins[k]
+        return None
+
+    return FlowPipeline(get("grounder"), get("segmenter"), get("tracker"), get("encoder"),
+                        radius=spec["radius"], alpha=spec["alpha"], num_points=spec["num_points"],
+                        use_segmentation=spec["use_segmentation"], manipulator=spec["manipulator"], entities=entities)
+
+
+def robot_roots(config: dict[str, Any]) -> list[Path]:
+    robot = config["data"].get("robot")
+    if robot is None:
+        return []
+    return [Path(r) for r in ([robot] if isinstance(robot, (str, os.PathLike)) else robot)]
+
+
+def check_data(config: dict[str, Any], source: bool, robot: bool) -> list[str]:
+    """Problems with the data folders (missing, wrong layout), each with how to produce the data."""
+    problems = []
+    data = config["data"]
+    if source:
+        if not data.get("source"):
+            problems.append("no human-video dataset: pass --source DIR (Something-Something-V2 layout) or set "
+                            "data.source; generate one with `visaflow videos generate --n 200 --out DIR`")
+        else:
+            from visaflow_core.datasets.sthv2 import SthV2Dataset
+
+            try:
+                SthV2Dataset(data["source"], data.get("source_split", "train"))
+            except Exception as exc:  # noqa: BLE001 - reported with the others
+                problems.append(f"data.source {data['source']}: {exc} (generate one with "
+                                f"`visaflow videos generate --n 200 --out {data['source']}`)")
+    if robot:
+        roots = robot_roots(config)
+        if not roots:
+            problems.append("no robot dataset: pass --robot DIR (CALVIN layout) or set data.robot; record one with "
+                            "`visaflow data generate --env playtable --scenes A,B,C --per-task 2 --out DIR`")
+        from visaflow_core.datasets.calvin import CalvinDataset
+
+        for root in roots:
+            try:
+                CalvinDataset(root, data.get("robot_split", "training"))
+            except Exception as exc:  # noqa: BLE001
+                problems.append(f"data.robot {root}: {exc} (record one with `visaflow data generate --env playtable "
+                                f"--scenes A,B,C --per-task 2 --out {root}`)")
+    return problems
+
+
+def validate(config: dict[str, Any], variants: Iterable[str], *, source: bool = True, robot: bool = True,
+             evaluate: bool = True, defer_encoder: bool = False, build: bool = True) -> dict[str, Any]:
+    """Check everything a run needs before any long work; returns the built plugins for reuse.
+
+    Names: every flow plugin of every variant, the language encoder, the env. Weights: each distinct
+    plugin is built once (that resolves its local path or hub id; a missing file raises the plugin's own
+    WeightsNotFoundError with instructions). defer_encoder: the encoder's weights are produced by the
+    run itself (the demo's MAE), so only its name is checked. Raises SetupError listing every problem.
+    """
+    from visaflow_core import registry
+
+    problems: list[str] = []
+    plugins: dict[str, Any] = {}
+    specs = [flow_spec(config, v) for v in dict.fromkeys(variants)]
+    wanted: dict[str, tuple[str, str, dict, str]] = {}
+    for spec in specs:
+        for kind, name, options in _plugins_of(spec):
+            wanted.setdefault(_plugin_key(kind, name, options), (kind, name, options, kind))
+    lang = config["language"]
+    wanted[_plugin_key("language", lang["name"], lang.get("options", {}))] = ("language", lang["name"],
+                                                                               lang.get("options", {}), "language")
+    for key, (kind, name, options, _) in wanted.items():
+        if name not in registry.names(kind):
+            available = ", ".join(registry.names(kind)) or "none installed"
+            problems.append(f"unknown {kind} {name!r}; available: {available} (`visaflow plugins list`)")
+            continue
+        if not build or (kind == "encoder" and defer_encoder):
+            continue
+        try:
+            plugins[key] = registry.create(kind, name, **options)
+        except Exception as exc:  # noqa: BLE001 - every problem is reported at once
+            section = "language.options" if kind == "language" else f"flow.{kind}_options"
+            problems.append(f"{kind} {name!r}: {type(exc).__name__}: {exc} [set its options with "
+                            f"`-o {kind}.KEY=VALUE` or `--set {section}.KEY=VALUE`]")
+    if evaluate:
+        env = config["eval"]["env"]
+        if env not in registry.names("env"):
+            problems.append(f"unknown env {env!r}; available: {', '.join(registry.names('env'))}")
+        elif env == "franka":
+            problems.append("env 'franka' runs its own protocol: evaluate there with `visaflow eval --env franka`")
+    problems += check_data(config, source, robot)
+    if problems:
+        raise SetupError(problems)
+    return plugins
+
+
+class AgentFactory:
+    """policy_factory(env, seed) for `evaluate_multistep`: the `visaflow` agent over a streaming featurizer.
+
+    Picklable (Ray workers build their own copy); the pipeline and agent are built once per process.
+    overlay=True wraps the agent so each step also records a flow-overlay frame (see report.py).
+    """
+
+    def __init__(self, run_dir: str, spec: dict[str, Any], language: dict[str, Any], device: str = "cpu",
+                 overlay: bool = False):
+        self.run_dir, self.spec, self.language, self.device, self.overlay = run_dir, spec, language, device, overlay
+        self._agent = None
+
+    def __call__(self, env, seed: int):
+        if self._agent is None:
+            from visaflow_core import registry
+
+            from visaflow_cli.report import OverlayAgent, OverlayFlow
+
+            featurizer = OverlayFlow(build_pipeline(self.spec), domain="robot")
+            language = registry.create("language", self.language["name"], **self.language.get("options", {}))
+            agent = registry.create("policy", "visaflow", run_dir=self.run_dir, featurizer=featurizer,
+                                    language=language, device=self.device)
+            self._agent = OverlayAgent(agent, featurizer) if self.overlay else agent
+        self._agent.entity_names = getattr(env, "entity_names", None)
+        if self.overlay:
+            self._agent.agent.entity_names = self._agent.entity_names
+        return self._agent
+
+
+def make_env(env_name: str, scene: str, render: bool = True):
+    """env_factory(render=...) for `evaluate_multistep`."""
+    from visaflow_core import registry
+
+    return registry.create("env", env_name, scene=scene, render=render)
+
+
+class Experiment:
+    """The stages of one run folder for a set of arms; see the module docstring."""
+
+    def __init__(self, run, config: dict[str, Any], arms: dict[str, dict[str, Any]],
+                 echo: Callable[[str], None] = print, plugins: dict[str, Any] | None = None):
+        self.run, self.config, self.arms, self.echo = run, config, arms, echo
+        self.plugins = {} if plugins is None else plugins
+        self._language = None
+
+    # -- helpers ---------------------------------------------------------------------------------
+
+    @property
+    def language(self):
+        if self._language is None:
+            from visaflow_core import registry
+
+            lang = self.config["language"]
+            key = _plugin_key("language", lang["name"], lang.get("options", {}))
+            if key not in self.plugins:
+                self.plugins[key] = registry.create("language", lang["name"], **lang.get("options", {}))
+            self._language = self.plugins[key]
+        return self._language
+
+    def _stage(self, name: str, folder: Path | None, key: Any, fn: Callable[[], dict | None]) -> dict:
+        """run.stage, and a folder whose stage last ran with other inputs is cleared first (no stale resume)."""
+        key = json.loads(json.dumps(key, default=str))
+        if folder is not None:
+            marker = folder / ".stage-key.json"
+            if folder.exists() and (not marker.exists() or json.loads(marker.read_text()) != key):
+                if self.run.done(name) is not None or marker.exists():
+                    log.info("%s: inputs changed, clearing %s", name, folder)
+                    shutil.rmtree(folder)
+
+            def wrapped():
+                folder.mkdir(parents=True, exist_ok=True)
+                marker.write_text(json.dumps(key))
+                return fn()
+
+            return self.run.stage(name, wrapped, key)
+        return self.run.stage(name, fn, key)
+
+    def robot_percent(self) -> float | None:
+        """The robot clips to extract: the largest percentage any arm uses (None: every annotation)."""
+        percents = [a["percent"] for a in self.arms.values() if a.get("percent") is not None]
+        return max(percents) if percents else self.config["data"].get("percent")
+
+    def _clips(self, domain: str) -> tuple[Iterator, int]:
+        data = self.config["data"]
+        if domain == "human":
+            from visaflow_core.datasets.sthv2 import SthV2Dataset
+
+            ds = SthV2Dataset(data["source"], data.get("source_split", "train"), stride=data.get("source_stride", 1),
+                              max_frames=data.get("source_max_frames"), size=data.get("source_size"))
+            return ds.iter_clips(), len(ds)
+        from visaflow_core.datasets.calvin import CalvinDataset, select_split
+
+        chosen = []
+        percent = self.robot_percent()
+        for root in robot_roots(self.config):
+            ds = CalvinDataset(root, data.get("robot_split", "training"))
+            chosen += [(ds, a) for a in select_split(ds.annotations, percent=percent)]
+        return (ds.clip(a) for ds, a in chosen), len(chosen)
+
+    # -- stages ----------------------------------------------------------------------------------
+
+    def features(self, domain: str, variant: str) -> Path:
+        """Extract the `domain` ("human" / "robot") clips with the flow `variant` -> feature store folder."""
+        from visaflow_encode.extract import extract
+
+        spec = flow_spec(self.config, variant)
+        data = self.config["data"]
+        source = ([data["source"], data.get("source_split"), data.get("source_stride"), data.get("source_max_frames"),
+                   data.get("source_size")] if domain == "human"
+                  else [[str(r) for r in robot_roots(self.config)], data.get("robot_split"), self.robot_percent()])
+        out = self.run.path("features", f"{domain}-{variant}")
+        ex = self.config.get("extract", {})
+
+        def fn():
+            if ex.get("threads"):
+                import torch
+
+                torch.set_num_threads(int(ex["threads"]))
+            clips, total = self._clips(domain)
+            engine = ex.get("engine", "local")
+            if engine == "ray":
+                os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+                from visaflow_ground import entities
+
+                summary = extract(clips, out, {**spec, "entities": entities}, engine="ray",
+                                  num_workers=int(ex.get("workers", 2)), z_dtype=ex.get("z_dtype", "float16"),
+                                  total=total, meta={"domain": domain, "variant": variant})
+            else:
+                summary = extract(clips, out, spec, pipeline=build_pipeline(spec, self.plugins), engine="local",
+                                  z_dtype=ex.get("z_dtype", "float16"), total=total,
+                                  meta={"domain": domain, "variant": variant})
+            self.echo(f"features {domain}-{variant}: {summary['stored']} clips, {summary['warnings']} warnings, "
+                      f"{summary['seconds']:.1f} s")
+            return {"path": str(out), **{k: summary[k] for k in ("stored", "written", "warnings", "seconds")}}
+
+        self._stage(f"extract-{domain}-{variant}", out, {"spec": spec, "source": source, "extract": ex}, fn)
+        return out
+
+    def _train_config(self, stage: str):
+        from visaflow_policy.trainer import TrainConfig
+
+        section = self.config[stage]
+        steps = int(section["steps"])
+        return TrainConfig.for_stage(
+            stage, max_steps=steps, batch_size=int(section["batch_size"]), lr=float(section["lr"]),
+            seed=int(self.config["seed"]), device=self.config.get("device", "cpu"),
+            log_every=max(1, min(10, steps // 20)), checkpoint_every=max(1, steps // 2), eval_windows=128,
+        )
+
+    def _model_config(self):
+        from visaflow_policy.configuration import VisaFlowConfig
+
+        policy = self.config["policy"]
+        return VisaFlowConfig.preset(policy.get("config", "tiny"), **policy.get("overrides", {}))
+
+    def pretrain(self, variant: str) -> Path:
+        """Stage 1 (Eq. 3) on the human-video features of `variant` -> model folder."""
+        from visaflow_policy.trainer import pretrain
+
+        store = self.features("human", variant)
+        out = self.run.path("train", f"pretrain-{variant}")
+        train = self._train_config("pretrain")
+
+        def fn():
+            info = pretrain([store], out, config=self._model_config(), train=train, language=self.language)
+            self.echo(f"stage 1 ({variant}): {info['steps']} steps on {info['windows']} windows, "
+                      f"loss -> {info['eval_end']['loss']:.4f}")
+            return {"path": str(out), "steps": info["steps"], "eval_start": info["eval_start"],
+                    "eval_end": info["eval_end"], "wall_s": info.get("wall_s")}
+
+        key = {"store": self.run.done(f"extract-human-{variant}")["key"], "train": train.to_dict(),
+               "policy": self.config["policy"], "language": self.config["language"]}
+        self._stage(f"pretrain-{variant}", out, key, fn)
+        return out
+
+    def finetune(self, arm: str) -> Path:
+        """Stage 2 (Eq. 4) of `arm` on the robot features of its variant: from the arm's 'init' folder, else
+        from its variant's stage 1 when 'pretrain' is on, else from scratch."""
+        from visaflow_core.datasets.calvin import per_task_for_percent
+        from visaflow_policy.trainer import finetune
+
+        spec = self.arms[arm]
+        variant = spec["variant"]
+        init = spec.get("init")
+        if init is None and spec.get("pretrain"):
+            init = self.pretrain(variant)
+        store = self.features("robot", variant)
+        out = self.run.path("train", f"finetune-{slug(arm)}")
+        train = self._train_config("finetune")
+        per_task = per_task_for_percent(spec["percent"]) if spec.get("percent") is not None else None
+
+        def fn():
+            info = finetune([store], out, init=init, config=self._model_config(), train=train, language=self.language,
+                            per_task=per_task)
+            self.echo(f"stage 2 ({arm}): {info['steps']} steps on {info['clips']} clips / {info['windows']} windows, "
+                      f"loss -> {info['eval_end']['loss']:.4f}" + (f", from {init}" if init else ", from scratch"))
+            return {"path": str(out), "steps": info["steps"], "clips": info["clips"], "eval_end": info["eval_end"],
+                    "init": str(init) if init else None, "wall_s": info.get("wall_s")}
+
+        key = {"store": self.run.done(f"extract-robot-{variant}")["key"], "init": str(init) if init else None,
+               "init_key": self.run.done(f"pretrain-{variant}")["key"] if spec.get("init") is None and spec.get("pretrain") else None,
+               "train": train.to_dict(), "per_task": per_task, "policy": self.config["policy"],
+               "language": self.config["language"]}
+        self._stage(f"finetune-{slug(arm)}", out, key, fn)
+        return out
+
+    def agent_factory(self, arm: str, overlay: bool = False) -> AgentFactory:
+        model = self.run.path("train", f"finetune-{slug(arm)}")
+        return AgentFactory(str(model), flow_spec(self.config, self.arms[arm]["variant"]), self.config["language"],
+                            self.config.get("device", "cpu"), overlay=overlay)
+
+    def evaluate(self, arm: str) -> dict[str, Any]:
+        """CALVIN's multistep protocol for the finetuned `arm` -> compact metrics dict."""
+        from visaflow_envs.calvin.evaluate import evaluate_multistep
+
+        model = self.finetune(arm)
+        ev = self.config["eval"]
+        out = self.run.path("eval", slug(arm))
+
+        def fn():
+            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+            results = evaluate_multistep(functools.partial(make_env, ev["env"], ev["scene"]), self.agent_factory(arm),
+                                         sequences=int(ev["sequences"]), seed=int(self.config["seed"]),
+                                         workers=int(ev["workers"]), out_dir=out, videos=0, progress=True,
+                                         ep_len=int(ev["ep_len"]), render=True, label=arm)
+            return {k: v for k, v in results.items() if k != "sequence_results"}
+
+        key = {"model": self.run.done(f"finetune-{slug(arm)}")["key"], "eval": ev, "seed": self.config["seed"],
+               "path": str(model)}
+        return self._stage(f"eval-{slug(arm)}", out, key, fn)
+
+    def run_all(self) -> dict[str, dict[str, Any]]:
+        """Every arm through evaluation -> {arm: metrics}."""
+        return {arm: self.evaluate(arm) for arm in self.arms}

@@ -1,0 +1,215 @@
+"""Run-folder reports: results.json / results.md, plots, flow-overlay rollouts and the Fig. 5 retrieval picture.
+
+    results.json    {"arms": {ARM: {"success_rates": [s1..s5], "avg_len": x, "ci95": ..., ...}}, ...}
+    results.md      the paper's table (1..5 in a row, Avg. Len.) plus how it was measured
+    success_rates.png, training_curves.png, fig5_<arm>.png, videos/overlay_<arm>_<i>.mp4
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from visaflow_encode.pipeline import StreamingFlow
+
+
+class OverlayFlow(StreamingFlow):
+    """StreamingFlow that keeps the last tracked points / visibility, for drawing what the policy saw."""
+
+    last_points: np.ndarray | None = None
+    last_visible: np.ndarray | None = None
+
+    def _encode(self, frame: np.ndarray, points: np.ndarray, visible: np.ndarray) -> np.ndarray:
+        self.last_points, self.last_visible = np.asarray(points, np.float32), np.asarray(visible, bool)
+        return super()._encode(frame, points, visible)
+
+
+def draw_overlay(frame: np.ndarray, points: np.ndarray, visible: np.ndarray, radius: float) -> np.ndarray:
+    """frame uint8 (H, W, 3), points (N, 2), visible (N,) -> uint8 (H, W, 3): Eq. 1 mask tinted, points dotted."""
+    import cv2
+
+    from visaflow_encode.mask import amplification_mask
+
+    mask = amplification_mask(points[None], visible[None], frame.shape[:2], radius)[0][..., None]
+    tint = np.array([255, 120, 0], np.float32)
+    out = (frame.astype(np.float32) * (1 - 0.45 * mask) + 0.45 * mask * tint).astype(np.uint8)
+    for (x, y), v in zip(points, visible):
+        cv2.circle(out, (int(round(x)), int(round(y))), 1, (0, 255, 0) if v else (255, 0, 0), -1)
+    return out
+
+
+class OverlayAgent:
+    """Wraps a policy over an OverlayFlow; `frames` collects [rgb_static | flow overlay] per step."""
+
+    def __init__(self, agent: Any, featurizer: OverlayFlow):
+        self.agent, self.featurizer = agent, featurizer
+        self.entity_names = None
+        self.frames: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.agent.reset()
+
+    def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
+        action = self.agent.step(obs, instruction)
+        frame = np.asarray(obs["rgb_static"])
+        f = self.featurizer
+        overlay = draw_overlay(frame, f.last_points, f.last_visible, f.pipeline.radius) \
+            if f.last_points is not None else frame
+        self.frames.append(np.concatenate([frame, overlay], axis=1))
+        return action
+
+
+def overlay_rollouts(env_factory, factory, sequences: int, seed: int, ep_len: int, out_dir: str | os.PathLike,
+                     label: str) -> list[str]:
+    """Re-run the first `sequences` evaluation sequences (same states, tasks and seeds) in process and write
+    videos/overlay_<label>_<i>.mp4 of [camera | ViSA-Flow overlay]; returns the paths (relative to out_dir)."""
+    from visaflow_core.video import write_video
+    from visaflow_envs.calvin.evaluate import SEED_STRIDE, SequenceRunner
+    from visaflow_envs.calvin.sequences import get_sequences
+
+    out = Path(out_dir)
+    paths = []
+    runner = SequenceRunner(env_factory, factory, ep_len, True, None)
+    try:
+        for i, (state, tasks) in enumerate(get_sequences(sequences, seed)[:sequences]):
+            result = runner.run(i, state, tasks, seed * SEED_STRIDE + i, False)
+            agent = factory._agent
+            if agent.frames:
+                rel = Path("videos") / f"overlay_{label}_{i:03d}.mp4"
+                write_video(out / rel, np.stack(agent.frames), fps=30)
+                paths.append({"video": str(rel), "tasks": list(tasks), "completed": result["completed"]})
+            agent.frames = []
+    finally:
+        runner.close()
+    return paths
+
+
+def fig5(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clips: Sequence[Any], language: Any,
+         path: str | os.PathLike, rows: int = 4) -> dict[str, float]:
+    """The paper's Fig. 5 by nearest-frame retrieval: for rows of one clip, [o_t | frame whose z is nearest to
+    the predicted z^_{t+1} | actual o_{t+1}]. The bank is every frame of `clips` (their z from the store, in
+    the model's pooled [OBS] target space). Returns retrieval numbers over every step of the first clip."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    import torch
+
+    from visaflow_core.featurestore import FeatureStore
+    from visaflow_policy.modeling import VisaFlowPolicy, pool_obs_targets
+
+    model = VisaFlowPolicy.from_pretrained(model_dir).eval()
+    cfg = model.config
+    store = FeatureStore(store_dir)
+    clips = [c for c in clips if c.clip_id in store]
+    if not clips:
+        raise ValueError(f"none of the given clips is in the feature store {store_dir}")
+    bank, frames, owner = [], [], []
+    for c, clip in enumerate(clips):
+        z = torch.from_numpy(store.load(clip.clip_id, keys=["z"])["z"])
+        bank.append(pool_obs_targets(z, cfg).flatten(1))
+        frames.extend(clip.frames)
+        owner.extend((c, t) for t in range(len(z)))
+    bank_t = torch.cat(bank)
+    first = clips[0]
+    z = torch.from_numpy(store.load(first.clip_id, keys=["z"])["z"])
+    robot_obs = np.asarray(first.extras["robot_obs"], np.float32)
+    state = torch.from_numpy(np.concatenate([robot_obs[:, :6], robot_obs[:, 14:15]], 1))
+    lang = torch.from_numpy(np.asarray(language.encode([first.instruction]), np.float32))
+    h, length = cfg.history, len(z)
+    hits, ranks, picks = 0, [], []
+    with torch.no_grad():
+        for t in range(length - 1):
+            pos = torch.arange(t - h + 1, t + 1)
+            valid = pos >= 0
+            p = pos.clamp_min(0)
+            out = model(z[p][None] * valid[None, :, None, None], lang, state=state[p][None] * valid[None, :, None],
+                        valid=valid[None])
+            pred = out["obs"][0, -1, 0].flatten()
+            dist = ((bank_t - pred) ** 2).sum(1)
+            best = int(dist.argmin())
+            truth = t + 1  # the first clip's frames open the bank
+            ranks.append(int((dist < dist[truth]).sum()))
+            hits += int(owner[best][0] == 0 and abs(owner[best][1] - (t + 1)) <= 2)
+            picks.append(best)
+    steps = np.unique(np.linspace(0, length - 2, min(rows, length - 1)).round().astype(int))
+    fig, axes = plt.subplots(len(steps), 3, figsize=(6.6, 2.2 * len(steps)), dpi=110, squeeze=False)
+    for r, t in enumerate(steps):
+        c, tb = owner[picks[t]]
+        for ax, img, title in zip(axes[r], (first.frames[t], frames[picks[t]], first.frames[t + 1]),
+                                  (f"input o_t (t={t})", f"nearest to predicted z_t+1\n(clip {c}, t={tb})",
+                                   f"actual o_t+1 (t={t + 1})")):
+            ax.imshow(img)
+            ax.set_title(title, fontsize=7)
+            ax.axis("off")
+    fig.suptitle(f"{first.instruction!r}: predicted vs actual next observation (nearest-frame retrieval)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return {"steps": length - 1, "bank_frames": len(frames), "within_2_frames": hits / max(1, length - 1),
+            "median_rank_of_true_next": float(np.median(ranks)) if ranks else float("nan")}
+
+
+def training_curves(train_dirs: dict[str, Path], path: str | os.PathLike) -> None:
+    """Loss vs step from each training folder's metrics.jsonl (stage 1 left, stage 2 right) -> PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), dpi=110)
+    for name, folder in train_dirs.items():
+        file = Path(folder) / "metrics.jsonl"
+        if not file.is_file():
+            continue
+        records = [json.loads(line) for line in file.read_text().splitlines() if line.strip()]
+        if not records:
+            continue
+        ax = axes[0] if name.startswith("pretrain") else axes[1]
+        ax.plot([r["step"] for r in records], [r["loss"] for r in records], label=name)
+    for ax, title in zip(axes, ("stage 1: video pre-training (Eq. 3)", "stage 2: robot fine-tuning (Eq. 4)")):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("step")
+        ax.set_ylabel("loss")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_results(root: str | os.PathLike, experiment: str, rows: dict[str, dict[str, Any]],
+                  config: dict[str, Any], extra: dict[str, Any] | None = None, notes: Sequence[str] = ()) -> str:
+    """results.json, results.md and success_rates.png in `root`; returns the Markdown table."""
+    from visaflow_envs.calvin.metrics import markdown_table, plot_success_rates
+
+    root = Path(root)
+    table = markdown_table(rows)
+    payload = {"experiment": experiment, "arms": rows, "eval": config["eval"], "seed": config["seed"], **(extra or {})}
+    tmp = root / "results.json.tmp"
+    tmp.write_text(json.dumps(payload, indent=2, default=_default))
+    tmp.replace(root / "results.json")
+    ev = config["eval"]
+    lines = [f"# {experiment}", "", table, f"CALVIN multistep protocol on {ev['env']} scene {ev['scene']}: "
+             f"{ev['sequences']} sequences of 5 subtasks, EP_LEN {ev['ep_len']}, seed {config['seed']}.", ""]
+    for arm, m in rows.items():
+        lo, hi = m["ci95"]["avg_len"]
+        lines.append(f"- {arm}: Avg. Len. {m['avg_len']:.2f} (95% CI {lo:.2f}-{hi:.2f})")
+    lines += [""] + list(notes)
+    (root / "results.md").write_text("\n".join(lines).rstrip() + "\n")
+    plot_success_rates(rows, root / "success_rates.png")
+    return table
+
+
+def _default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (np.ndarray, Path)):
+        return value.tolist() if isinstance(value, np.ndarray) else str(value)
+    raise TypeError(f"cannot serialise {type(value).__name__}")

@@ -1,0 +1,121 @@
+"""lk and static trackers on textured frames with known motion and ground truth; streaming == offline;
+queries with t > 0; bad input."""
+
+import numpy as np
+import pytest
+from visaflow_core import Tracker, registry
+from visaflow_track import sample_points, tapvid_metrics
+from visaflow_track.synthetic import affine_motion, moving_occluder, random_texture, warp_points, warp_video
+
+H, W, T = 128, 160, 16
+
+
+@pytest.fixture(scope="module")
+def texture():
+    return random_texture(H, W, seed=0)
+
+
+@pytest.fixture(scope="module")
+def queries():
+    mask = np.zeros((1, H, W), bool)
+    mask[0, 28:100, 36:124] = True
+    return sample_points(mask, 200)
+
+
+def _motion(texture, queries, **kw):
+    m = affine_motion(T, (H, W), **kw)
+    return warp_video(texture, m), warp_points(queries[:, 1:], m)
+
+
+@pytest.mark.parametrize("motion", [dict(translate=(14.0, -9.0)), dict(rotate_deg=15.0), dict(scale=1.25),
+                                    dict(translate=(6.0, 4.0), rotate_deg=-8.0, scale=0.9)],
+                         ids=["translation", "rotation", "scaling", "affine"])
+def test_lk_follows_known_motion(texture, queries, motion):
+    video, gt = _motion(texture, queries, **motion)
+    tracks = registry.create("tracker", "lk").track(video, queries)
+    assert tracks.points.shape == (T, len(queries), 2) and tracks.points.dtype == np.float32
+    m = tapvid_metrics(gt, np.ones(gt.shape[:2], bool), tracks.points, tracks.visible)
+    assert m["delta_avg"] > 0.95, m
+    assert m["pts_within_1"] > 0.9, m
+    assert m["occlusion_accuracy"] > 0.97, m
+
+
+def test_lk_occlusion_by_moving_patch(texture, queries):
+    video, gt = _motion(texture, queries, translate=(6.0, 0.0))
+    video, gt_vis = moving_occluder(video, gt, box=(40, 40), start=(-40.0, 44.0), velocity=(9.0, 0.0))
+    assert (~gt_vis).sum() > 200  # the patch really hides points
+    tracks = registry.create("tracker", "lk").track(video, queries)
+    m = tapvid_metrics(gt, gt_vis, tracks.points, tracks.visible)
+    hidden = ~gt_vis
+    # occluded points are reported occluded, and found again once the patch has passed
+    assert (~tracks.visible[hidden]).mean() > 0.85
+    assert m["occlusion_accuracy"] > 0.9 and m["delta_avg"] > 0.9, m
+    static = registry.create("tracker", "static").track(video, queries)
+    assert tapvid_metrics(gt, gt_vis, static.points, static.visible)["average_jaccard"] < m["average_jaccard"]
+
+
+def test_lk_reseeding_keeps_points_on_the_region(texture, queries):
+    video, gt = _motion(texture, queries, translate=(6.0, 0.0))
+    video, _ = moving_occluder(video, gt, box=(40, 40), start=(-40.0, 44.0), velocity=(9.0, 0.0))
+    plain = registry.create("tracker", "lk").track(video, queries)
+    reseeded = registry.create("tracker", "lk", reseed=True, reseed_after=2).track(video, queries)
+    assert reseeded.meta["reseeded"] > 0 and plain.meta["reseeded"] == 0
+    assert reseeded.visible.sum() > plain.visible.sum()
+    region = queries[:, 1:].min(0) - 2, queries[:, 1:].max(0) + 8  # the textured region, moved 6 px right
+    pts = reseeded.points[reseeded.visible]  # a few may land on the occluder, which is inside the region too
+    assert ((pts >= region[0]) & (pts <= region[1])).all(1).mean() > 0.97
+
+
+@pytest.mark.parametrize("name,options", [("lk", {}), ("lk", {"reseed": True}), ("static", {})])
+def test_streaming_equals_offline(texture, queries, name, options):
+    video, _ = _motion(texture, queries, translate=(10.0, 5.0), rotate_deg=5.0)
+    tracker = registry.create("tracker", name, **options)
+    assert isinstance(tracker, Tracker)
+    offline = tracker.track(video, queries)
+    session = tracker.start(video[0], queries)
+    assert np.array_equal(session.points, offline.points[0]) and np.array_equal(session.visible, offline.visible[0])
+    for t in range(1, T):
+        points, visible = session.step(video[t])
+        assert np.array_equal(points, offline.points[t]) and np.array_equal(visible, offline.visible[t])
+
+
+def test_session_state_does_not_grow(texture, queries):
+    session = registry.create("tracker", "lk").start(texture, queries)
+    sizes = []
+    for t in range(40):
+        session.step(np.roll(texture, t % 5, axis=1))
+        sizes.append(sum(v.nbytes for v in vars(session).values() if isinstance(v, np.ndarray)))
+    assert len(set(sizes)) == 1
+
+
+@pytest.mark.parametrize("name", ["lk", "static"])
+def test_late_queries_start_at_their_frame(texture, name):
+    video, _ = _motion(texture, np.zeros((1, 3), np.float32), translate=(8.0, 0.0))
+    queries = np.array([[0, 60, 60], [5, 70.0, 50.0]], np.float32)
+    tracks = registry.create("tracker", name).track(video, queries)
+    assert not tracks.visible[:5, 1].any() and tracks.visible[5:, 1].all()
+    assert np.allclose(tracks.points[:6, 1], [70.0, 50.0])
+    if name == "lk":  # after its start it moves with the content, 8/15 px per frame
+        assert abs(tracks.points[-1, 1, 0] - (70.0 + 8.0 * 10 / 15)) < 0.5
+
+
+def test_bad_input_gives_clear_errors(texture, queries):
+    lk = registry.create("tracker", "lk")
+    video = np.stack([texture, texture])
+    with pytest.raises(TypeError, match="uint8"):
+        lk.track(video.astype(np.float32), queries)
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        lk.track(video[:1], queries)
+    with pytest.raises(ValueError, match="outside the 160x128 frame"):
+        lk.track(video, np.array([[0, 170.0, 10.0]], np.float32))
+    with pytest.raises(ValueError, match="queries are empty"):
+        lk.track(video, np.zeros((0, 3), np.float32))
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        lk.track(video, np.zeros((4, 2), np.float32))
+    with pytest.raises(ValueError, match="frame indices"):
+        lk.track(video, np.array([[2, 10.0, 10.0]], np.float32))
+    session = lk.start(texture, queries)
+    with pytest.raises(ValueError, match="session started at 128x160"):
+        session.step(texture[:64])
+    with pytest.raises(ValueError, match="odd"):
+        registry.create("tracker", "lk", win_size=20)
