@@ -150,3 +150,13 @@ def test_extract_rejects_bad_arguments(tmp_path, tiny_mae):
         extract([], tmp_path, spec(tiny_mae), z_dtype="int8")
     with pytest.raises(ValueError, match="spec"):
         extract([], tmp_path, None, engine="ray")
+
+
+def test_cli_extract_reports_unknown_plugins(tmp_path, calvin_dir, tiny_mae):
+    from click.testing import CliRunner
+    from visaflow_cli.main import cli
+
+    result = CliRunner().invoke(cli, ["extract", "--dataset", str(calvin_dir), "--tracker", "nope",
+                                      "--encoder-weights", str(tiny_mae), "--out", str(tmp_path / "f")])
+    assert result.exit_code != 0 and "Unknown tracker 'nope'" in result.output
+    assert "visaflow plugins list" in result.output

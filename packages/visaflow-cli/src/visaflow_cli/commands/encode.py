@@ -41,9 +41,13 @@ def pretrain_mae_cmd(frames_dir: Path, out: Path, image_size, patch_size, hidden
         raise click.BadParameter(f"--hidden-size {config['hidden_size']} must be divisible by --heads "
                                  f"{config['num_attention_heads']}", param_hint="--heads")
     config["intermediate_size"] = 4 * config["hidden_size"]
-    frames = load_frames(frames_dir, stride=stride, max_frames=max_frames, seed=seed)
-    click.echo(f"pretraining ViT-MAE on {len(frames)} frames of {frames.shape[1]}x{frames.shape[2]} from {frames_dir}")
-    pretrain_mae(frames, out, config, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, log=click.echo)
+    try:
+        frames = load_frames(frames_dir, stride=stride, max_frames=max_frames, seed=seed)
+        click.echo(f"pretraining ViT-MAE on {len(frames)} frames of {frames.shape[1]}x{frames.shape[2]} "
+                   f"from {frames_dir}")
+        pretrain_mae(frames, out, config, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, log=click.echo)
+    except (FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
     click.echo(f"saved {out} (use: --encoder mae --encoder-weights {out})")
 
 

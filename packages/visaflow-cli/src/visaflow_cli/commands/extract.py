@@ -82,6 +82,9 @@ def extract_cmd(dataset: Path, fmt: str, split: str | None, grounder: str, segme
     Rerunning the same command resumes: stored clips are skipped and the final store equals that of
     an uninterrupted run.
     """
+    from visaflow_core import WeightsNotFoundError
+    from visaflow_core.featurestore import FeatureStoreError
+    from visaflow_core.registry import UnknownPluginError
     from visaflow_encode.extract import extract
     from visaflow_encode.pipeline import DEFAULT_ALPHA, DEFAULT_NUM_POINTS, DEFAULT_RADIUS
     from visaflow_ground import entities
@@ -107,12 +110,15 @@ def extract_cmd(dataset: Path, fmt: str, split: str | None, grounder: str, segme
     split = split or ("training" if fmt == "calvin" else "train")
     if fmt == "calvin" and (stride != 1 or max_frames is not None or size is not None):
         raise click.BadParameter("--stride, --max-frames and --size apply to --format sthv2 only", param_hint="--format")
-    clips, total = iter_dataset(dataset, fmt, split, percent, stride, max_frames, size)
-    summary = extract(clips, out, spec, engine=engine, num_workers=workers, address=address,
-                      clips_per_shard=clips_per_shard, z_dtype=z_dtype, total=total,
-                      extras=None if extras is None else [e.strip() for e in extras.split(",") if e.strip()],
-                      meta={"dataset": str(dataset.resolve()), "format": fmt, "split": split, "percent": percent,
-                            "stride": stride, "max_frames": max_frames, "size": size})
+    try:
+        clips, total = iter_dataset(dataset, fmt, split, percent, stride, max_frames, size)
+        summary = extract(clips, out, spec, engine=engine, num_workers=workers, address=address,
+                          clips_per_shard=clips_per_shard, z_dtype=z_dtype, total=total,
+                          extras=None if extras is None else [e.strip() for e in extras.split(",") if e.strip()],
+                          meta={"dataset": str(dataset.resolve()), "format": fmt, "split": split,
+                                "percent": percent, "stride": stride, "max_frames": max_frames, "size": size})
+    except (UnknownPluginError, WeightsNotFoundError, FeatureStoreError, FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
     click.echo(f"{out}: {summary['stored']} clips ({summary['written']} new, {summary['skipped']} already stored, "
                f"{summary['warnings']} warnings) in {summary['seconds']:.1f} s")
 

@@ -38,6 +38,9 @@ MUJOCO_PROBE = (
 )
 
 
+PLURALS = {"policy": "policies", "language": "language encoders"}
+
+
 @click.group("plugins")
 def plugins() -> None:
     """Inspect installed visaflow plugins."""
@@ -62,7 +65,7 @@ def plugins_list(as_json: bool) -> None:
         return
     width = max([len(r["name"]) for r in rows] + [4])
     for kind in registry.KINDS:
-        click.echo(click.style(f"{kind}s", bold=True))
+        click.echo(click.style(PLURALS.get(kind, f"{kind}s"), bold=True))
         for r in (r for r in rows if r["kind"] == kind):
             click.echo(f"  {r['name']:<{width}}  {r['distribution'] or '-'} {r['version'] or ''}")
 
