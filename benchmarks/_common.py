@@ -11,8 +11,9 @@ import contextlib
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -71,7 +72,6 @@ def small_mae(root: Path | None = None, seed: int = 0) -> Path:
     `pretrain-mae` saves it -> the folder (load with registry.create("encoder", "mae", weights=folder))."""
     import torch
     from transformers import ViTImageProcessor, ViTMAEConfig, ViTMAEForPreTraining
-
     from visaflow_encode.encoders import IMAGENET_MEAN, IMAGENET_STD
     from visaflow_encode.pretrain_mae import SMALL_CONFIG
 

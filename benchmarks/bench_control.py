@@ -13,7 +13,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
 from _common import INSTRUCTION, SCRATCH, language, load_text, small_mae, threads
 
 BUDGET_MS = 1000.0 / 30.0
@@ -84,7 +83,7 @@ def run(quick: bool = False) -> dict:
             env.close()
     flow_s = featurizer.seconds[-steps:]
     total = np.array(env_s) + np.array(agent_s)
-    med = lambda xs: float(np.median(xs)) * 1e3  # noqa: E731
+    med = lambda xs: float(np.median(xs)) * 1e3
     step_ms = med(total)
     breakdown = {"env_step_ms": med(env_s), "render_both_cameras_ms": med(render_s),
                  "physics_ik_ms": med(env_s) - med(render_s), "agent_step_ms": med(agent_s),

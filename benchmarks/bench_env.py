@@ -41,7 +41,7 @@ def _steps_per_s(render: bool, steps: int) -> float:
 
 def run(quick: bool = False) -> dict:
     steps = 5 if quick else 150
-    cores = {sorted(os.sched_getaffinity(0))[0]} if hasattr(os, "sched_getaffinity") else None
+    cores = {min(os.sched_getaffinity(0))} if hasattr(os, "sched_getaffinity") else None
     with threads(1, cores):
         rendered = _steps_per_s(True, steps)
         physics = _steps_per_s(False, steps)

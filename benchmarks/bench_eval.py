@@ -35,11 +35,10 @@ def _pid() -> int:
 
 def run(quick: bool = False) -> dict:
     import ray
-
     from visaflow_envs.calvin.evaluate import evaluate_multistep
 
     sequences, ep_len = (2, 5) if quick else (10, 360)
-    common = dict(sequences=sequences, seed=0, videos=0, progress=False, ep_len=ep_len, render=False)
+    common = {"sequences": sequences, "seed": 0, "videos": 0, "progress": False, "ep_len": ep_len, "render": False}
     os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")  # workers share this interpreter's environment
     with threads(1):
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
@@ -53,7 +52,7 @@ def run(quick: bool = False) -> dict:
             t2 = time.perf_counter()
         finally:
             ray.shutdown()
-    outcome = lambda r: [(s["completed"], [x["steps"] for x in s["subtasks"]]) for s in r["sequence_results"]]  # noqa: E731
+    outcome = lambda r: [(s["completed"], [x["steps"] for x in s["subtasks"]]) for s in r["sequence_results"]]
     if outcome(one) != outcome(two):
         raise AssertionError("1-worker and 2-worker evaluations disagree on the per-sequence outcomes")
     steps = sum(x["steps"] for s in one["sequence_results"] for x in s["subtasks"])

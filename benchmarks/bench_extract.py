@@ -31,7 +31,6 @@ def _measure(encoder, clip, repeats: int) -> dict:
 
 def run(quick: bool = False) -> dict:
     from transformers import ViTMAEConfig, ViTMAEModel
-
     from visaflow_core import Clip, EntitySegmentation, registry
 
     data = playtable_clip(4 if quick else 32)

@@ -20,7 +20,6 @@ import pickle
 import time
 
 import numpy as np
-
 from _common import INSTRUCTION, SCRATCH, language, load_text, playtable_clip
 
 KEYS = ("rgb_static", "actions", "rel_actions", "robot_obs")
@@ -71,7 +70,6 @@ def _npz_window(reader, start: int, end: int, t: int, cfg) -> dict[str, np.ndarr
 
 def run(quick: bool = False) -> dict:
     import torch
-
     from visaflow_core.datasets.calvin import CalvinDataset
     from visaflow_policy import VisaFlowConfig
     from visaflow_policy.datasets import WindowDataset, open_stores
@@ -110,7 +108,7 @@ def run(quick: bool = False) -> dict:
     t_npz = min(npz(), npz())
     t_packed = min(packed(64), packed(64))
     t_packed_nocache = packed(1)
-    wps = lambda s: n_windows / s  # noqa: E731
+    wps = lambda s: n_windows / s
     return {
         "what": f"{n_windows} shuffled windows over {clips} clips x {length} frames",
         "baseline": "CALVIN npz", "baseline_value": wps(t_npz),

@@ -68,7 +68,7 @@ def run(quick: bool = False) -> dict:
     offline = {n: _child(n, "offline") for n in offline_lengths}
     first, last = stream[lengths[0]], stream[lengths[-1]]
     ratio = last["peak_mb"] / first["peak_mb"]
-    fmt = lambda d: ", ".join(f"{n}: {v['peak_mb']:.2f} MB (RSS {v['rss_mb']:.0f})" for n, v in d.items())  # noqa: E731
+    fmt = lambda d: ", ".join(f"{n}: {v['peak_mb']:.2f} MB (RSS {v['rss_mb']:.0f})" for n, v in d.items())
     return {
         "what": "peak traced memory of streaming lk, 256 points, 200x200",
         "baseline": f"{lengths[0]} frames", "baseline_value": first["peak_mb"],

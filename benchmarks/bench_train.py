@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
 from _common import INSTRUCTION, SCRATCH, language, load_text, playtable_clip, threads
 
 BATCH = 32

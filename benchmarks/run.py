@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{name}] running ...", file=sys.stderr, flush=True)
         try:
             row = load(name).run(quick=args.quick)
-        except Exception as exc:  # one failing benchmark must not hide the others
+        except Exception as exc:  # noqa: BLE001 - one failing benchmark must not hide the others
             traceback.print_exc()
             row = {"what": name, "error": f"{type(exc).__name__}: {exc}", "met": False}
         row = {"name": name, **row, "seconds": round(time.time() - t0, 1)}

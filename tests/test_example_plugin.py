@@ -26,3 +26,47 @@ def test_example_plugin_is_created_and_tracks():
     tracks = tracker.track(video, np.array([[0, 24.0, 24.0]], np.float32))
     assert np.allclose(tracks.points[:, 0, 0], 24.0 - np.arange(4), atol=0.3)
     assert np.allclose(tracks.points[:, 0, 1], 24.0, atol=0.3)
+
+
+def _clip(tmp_path):
+    import cv2
+    from visaflow_core.video import write_video
+    from visaflow_track.synthetic import affine_motion, random_texture, warp_video
+
+    video = warp_video(random_texture(96, 128, seed=5), affine_motion(8, (96, 128), translate=(7.0, 0.0)))
+    path = write_video(tmp_path / "clip.mp4", video, fps=10)
+    mask = np.zeros((96, 128), np.uint8)
+    mask[30:70, 40:90] = 1
+    mask[10:20, 100:120] = 2
+    cv2.imwrite(str(tmp_path / "mask.png"), mask)
+    return path, tmp_path / "mask.png"
+
+
+def test_cli_track_with_the_example_tracker(tmp_path):
+    clip, _ = _clip(tmp_path)
+    np.save(tmp_path / "q.npy", np.array([[0, 40.0, 40.0], [0, 60.0, 50.0]], np.float32))
+    out = tmp_path / "tracks.npz"
+    result = CliRunner().invoke(cli, ["track", str(clip), "--tracker", "phasecorr", "--queries", str(tmp_path / "q.npy"),
+                                      "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    data = np.load(out)
+    assert data["points"].shape == (8, 2, 2) and json.loads(str(data["meta"]))["tracker"] == "phasecorr"
+    assert abs(data["points"][-1, 0, 0] - 47.0) < 1.0  # moved 7 px right with the content
+
+
+def test_cli_track_mask_and_overlay(tmp_path):
+    from visaflow_core.video import read_video
+
+    clip, mask = _clip(tmp_path)
+    out, overlay = tmp_path / "tracks.npz", tmp_path / "overlay.mp4"
+    result = CliRunner().invoke(cli, ["track", str(clip), "--mask", str(mask), "--points", "40", "--out", str(out),
+                                      "--overlay", str(overlay)])
+    assert result.exit_code == 0, result.output
+    data = np.load(out)
+    assert data["queries"].shape == (40, 3) and data["points"].shape == (8, 40, 2)
+    assert ((data["queries"][:, 1] >= 100) & (data["queries"][:, 2] < 20)).sum() == 20  # per-entity quota
+    assert read_video(overlay).shape[:3] == (8, 96, 128)
+    bad = CliRunner().invoke(cli, ["track", str(clip), "--out", str(out)])
+    assert bad.exit_code != 0 and "exactly one of --queries" in bad.output
+    bad = CliRunner().invoke(cli, ["track", str(clip), "--mask", str(mask), "--option", "win_size=4", "--out", str(out)])
+    assert bad.exit_code != 0 and "win_size must be an odd number" in bad.output

@@ -142,3 +142,10 @@ def test_packed_subset_and_errors(calvin_root, tmp_path):
         packed.load_window(missing)
     with pytest.raises(CalvinDatasetError, match="visaflow data pack"):
         PackedCalvinDataset(tmp_path / "nothing", "training")
+
+
+def test_scene_info_with_several_ranges_per_scene(tmp_path):
+    _write_split(tmp_path / "training", n_frames=30, windows=((0, 9), (10, 19), (20, 29)))
+    np.save(tmp_path / "training" / "scene_info.npy", {"calvin_scene_A": [[0, 9], [20, 29]], "calvin_scene_B": [10, 19]},
+            allow_pickle=True)
+    assert [a.scene for a in CalvinDataset(tmp_path, "training").annotations] == ["A", "B", "A"]

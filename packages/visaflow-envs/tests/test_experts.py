@@ -37,24 +37,28 @@ def test_expert_solves_each_primitive(env, task):
     assert run_task(env, expert, task, scene_obs, seed=1)
 
 
-def test_expert_chains_tasks_from_where_the_last_ended(env):
+@pytest.mark.parametrize("chain", [
+    ("open_drawer", "lift_red_block_table", "place_in_drawer", "turn_on_lightbulb", "move_slider_left"),
+    ("lift_pink_block_table", "stack_block", "unstack_block", "rotate_blue_block_right", "turn_on_led"),
+])
+def test_expert_chains_tasks_from_where_the_last_ended(env, chain):
     """Five subtasks in a row, each from the previous end state, with CALVIN's 360-step budget each."""
     state = {"led": 0, "lightbulb": 0, "slider": "right", "drawer": "closed", "red_block": "table",
-             "blue_block": "slider_left", "pink_block": "table", "grasped": 0}
+             "blue_block": "table", "pink_block": "table", "grasped": 0}
     from visaflow_envs.playtable.state import scene_obs_for_symbolic_state
 
     obs, _ = env.reset(scene_obs=scene_obs_for_symbolic_state(state, "D", np.random.default_rng(5)))
     expert = ExpertPolicy(env=env, noise=0.05, seed=3)
-    for task in ["open_drawer", "lift_red_block_table", "place_in_drawer", "turn_on_lightbulb", "move_slider_left"]:
-        start, expert_done = env.get_info(), False
+    for task in chain:
+        start, solved = env.get_info(), False
         expert.reset()
         instruction = TRAIN_INSTRUCTIONS[task][0]
         for _ in range(360):
             obs, *_ = env.step(expert.step(obs, instruction))
             if get_task_info_for_set(start, env.get_info(), {task}):
-                expert_done = True
+                solved = True
                 break
-        assert expert_done, f"{task} failed in the chain"
+        assert solved, f"{task} failed in the chain {chain}"
 
 
 def test_expert_check_reports_rates():

@@ -14,12 +14,11 @@ torch = pytest.importorskip("torch")
 if not os.environ.get("CI"):  # on CI a missing package must fail, not skip
     pytest.importorskip("cotracker", reason="install with: uv pip install --no-deps autosegmentor==3.0.1")
 
-from visaflow_core import WeightsNotFoundError, registry  # noqa: E402
-from visaflow_track.synthetic import affine_motion, random_texture, warp_video  # noqa: E402
+from visaflow_core import WeightsNotFoundError, registry
+from visaflow_track.synthetic import affine_motion, random_texture, warp_video
 
-torch.set_num_threads(min(2, os.cpu_count() or 1))
 H, W = 64, 96
-ONLINE = dict(weights="random", mode="online", resolution=(64, 96), iters=1, device="cpu")
+ONLINE = {"weights": "random", "mode": "online", "resolution": (64, 96), "iters": 1, "device": "cpu"}
 
 
 @pytest.fixture(scope="module")

@@ -27,8 +27,8 @@ def _motion(texture, queries, **kw):
     return warp_video(texture, m), warp_points(queries[:, 1:], m)
 
 
-@pytest.mark.parametrize("motion", [dict(translate=(14.0, -9.0)), dict(rotate_deg=15.0), dict(scale=1.25),
-                                    dict(translate=(6.0, 4.0), rotate_deg=-8.0, scale=0.9)],
+@pytest.mark.parametrize("motion", [{"translate": (14.0, -9.0)}, {"rotate_deg": 15.0}, {"scale": 1.25},
+                                    {"translate": (6.0, 4.0), "rotate_deg": -8.0, "scale": 0.9}],
                          ids=["translation", "rotation", "scaling", "affine"])
 def test_lk_follows_known_motion(texture, queries, motion):
     video, gt = _motion(texture, queries, **motion)

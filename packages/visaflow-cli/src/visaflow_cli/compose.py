@@ -257,6 +257,14 @@ def make_env(env_name: str, scene: str, render: bool = True):
     return registry.create("env", env_name, scene=scene, render=render)
 
 
+def apply_threads(config: dict[str, Any]) -> None:
+    """torch.set_num_threads(config["threads"]) when set (1 keeps small models fast on a shared CPU)."""
+    if config.get("threads"):
+        import torch
+
+        torch.set_num_threads(int(config["threads"]))
+
+
 class Experiment:
     """The stages of one run folder for a set of arms; see the module docstring."""
 
@@ -265,6 +273,7 @@ class Experiment:
         self.run, self.config, self.arms, self.echo = run, config, arms, echo
         self.plugins = {} if plugins is None else plugins
         self._language = None
+        apply_threads(config)
 
     # -- helpers ---------------------------------------------------------------------------------
 
@@ -335,10 +344,6 @@ class Experiment:
         ex = self.config.get("extract", {})
 
         def fn():
-            if ex.get("threads"):
-                import torch
-
-                torch.set_num_threads(int(ex["threads"]))
             clips, total = self._clips(domain)
             engine = ex.get("engine", "local")
             if engine == "ray":

@@ -16,6 +16,7 @@ from typing import Any
 DEFAULTS: dict[str, Any] = {
     "seed": 0,
     "device": "cpu",
+    "threads": None,  # torch intra-op threads of this process (None: torch's default)
     "flow": {
         "grounder": "sim",
         "segmenter": "sim",
@@ -42,7 +43,7 @@ DEFAULTS: dict[str, Any] = {
         "robot_split": "training",
         "percent": 10,
     },
-    "extract": {"engine": "local", "workers": 2, "z_dtype": "float16", "threads": None},
+    "extract": {"engine": "local", "workers": 2, "z_dtype": "float16"},
     "policy": {"config": "tiny", "overrides": {}},
     "pretrain": {"steps": 2000, "batch_size": 32, "lr": 3.6e-4},
     "finetune": {"steps": 4000, "batch_size": 32, "lr": 1e-3},
@@ -59,10 +60,11 @@ DEMO: dict[str, Any] = {
                 "config": {"image_size": 96, "hidden_size": 128, "num_hidden_layers": 3, "num_attention_heads": 4,
                            "intermediate_size": 512}},
     },
+    "threads": 1,
     "flow": {"points": 128},
-    "pretrain": {"steps": 600, "batch_size": 32},
-    "finetune": {"steps": 1200, "batch_size": 32},
-    "eval": {"sequences": 10, "workers": 2, "videos": 1, "ep_len": 360},
+    "pretrain": {"steps": 400, "batch_size": 32},
+    "finetune": {"steps": 800, "batch_size": 32},
+    "eval": {"sequences": 8, "workers": 2, "videos": 1, "ep_len": 360},
 }
 
 #: `visaflow demo --quick`: the same path at toy size (< 5 minutes on 2 cores; run by the tests).
@@ -75,6 +77,7 @@ DEMO_QUICK: dict[str, Any] = {
                            "intermediate_size": 256, "decoder_hidden_size": 64, "decoder_num_hidden_layers": 1,
                            "decoder_intermediate_size": 128}},
     },
+    "threads": 1,
     "flow": {"points": 32},
     "pretrain": {"steps": 20, "batch_size": 8},
     "finetune": {"steps": 30, "batch_size": 8},

@@ -257,16 +257,18 @@ class ExpertPolicy:
                 q = st["joints"]["drawer"]
                 return np.array([spec.drawer_x, S.DESK_FRONT_Y - 0.015 - 0.025 - q, S.HANDLE_Z])
 
-            return self._push_along(start, lambda st: np.array([0, -(0.225 - st["joints"]["drawer"]), 0]),
+            return self._push_along(start, lambda st: np.array([0, -(0.205 - st["joints"]["drawer"]), 0]),
                                     NEUTRAL_YAW, S.HANDLE_Z + 0.09, np.array([0, 0.0, 0.0]), speed=0.4)
         if task == "close_drawer":
-            def start(st):
-                q = st["joints"]["drawer"]
-                return np.array([spec.drawer_x, S.DESK_FRONT_Y - 0.015 - S.HANDLE_STANDOFF - 0.006 - 0.022 - q,
-                                 S.HANDLE_Z])
+            bar_out = S.DESK_FRONT_Y - 0.015 - S.HANDLE_STANDOFF - 0.006  # outer face of the bar at q = 0
 
-            return self._push_along(start, lambda st: np.array([0, st["joints"]["drawer"] + 0.004, 0]),
-                                    NEUTRAL_YAW, S.HANDLE_Z + 0.09, np.array([0, -0.03, 0]), speed=0.5)
+            def start(st):
+                return np.array([spec.drawer_x, bar_out - st["joints"]["drawer"] - 0.03, S.HANDLE_Z])
+
+            def delta(st):
+                return np.array([0, (bar_out - 0.018) - (bar_out - st["joints"]["drawer"] - 0.03), 0])
+
+            return self._push_along(start, delta, NEUTRAL_YAW, S.HANDLE_Z + 0.09, np.array([0, -0.03, 0]), speed=0.5)
         if task in ("turn_on_led", "turn_off_led"):
             led0 = s["led"]
             top = S.TABLE_Z + 0.035
@@ -320,8 +322,16 @@ class ExpertPolicy:
                     return np.array([x, y, S.DRAWER_FLOOR_Z + hz + 0.03]), self._fingers_along_x_yaw(st)
             return phases + self._place(where)
         if task == "stack_block":
-            table = self._table_blocks(s) or list(S.BLOCKS)
+            held = self._held_block(s)
+            table = [n for n in self._table_blocks(s) if n != held] or [n for n in S.BLOCKS if n != held]
             lower = max(table, key=lambda n: float(np.prod(s["blocks"][n]["half"][:2])))
+            if held is not None:  # CALVIN's stack_block follows a lift: stack the block in the hand
+                def on_held_top(st):
+                    b, u = st["blocks"][lower], st["blocks"][held]
+                    z = b["pos"][2] + b["half"][2] + u["half"][2] + 0.01
+                    return np.array([b["pos"][0], b["pos"][1], z]), st["yaw"]
+
+                return self._place(on_held_top)
             others = [n for n in S.BLOCKS if n != lower]
             upper = min(others, key=lambda n: (n not in table, float(np.prod(s["blocks"][n]["half"][:2]))))
 

@@ -38,8 +38,8 @@ INSTALL = (
 
 
 def _import_models() -> None:
-    import cotracker.models.core.cotracker.cotracker3_offline  # noqa: F401
-    import cotracker.models.core.cotracker.cotracker3_online  # noqa: F401
+    import cotracker.models.core.cotracker.cotracker3_offline
+    import cotracker.models.core.cotracker.cotracker3_online
     import cotracker.models.core.model_utils  # noqa: F401
 
 
@@ -237,7 +237,7 @@ class CoTrackerTracker:
             points[first:first + len(pts)], visible[first:first + len(pts)] = pts, vis
         return points, visible, session.calls
 
-    def start(self, frame: np.ndarray, queries: np.ndarray) -> "CoTrackerOnlineSession":
+    def start(self, frame: np.ndarray, queries: np.ndarray) -> CoTrackerOnlineSession:
         """First frame uint8 (H, W, 3), queries (N, 3) -> an online session (requires mode='online')."""
         if self.mode != "online":
             raise ValueError("streaming needs the sliding-window model: create the tracker with mode='online'")
@@ -307,6 +307,7 @@ class CoTrackerOnlineSession(QuerySession):
     def push(self, frame: np.ndarray) -> tuple[int, np.ndarray, np.ndarray] | None:
         """Add a frame; when it fills the window, commit it -> (first frame index, points, visible)."""
         frame = self._next_frame(frame)
+        self._activate()
         self.frames.append(self.tracker._frames(frame[None])[0])
         if self.t - self.window_start + 1 == self.window:
             first = self.window_start

@@ -53,7 +53,7 @@ def _knn(queries: np.ndarray, refs: np.ndarray, k: int) -> np.ndarray:
 class LKSession(QuerySession):
     """Streaming Lucas-Kanade session; see the module docstring for the rules."""
 
-    def __init__(self, tracker: "LKTracker", frame: np.ndarray, queries: np.ndarray):
+    def __init__(self, tracker: LKTracker, frame: np.ndarray, queries: np.ndarray):
         super().__init__(frame, queries)
         self.cfg = tracker
         self._prev = _gray(frame)
@@ -62,6 +62,7 @@ class LKSession(QuerySession):
         self._templates = np.zeros((n, p, p), np.float32)
         self._textured = np.zeros(n, bool)
         self._lost_frames = np.zeros(n, np.int64)
+        self._velocity = np.zeros((n, 2), np.float32)  # last tracked displacement per frame
         self.reseeded = 0
 
     def _lk(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -101,6 +102,7 @@ class LKSession(QuerySession):
                 deviation = np.linalg.norm(motion - expected, axis=1)
                 ok[good] = deviation <= cfg.coherence + 0.5 * np.linalg.norm(expected, axis=1)
             self.points[idx[ok]] = p1[ok]
+            self._velocity[idx[ok]] = p1[ok] - p0[ok]
             tracked[idx[ok]] = True
             lost_now = idx[~ok]
             if lost_now.size:  # remember how the point looked when last seen
@@ -109,13 +111,10 @@ class LKSession(QuerySession):
                 self._lost_frames[lost_now] = 0
         lost = np.flatnonzero(self.active & ~tracked)
         if lost.size:
-            good = np.flatnonzero(tracked)
-            if good.size:
-                nb = good[_knn(prev_pts[lost], prev_pts[good], cfg.neighbours)]
-                motion = np.median(self.points[nb] - prev_pts[nb], axis=1)
-                self.points[lost] += motion.astype(np.float32)
+            self.points[lost] += self._lost_motion(prev_pts, lost, np.flatnonzero(tracked))
             self._lost_frames[lost] += 1
             back = self._reacquire(gray, lost)
+            self._velocity[back] = self.points[back] - prev_pts[back]
             tracked[back] = True
             self._lost_frames[back] = 0
             if cfg.reseed:
@@ -124,6 +123,26 @@ class LKSession(QuerySession):
         self._activate()
         self._prev = gray
         return self._output()
+
+    def _lost_motion(self, prev_pts: np.ndarray, lost: np.ndarray, good: np.ndarray) -> np.ndarray:
+        """Displacement (L, 2) for lost points: the median motion of the nearest tracked points that move
+        like the lost point did (its own last velocity when none does), so a point on a moving object
+        follows the object, not the background next to it."""
+        own = self._velocity[lost]
+        if good.size == 0:
+            return own
+        motion = self.points[good] - prev_pts[good]
+        dist = ((prev_pts[lost][:, None] - prev_pts[good][None]) ** 2).sum(-1)
+        if self.cfg.coherence is not None:
+            tol = self.cfg.coherence + 0.5 * np.linalg.norm(own, axis=1, keepdims=True)
+            dist[np.linalg.norm(motion[None] - own[:, None], axis=-1) > tol] = np.inf
+        k = min(self.cfg.neighbours, good.size)
+        nb = np.argpartition(dist, k - 1, axis=1)[:, :k]
+        near = np.take_along_axis(dist, nb, axis=1)
+        m = np.where(np.isfinite(near)[..., None], motion[nb], np.nan)
+        with np.errstate(all="ignore"):
+            med = np.nanmedian(m, axis=1) if np.isfinite(near).any() else np.full_like(own, np.nan)
+        return np.where(np.isnan(med), own, med).astype(np.float32)
 
     def _reacquire(self, gray: np.ndarray, lost: np.ndarray) -> np.ndarray:
         """Indices of lost points whose last visible appearance is found again near their estimate."""

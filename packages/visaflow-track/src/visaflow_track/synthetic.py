@@ -58,7 +58,7 @@ def moving_occluder(video: np.ndarray, gt_points: np.ndarray, box: tuple[int, in
     t_, h, w = video.shape[:3]
     visible = np.ones(gt_points.shape[:2], bool)
     for t in range(t_):
-        x0, y0 = int(round(start[0] + velocity[0] * t)), int(round(start[1] + velocity[1] * t))
+        x0, y0 = round(start[0] + velocity[0] * t), round(start[1] + velocity[1] * t)
         xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + bw, w), min(y0 + bh, h)
         if xa < xb and ya < yb:
             video[t, ya:yb, xa:xb] = patch[ya - y0:yb - y0, xa - x0:xb - x0]

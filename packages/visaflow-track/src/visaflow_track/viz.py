@@ -19,6 +19,6 @@ def draw_points(frame: np.ndarray, points: np.ndarray, visible: np.ndarray, colo
     colors = point_colors(len(points)) if colors is None else colors
     for (x, y), vis, c in zip(points, visible, colors):
         if np.isfinite(x) and np.isfinite(y):
-            cv2.circle(out, (int(round(x)), int(round(y))), radius, tuple(int(v) for v in c),
+            cv2.circle(out, (round(x), round(y)), radius, tuple(int(v) for v in c),
                        -1 if vis else 1, lineType=cv2.LINE_AA)
     return out

@@ -50,10 +50,13 @@ def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, 
 @click.option("--percent", type=float, default=None, help="Keep the first K per task for this % of CALVIN (5, 10, 50, 100).")
 @click.option("--per-task", type=int, default=None, help="Keep the first K annotated windows per task.")
 @click.option("--shard-frames", default=4096, show_default=True, help="Frames per shard file.")
-def pack(root, out, splits, percent, per_task, shard_frames) -> None:
+@click.option("--keys", default=None, help="Per-frame keys to pack (comma-separated; default the Clip keys + seg_static).")
+def pack(root, out, splits, percent, per_task, shard_frames, keys) -> None:
     """Convert the annotated windows of a CALVIN dataset to shards (one safetensors file each) + index.json."""
     from tqdm.auto import tqdm
-    from visaflow_core.datasets.calvin import CalvinDataset, pack_calvin, select_split
+    from visaflow_core.datasets.calvin import DEFAULT_KEYS, CalvinDataset, pack_calvin, select_split
+
+    key_list = tuple(_csv(keys)) if keys else DEFAULT_KEYS
 
     for split in _csv(splits):
         if not (root / split).is_dir():
@@ -61,7 +64,8 @@ def pack(root, out, splits, percent, per_task, shard_frames) -> None:
             continue
         total = len(select_split(CalvinDataset(root, split).annotations, percent=percent, per_task=per_task))
         with tqdm(total=total, desc=f"pack {split}", unit="window", disable=None) as bar:
-            path = pack_calvin(root, out, split=split, percent=percent, per_task=per_task, shard_frames=shard_frames, progress=bar.update)
+            path = pack_calvin(root, out, split=split, percent=percent, per_task=per_task, keys=key_list,
+                               shard_frames=shard_frames, progress=bar.update)
         click.echo(f"{split}: {total} windows -> {path}")
 
 

@@ -272,7 +272,7 @@ def demo_cmd(quick: bool, **kwargs) -> None:
 
     from tqdm.auto import tqdm
 
-    from visaflow_cli.compose import ARMS, EXPERIMENTS, Experiment, validate
+    from visaflow_cli.compose import ARMS, EXPERIMENTS, Experiment, apply_threads, validate
     from visaflow_cli.config import DEFAULTS, DEMO, DEMO_QUICK, deep_merge
     from visaflow_cli.runs import Run
 
@@ -289,6 +289,7 @@ def demo_cmd(quick: bool, **kwargs) -> None:
     arms = {a: ARMS[a] for a in EXPERIMENTS["demo"]}
     plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False, defer_encoder=own_mae)
     run = Run(out, config)
+    apply_threads(config)
     seed = int(config["seed"])
 
     def videos():

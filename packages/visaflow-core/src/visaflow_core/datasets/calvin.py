@@ -8,7 +8,8 @@ Layout of one split folder (`root/training`, `root/validation`)::
     ep_start_end_ids.npy           (E, 2) first / last frame id of each recorded episode (inclusive)
     lang_annotations/auto_lang_ann.npy   pickled dict: ['language']['ann'|'task'|'emb'], ['info']['indx']
     entities.json                  visaflow sidecar: entity id -> name for seg_static (optional)
-    scene_info.npy                 {"calvin_scene_A": [first, last], ...} (optional, as in real CALVIN)
+    scene_info.npy                 {"calvin_scene_A": [first, last], ...} (optional, as in real CALVIN;
+                                   a list of [first, last] ranges per scene is accepted too)
 
 Annotation windows `(start, end)` are inclusive frame ids, as in CALVIN. The split rule "first K
 annotated trajectories per task" (GR-MG's `task_num`) is `select_split`; percentages are relative to
@@ -122,8 +123,9 @@ def _scene_ranges(split_dir: Path) -> list[tuple[int, int, str]]:
         return []
     info = np.load(path, allow_pickle=True).item()
     ranges = []
-    for name, (first, last) in info.items():
-        ranges.append((int(first), int(last), str(name).removeprefix("calvin_scene_")))
+    for name, spans in info.items():
+        spans = np.asarray(spans, dtype=np.int64).reshape(-1, 2)  # CALVIN's [first, last] or a list of them
+        ranges += [(int(first), int(last), str(name).removeprefix("calvin_scene_")) for first, last in spans]
     return sorted(ranges)
 
 

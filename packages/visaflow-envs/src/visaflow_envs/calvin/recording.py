@@ -155,12 +155,15 @@ def _write_index(split_dir: Path, manifest: dict, embed: _Embedder, entity_names
     episodes = manifest["episodes"]
     ids = np.array([[e["start"], e["end"]] for e in episodes], dtype=np.int64).reshape(-1, 2)
     _save_npy(split_dir / "ep_start_end_ids.npy", ids)
-    scenes: dict[str, list[int]] = {}
+    ranges: dict[str, list[list[int]]] = {}  # consecutive episodes of a scene merge into one [first, last]
     for e in episodes:
-        key = f"calvin_scene_{e['scene']}"
-        first, last = scenes.get(key, [e["start"], e["end"]])
-        scenes[key] = [min(first, e["start"]), max(last, e["end"])]
-    _save_npy(split_dir / "scene_info.npy", scenes)
+        spans = ranges.setdefault(f"calvin_scene_{e['scene']}", [])
+        if spans and spans[-1][1] + 1 == e["start"]:
+            spans[-1][1] = e["end"]
+        else:
+            spans.append([e["start"], e["end"]])
+    # CALVIN's form {scene: [first, last]}; a resumed run that went back to a scene gives a list of ranges
+    _save_npy(split_dir / "scene_info.npy", {k: v[0] if len(v) == 1 else v for k, v in ranges.items()})
     anns = [e["instruction"] for e in episodes]
     lang = {
         "language": {"ann": anns, "task": [e["task"] for e in episodes], "emb": embed(anns) if anns else np.zeros((0, 1, 384), np.float32)},

@@ -10,7 +10,7 @@ from . import scene as S
 
 #: joint values of the symbolic door states
 SLIDER_STATES = {"right": 0.0, "left": 0.27}
-DRAWER_STATES = {"closed": 0.0, "open": 0.20}
+DRAWER_STATES = {"closed": 0.0, "open": 0.18}
 SWITCH_STATES = {0: 0.0, 1: S.JOINT_RANGES["switch"][1]}
 BLOCK_PLACES = ("table", "slider_left", "slider_right")
 

@@ -1,0 +1,52 @@
+"""Early validation: unknown plugins, missing weights and missing data are all reported at once, before any work."""
+
+from __future__ import annotations
+
+import pytest
+from click.testing import CliRunner
+
+from visaflow_cli.compose import SetupError, validate
+from visaflow_cli.config import resolve
+from visaflow_cli.main import cli
+
+
+def test_unknown_plugin_lists_the_available_names(tmp_path):
+    config = resolve(overrides=["flow.tracker=no-such-tracker", "language.name=nope"])
+    with pytest.raises(SetupError) as info:
+        validate(config, ["full"], source=False, robot=False, build=False)
+    text = str(info.value)
+    assert "unknown tracker 'no-such-tracker'" in text and "lk" in text and "visaflow plugins list" in text
+    assert "unknown language 'nope'" in text and "minilm" in text
+
+
+def test_missing_data_says_how_to_generate_it(tmp_path):
+    config = resolve(overrides=[f"data.source='{tmp_path / 'videos'}'", f"data.robot='{tmp_path / 'robot'}'"])
+    with pytest.raises(SetupError) as info:
+        validate(config, ["full"], build=False)
+    text = str(info.value)
+    assert "visaflow videos generate" in text and "visaflow data generate" in text
+    assert "2 problem(s)" in text
+
+
+def test_run_with_real_models_fails_early_listing_every_missing_weight(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))  # no cached CoTracker checkpoint
+    out = tmp_path / "run"
+    result = CliRunner().invoke(cli, [
+        "run", "--grounder", "gdino", "--tracker", "cotracker", "--encoder", "mae",
+        "-o", f"grounder.checkpoint={tmp_path / 'w' / 'groundingdino_swint_ogc.pth'}",
+        "-o", f"encoder.weights={tmp_path / 'w' / 'vit-mae'}",
+        "--source", str(tmp_path / "ssv2"), "--robot", str(tmp_path / "calvin"), "--out", str(out),
+    ])
+    assert result.exit_code == 1, result.output
+    text = result.output
+    assert "cannot start" in text
+    for expected in ("grounder 'gdino'", "tracker 'cotracker'", "encoder 'mae'", "data.source", "data.robot",
+                     "-o grounder.KEY=VALUE"):
+        assert expected in text, (expected, text)
+    assert not out.exists()  # nothing was started
+
+
+def test_scale_rejects_bad_fractions():
+    result = CliRunner().invoke(cli, ["scale", "--fractions", "0,10"])
+    assert result.exit_code == 2 and "(0, 100]" in result.output
