@@ -42,7 +42,7 @@ def test_run_with_real_models_fails_early_listing_every_missing_weight(tmp_path,
     text = result.output
     assert "cannot start" in text
     for expected in ("grounder 'gdino'", "tracker 'cotracker'", "encoder 'mae'", "data.source", "data.robot",
-                     "-o grounder.KEY=VALUE"):
+                     "-o grounder.KEY=VALUE", "groundingdino_swint_ogc.pth does not exist"):
         assert expected in text, (expected, text)
     assert not out.exists()  # nothing was started
 

@@ -112,3 +112,13 @@ def test_errors_name_the_way_out(monkeypatch, tmp_path, video, queries):
         registry.create("tracker", "cotracker", weights="random", resolution=(64, 96)).start(video[0], queries)
     with pytest.raises(ValueError, match="multiples of 32"):
         registry.create("tracker", "cotracker", weights="random", resolution=(100, 96))
+
+
+def test_checkpoint_from_a_local_file_or_folder(tmp_path):
+    random_model = registry.create("tracker", "cotracker", **{**ONLINE, "seed": 3}).model
+    torch.save({"model": random_model.state_dict()}, tmp_path / "scaled_online.pth")
+    for source in (tmp_path, tmp_path / "scaled_online.pth"):
+        loaded = registry.create("tracker", "cotracker", **{**ONLINE, "weights": str(source)})
+        assert loaded.weights == str(tmp_path / "scaled_online.pth")
+        for (name, a), b in zip(random_model.state_dict().items(), loaded.model.state_dict().values()):
+            assert torch.equal(a, b), name

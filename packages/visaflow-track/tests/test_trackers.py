@@ -54,6 +54,31 @@ def test_lk_occlusion_by_moving_patch(texture, queries):
     assert tapvid_metrics(gt, gt_vis, static.points, static.visible)["average_jaccard"] < m["average_jaccard"]
 
 
+def test_lk_object_moving_over_static_background(texture):
+    obj = random_texture(40, 40, seed=7)
+    video = np.stack([texture] * T)
+    for t in range(T):
+        video[t, 44:84, 30 + 4 * t:70 + 4 * t] = obj
+    masks = np.zeros((2, H, W), bool)
+    masks[0, 44:84, 30:70] = True
+    masks[1, 30:100, 10:150] = ~masks[0, 30:100, 10:150]
+    queries, labels = sample_points(masks, 300, return_labels=True)
+    gt = np.repeat(queries[None, :, 1:], T, axis=0)
+    gt[:, labels == 0, 0] += 4.0 * np.arange(T)[:, None]
+    x0 = 30 + 4 * np.arange(T)[:, None]
+    under = (gt[..., 0] > x0 - 0.5) & (gt[..., 0] < x0 + 39.5) & (gt[..., 1] > 43.5) & (gt[..., 1] < 83.5)
+    gt_vis = ~(under & (labels == 1)[None])
+    tracks = registry.create("tracker", "lk").track(video, queries)
+    on_object = tapvid_metrics(gt[:, labels == 0], gt_vis[:, labels == 0], tracks.points[:, labels == 0],
+                               tracks.visible[:, labels == 0])
+    background = tapvid_metrics(gt[:, labels == 1], gt_vis[:, labels == 1], tracks.points[:, labels == 1],
+                                tracks.visible[:, labels == 1])
+    # points near the object's edge mix two motions (measured 0.88 / 0.89 delta_avg, see README)
+    assert on_object["delta_avg"] > 0.8 and background["delta_avg"] > 0.8, (on_object, background)
+    inner = (labels == 0) & (np.abs(queries[:, 1] - 50) < 8) & (np.abs(queries[:, 2] - 64) < 8)
+    assert np.abs(tracks.points[:, inner] - gt[:, inner]).max() < 0.25
+
+
 def test_lk_reseeding_keeps_points_on_the_region(texture, queries):
     video, gt = _motion(texture, queries, translate=(6.0, 0.0))
     video, _ = moving_occluder(video, gt, box=(40, 40), start=(-40.0, 44.0), velocity=(9.0, 0.0))

@@ -175,6 +175,24 @@ def check_data(config: dict[str, Any], source: bool, robot: bool) -> list[str]:
     return problems
 
 
+#: Plugin options that name weights (a local path or a hub id).
+WEIGHT_OPTIONS = ("weights", "checkpoint", "config", "text_encoder", "repo")
+
+
+def missing_paths(options: dict[str, Any]) -> list[tuple[str, str]]:
+    """(option, value) of weight options that are neither an existing path nor a hub id ('org/name')."""
+    out = []
+    for option in WEIGHT_OPTIONS:
+        value = options.get(option)
+        if not isinstance(value, str) or value in ("", "random"):
+            continue
+        parts = value.split("/")
+        hub_id = len(parts) == 2 and all(parts) and not value.startswith((".", "/", "~"))
+        if not hub_id and not Path(value).expanduser().exists():
+            out.append((option, value))
+    return out
+
+
 def validate(config: dict[str, Any], variants: Iterable[str], *, source: bool = True, robot: bool = True,
              evaluate: bool = True, defer_encoder: bool = False, build: bool = True) -> dict[str, Any]:
     """Check everything a run needs before any long work; returns the built plugins for reuse.
@@ -201,14 +219,19 @@ def validate(config: dict[str, Any], variants: Iterable[str], *, source: bool = 
             available = ", ".join(registry.names(kind)) or "none installed"
             problems.append(f"unknown {kind} {name!r}; available: {available} (`visaflow plugins list`)")
             continue
-        if not build or (kind == "encoder" and defer_encoder):
+        if kind == "encoder" and defer_encoder:
+            continue
+        section = "language.options" if kind == "language" else f"flow.{kind}_options"
+        hint = f"[set its options with `-o {kind}.KEY=VALUE` or `--set {section}.KEY=VALUE`]"
+        missing = missing_paths(options)
+        problems += [f"{kind} {name!r}: {option}={value} does not exist {hint}" for option, value in missing]
+        if not build:
             continue
         try:
             plugins[key] = registry.create(kind, name, **options)
         except Exception as exc:  # noqa: BLE001 - every problem is reported at once
-            section = "language.options" if kind == "language" else f"flow.{kind}_options"
-            problems.append(f"{kind} {name!r}: {type(exc).__name__}: {exc} [set its options with "
-                            f"`-o {kind}.KEY=VALUE` or `--set {section}.KEY=VALUE`]")
+            if not any(str(value) in str(exc) for _, value in missing):
+                problems.append(f"{kind} {name!r}: {type(exc).__name__}: {exc} {hint}")
     if evaluate:
         env = config["eval"]["env"]
         if env not in registry.names("env"):

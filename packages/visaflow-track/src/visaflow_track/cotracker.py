@@ -125,13 +125,13 @@ class CoTrackerTracker:
         self.threshold = THRESHOLDS[mode] if threshold is None else float(threshold)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         cls = CoTrackerThreeOffline if mode == "offline" else CoTrackerThreeOnline
-        if weights == "random":
-            torch.manual_seed(seed)
-        model = cls(stride=4, corr_radius=3, window_len=WINDOWS[mode], model_resolution=resolution)
         self.weights = "random" if weights == "random" else str(_checkpoint_path(weights, mode))
+        with torch.random.fork_rng(devices=[]):  # seeded random init without touching the global RNG
+            torch.manual_seed(seed)
+            model = cls(stride=4, corr_radius=3, window_len=WINDOWS[mode], model_resolution=resolution)
         if weights != "random":
             state = torch.load(self.weights, map_location="cpu", weights_only=True)
-            model.load_state_dict(state.get("model", state) if isinstance(state, dict) else state)
+            model.load_state_dict(state.get("model", state))
         self.model = model.eval().to(self.device)
 
     # --- tensors in model space -------------------------------------------------------------------

@@ -43,11 +43,14 @@ def _ncc(a: np.ndarray, b: np.ndarray, min_std: float = 2.0) -> np.ndarray:
     return np.where(flat, 1.0, score)
 
 
-def _knn(queries: np.ndarray, refs: np.ndarray, k: int) -> np.ndarray:
-    """Indices (M, k') of the k nearest refs (R, 2) to each query (M, 2), k' = min(k, R)."""
-    d = ((queries[:, None, :] - refs[None, :, :]) ** 2).sum(-1)
+def _knn(queries: np.ndarray, refs: np.ndarray, k: int, block: int = 512) -> np.ndarray:
+    """Indices (M, k') of the k nearest refs (R, 2) to each query (M, 2), k' = min(k, R); O(block * R) memory."""
     k = min(k, len(refs))
-    return np.argpartition(d, k - 1, axis=1)[:, :k]
+    out = np.empty((len(queries), k), np.int64)
+    for i in range(0, len(queries), block):
+        d = ((queries[i:i + block, None, :] - refs[None, :, :]) ** 2).sum(-1)
+        out[i:i + block] = np.argpartition(d, k - 1, axis=1)[:, :k]
+    return out
 
 
 class LKSession(QuerySession):
@@ -62,7 +65,6 @@ class LKSession(QuerySession):
         self._templates = np.zeros((n, p, p), np.float32)
         self._textured = np.zeros(n, bool)
         self._lost_frames = np.zeros(n, np.int64)
-        self._velocity = np.zeros((n, 2), np.float32)  # last tracked displacement per frame
         self.reseeded = 0
 
     def _lk(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,15 +96,7 @@ class LKSession(QuerySession):
             if ok.any():
                 s = cfg.template_size
                 ok[ok] = _ncc(_patches(self._prev, p0[ok], s), _patches(gray, p1[ok], s)) >= cfg.ncc_threshold
-            if cfg.coherence is not None and ok.sum() > 1:  # a point dragged off by an occluder moves unlike its neighbours
-                good = np.flatnonzero(ok)
-                motion = p1[good] - p0[good]
-                nb = _knn(p0[good], p0[good], cfg.neighbours + 1)
-                expected = np.median(motion[nb], axis=1)
-                deviation = np.linalg.norm(motion - expected, axis=1)
-                ok[good] = deviation <= cfg.coherence + 0.5 * np.linalg.norm(expected, axis=1)
             self.points[idx[ok]] = p1[ok]
-            self._velocity[idx[ok]] = p1[ok] - p0[ok]
             tracked[idx[ok]] = True
             lost_now = idx[~ok]
             if lost_now.size:  # remember how the point looked when last seen
@@ -114,7 +108,6 @@ class LKSession(QuerySession):
             self.points[lost] += self._lost_motion(prev_pts, lost, np.flatnonzero(tracked))
             self._lost_frames[lost] += 1
             back = self._reacquire(gray, lost)
-            self._velocity[back] = self.points[back] - prev_pts[back]
             tracked[back] = True
             self._lost_frames[back] = 0
             if cfg.reseed:
@@ -125,24 +118,11 @@ class LKSession(QuerySession):
         return self._output()
 
     def _lost_motion(self, prev_pts: np.ndarray, lost: np.ndarray, good: np.ndarray) -> np.ndarray:
-        """Displacement (L, 2) for lost points: the median motion of the nearest tracked points that move
-        like the lost point did (its own last velocity when none does), so a point on a moving object
-        follows the object, not the background next to it."""
-        own = self._velocity[lost]
+        """Displacement float32 (L, 2) for lost points: the median motion of their nearest tracked points."""
         if good.size == 0:
-            return own
-        motion = self.points[good] - prev_pts[good]
-        dist = ((prev_pts[lost][:, None] - prev_pts[good][None]) ** 2).sum(-1)
-        if self.cfg.coherence is not None:
-            tol = self.cfg.coherence + 0.5 * np.linalg.norm(own, axis=1, keepdims=True)
-            dist[np.linalg.norm(motion[None] - own[:, None], axis=-1) > tol] = np.inf
-        k = min(self.cfg.neighbours, good.size)
-        nb = np.argpartition(dist, k - 1, axis=1)[:, :k]
-        near = np.take_along_axis(dist, nb, axis=1)
-        m = np.where(np.isfinite(near)[..., None], motion[nb], np.nan)
-        with np.errstate(all="ignore"):
-            med = np.nanmedian(m, axis=1) if np.isfinite(near).any() else np.full_like(own, np.nan)
-        return np.where(np.isnan(med), own, med).astype(np.float32)
+            return np.zeros((len(lost), 2), np.float32)
+        nb = good[_knn(prev_pts[lost], prev_pts[good], self.cfg.neighbours)]
+        return np.median(self.points[nb] - prev_pts[nb], axis=1).astype(np.float32)
 
     def _reacquire(self, gray: np.ndarray, lost: np.ndarray) -> np.ndarray:
         """Indices of lost points whose last visible appearance is found again near their estimate."""
@@ -210,20 +190,19 @@ class LKSession(QuerySession):
 class LKTracker(StreamingTracker):
     """OpenCV pyramidal Lucas-Kanade point tracker (CPU, no weights).
 
-    win_size/max_level/max_iters/eps: cv2.calcOpticalFlowPyrLK settings; fb_threshold px round-trip
-    error; ncc_threshold patch similarity (template_size px patches) for keeping and re-acquiring
-    points; search_radius px re-acquisition search; neighbours used for motion of lost points and
-    for the re-seeding hull; reseed / reseed_after / min_distance control re-seeding.
+    win_size/max_level/max_iters/eps: cv2.calcOpticalFlowPyrLK settings; fb_threshold: px round-trip
+    error; ncc_threshold: patch similarity (template_size px patches) to stay visible frame to frame;
+    reacquire_threshold / search_radius px / min_texture (patch std): re-acquiring lost points;
+    neighbours: moves lost points and spans the re-seeding hull; reseed / reseed_after / min_distance
+    px: re-seeding (off by default: a re-seeded point is a new physical point).
     """
 
     name = "lk"
 
-    def __init__(self, win_size: int = 21, max_level: int = 3, max_iters: int = 30, eps: float = 0.01,
+    def __init__(self, win_size: int = 15, max_level: int = 3, max_iters: int = 30, eps: float = 0.01,
                  fb_threshold: float = 1.0, ncc_threshold: float = 0.7, reacquire_threshold: float = 0.9,
-                 template_size: int = 9,
-                 min_texture: float = 4.0, search_radius: int = 6, neighbours: int = 8,
-                 reseed: bool = False, reseed_after: int = 3, min_distance: float = 3.0,
-                 coherence: float | None = 2.0):
+                 template_size: int = 9, min_texture: float = 4.0, search_radius: int = 6, neighbours: int = 8,
+                 reseed: bool = False, reseed_after: int = 3, min_distance: float = 3.0):
         if win_size < 3 or win_size % 2 == 0:
             raise ValueError(f"win_size must be an odd number >= 3, got {win_size}")
         if template_size < 3 or template_size % 2 == 0:
@@ -238,7 +217,6 @@ class LKTracker(StreamingTracker):
         self.template_size, self.min_texture = int(template_size), float(min_texture)
         self.search_radius, self.neighbours = int(search_radius), int(neighbours)
         self.reseed, self.reseed_after, self.min_distance = bool(reseed), int(reseed_after), float(min_distance)
-        self.coherence = None if coherence is None else float(coherence)
 
     def start(self, frame: np.ndarray, queries: np.ndarray) -> LKSession:
         """First frame uint8 (H, W, 3), queries (N, 3) (t, x, y) -> a session with .step(frame)."""

@@ -1,0 +1,58 @@
+"""`visaflow demo --quick` end to end (the issue's "Done when"): a run folder with results.json, results.md, PNGs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from visaflow_cli.compose import EXPERIMENTS
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _visaflow(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).with_name("visaflow")
+    return subprocess.run([str(exe), *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.slow
+def test_demo_quick_writes_a_complete_run_folder(tmp_path):
+    out = tmp_path / "demo"
+    done = _visaflow("demo", "--quick", "--out", str(out))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "| Method | 1 | 2 | 3 | 4 | 5 | Avg. Len. |" in done.stdout  # the table is printed at the end
+
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["arms"]) == EXPERIMENTS["demo"]
+    for arm, metrics in results["arms"].items():
+        rates = metrics["success_rates"]
+        assert len(rates) == 5 and all(0.0 <= r <= 1.0 for r in rates), arm
+        assert all(a >= b for a, b in zip(rates, rates[1:])), arm  # i in a row implies i-1 in a row
+        assert metrics["avg_len"] == pytest.approx(sum(rates))  # Avg. Len. = sum_i P(len >= i)
+        assert metrics["sequences"] == results["eval"]["sequences"] == 2
+        assert metrics["ep_len"] == 12
+    fig5 = results["fig5"]["ViSA-Flow"]
+    assert fig5["steps"] > 0 and 0.0 <= fig5["within_2_frames"] <= 1.0
+
+    table = (out / "results.md").read_text()
+    assert "| Method | 1 | 2 | 3 | 4 | 5 | Avg. Len. |" in table
+    assert all(f"| {arm} |" in table for arm in EXPERIMENTS["demo"])
+    for png in ("success_rates.png", "training_curves.png", "fig5_visa-flow.png"):
+        assert (out / png).read_bytes()[:8] == PNG, png
+    video = out / results["videos"]["ViSA-Flow"][0]["video"]
+    assert video.suffix == ".mp4" and video.stat().st_size > 1000
+    for name in ("config.toml", "config.json", "versions.json", "run.log"):
+        assert (out / name).is_file()
+    for model in ("pretrain-full", "finetune-visa-flow", "finetune-wo-pre", "finetune-no-flow-gr-1-style"):
+        assert (out / "train" / model / "model.safetensors").is_file()
+        assert (out / "train" / model / "metrics.jsonl").is_file()
+
+    again = _visaflow("demo", "--quick", "--out", str(out))  # resumable: every finished stage is skipped
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert json.loads((out / "results.json").read_text())["arms"] == results["arms"]
+    log = (out / "run.log").read_text()
+    assert "stage finetune-visa-flow already finished" in log and "stage eval-wo-pre already finished" in log
