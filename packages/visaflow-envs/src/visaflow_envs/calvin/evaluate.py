@@ -80,12 +80,14 @@ class SequenceRunner:
     """Runs sequences one at a time in one process (one per Ray worker); envs are built lazily.
 
     With render=False the policy gets observations without images (fast, for state-based experts);
-    sequences that record a video always run on a rendering env.
+    sequences that record a video always run on a rendering env. reuse_env=False builds a fresh env per
+    sequence: pybullet keeps solver state across resets, so a reused env can shift a rollout by a step or two.
     """
 
-    def __init__(self, env_factory: EnvFactory, policy_factory: PolicyFactory, ep_len: int, render: bool, out_dir: str | None):
+    def __init__(self, env_factory: EnvFactory, policy_factory: PolicyFactory, ep_len: int, render: bool,
+                 out_dir: str | None, reuse_env: bool = False):
         self.env_factory, self.policy_factory = env_factory, policy_factory
-        self.ep_len, self.render = ep_len, render
+        self.ep_len, self.render, self.reuse_env = ep_len, render, reuse_env
         self.out_dir = None if out_dir is None else Path(out_dir)
         self._envs: dict[bool, Any] = {}
 
@@ -98,7 +100,8 @@ class SequenceRunner:
         """One sequence -> {"index", "initial_state", "tasks", "completed", "subtasks": [...], "video"}."""
         from visaflow_core.video import VideoWriter
 
-        env = self._env(self.render or video)
+        rendering = self.render or video
+        env = self._env(rendering)
         proto = protocol_for(env)
         obs, _ = proto.reset(state, seed)
         policy = self.policy_factory(env, seed)
@@ -134,6 +137,8 @@ class SequenceRunner:
         finally:
             if writer is not None:
                 writer.close()
+            if not self.reuse_env:
+                self._envs.pop(rendering).close()
         completed = sum(r["success"] for r in subtasks)
         return {
             "index": index, "initial_state": dict(state), "tasks": list(tasks), "completed": int(completed),
@@ -215,6 +220,7 @@ def evaluate_multistep(
     ep_len: int = EP_LEN,
     render: bool = True,
     label: str = "policy",
+    reuse_env: bool = False,
 ) -> dict:
     """Run CALVIN's multistep protocol -> {"success_rates": [s1..s5], "avg_len", "ci95", "sequences", "per_task", ...}.
 
@@ -222,6 +228,8 @@ def evaluate_multistep(
     policy_factory(env, seed) builds a fresh policy per sequence (cache heavy weights inside it).
     `sequences`: a count (seeded CALVIN sampling) or explicit (initial state, tasks) pairs.
     workers > 1 spreads sequences over Ray actors on this machine (ray.init is called if needed).
+    reuse_env=True keeps one env per worker (saves ~1 s a sequence; results then depend slightly on the
+    order a worker ran its sequences in).
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -234,7 +242,7 @@ def evaluate_multistep(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     jobs = [(i, state, tasks, seed * SEED_STRIDE + i, i < videos) for i, (state, tasks) in enumerate(pairs)]
-    runner_args = (env_factory, policy_factory, ep_len, render, None if out is None else str(out))
+    runner_args = (env_factory, policy_factory, ep_len, render, None if out is None else str(out), reuse_env)
     with _progress_bar(len(jobs), progress) as bar:
         if workers == 1:
             per_sequence = _run_local(runner_args, jobs, bar)
@@ -247,7 +255,7 @@ def evaluate_multistep(
             counts["attempts"] += 1
             counts["success"] += int(sub["success"])
     results = metrics.summarize([r["completed"] for r in per_sequence], per_task)
-    results.update(seed=seed, ep_len=ep_len, workers=workers, label=label, sequence_results=per_sequence)
+    results.update(seed=seed, ep_len=ep_len, workers=workers, reuse_env=reuse_env, label=label, sequence_results=per_sequence)
     if out is not None:
         write_outputs(results, out, label)
     return results
