@@ -1,7 +1,7 @@
 """eval: CALVIN multistep evaluation sequences/s, 1 worker vs 2 Ray workers (target >= 1.7x).
 
 `visaflow_envs.calvin.evaluate.evaluate_multistep` on the playtable (scene D) with the scripted expert,
-state-based (render=False, as `visaflow eval --policy expert` runs it), 10 seeded CALVIN sequences of 5
+state-based (render=False, as `visaflow eval --policy expert` runs it), 20 seeded CALVIN sequences of 5
 subtasks, CALVIN's EP_LEN 360, no videos. Baseline: workers=1 (in process, what `--workers 1` does, so
 no Ray overhead at all). Candidate: workers=2, two Ray actors on a local Ray cluster started before the
 clock, with its two worker processes started by a trivial task (cluster and worker-process start-up are
@@ -37,7 +37,7 @@ def run(quick: bool = False) -> dict:
     import ray
     from visaflow_envs.calvin.evaluate import evaluate_multistep
 
-    sequences, ep_len = (2, 5) if quick else (10, 360)
+    sequences, ep_len = (2, 5) if quick else (20, 360)
     common = {"sequences": sequences, "seed": 0, "videos": 0, "progress": False, "ep_len": ep_len, "render": False}
     os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")  # workers share this interpreter's environment
     with threads(1):

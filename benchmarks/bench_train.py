@@ -50,7 +50,7 @@ def _samples_per_s(store, out, bf16: bool, steps: int) -> float:
 def run(quick: bool = False) -> dict:
     from visaflow_encode.encoders import bf16_supported
 
-    clips, length, steps, repeats = (2, 16, 10, 1) if quick else (16, 64, 45, 2)
+    clips, length, steps, repeats = (2, 16, 10, 1) if quick else (16, 64, 30, 2)
     store = _store(SCRATCH / f"train-store-{clips}x{length}", clips, length)
     best = {False: 0.0, True: 0.0}
     with threads(2):

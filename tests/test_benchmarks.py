@@ -34,8 +34,8 @@ def test_every_benchmark_file_is_listed_and_importable(harness):
 
 
 def test_mask_benchmark_runs_quick_and_writes_json(harness, tmp_path, capsys):
-    out = tmp_path / "bench.json"
-    assert harness.main(["--only", "mask", "--quick", "--json", str(out)]) == 0
+    out, md = tmp_path / "bench.json", tmp_path / "bench.md"
+    assert harness.main(["--only", "mask", "--quick", "--json", str(out), "--markdown", str(md)]) == 0
     printed = capsys.readouterr().out
     assert printed.splitlines()[0].split() == ["name", "baseline", "candidate", "unit", "ratio", "target", "met"]
     data = json.loads(out.read_text())
@@ -45,6 +45,9 @@ def test_mask_benchmark_runs_quick_and_writes_json(harness, tmp_path, capsys):
     assert row["details"]["identical_output"] is True
     assert row["ratio"] == pytest.approx(row["baseline_value"] / row["candidate_value"])
     assert isinstance(row["met"], bool) and row["unit"] == "ms"
+    table = md.read_text()
+    assert "| name | baseline | candidate | unit | ratio | target | met |" in table
+    assert f"| mask | naive: {harness.fmt(row['baseline_value'])} |" in table and "- **mask**" in table
 
 
 def test_unknown_benchmark_name_is_rejected(harness, capsys):

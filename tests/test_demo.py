@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-
 from visaflow_cli.compose import EXPERIMENTS
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -16,7 +16,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 def _visaflow(*args: str, timeout: int = 600) -> subprocess.CompletedProcess:
     exe = Path(sys.executable).with_name("visaflow")
-    return subprocess.run([str(exe), *args], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([str(exe), *args], check=False, capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.mark.slow
@@ -31,7 +31,7 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     for arm, metrics in results["arms"].items():
         rates = metrics["success_rates"]
         assert len(rates) == 5 and all(0.0 <= r <= 1.0 for r in rates), arm
-        assert all(a >= b for a, b in zip(rates, rates[1:])), arm  # i in a row implies i-1 in a row
+        assert all(a >= b for a, b in itertools.pairwise(rates)), arm  # i in a row implies i-1 in a row
         assert metrics["avg_len"] == pytest.approx(sum(rates))  # Avg. Len. = sum_i P(len >= i)
         assert metrics["sequences"] == results["eval"]["sequences"] == 2
         assert metrics["ep_len"] == 12

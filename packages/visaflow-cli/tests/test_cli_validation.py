@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 from click.testing import CliRunner
-
 from visaflow_cli.compose import SetupError, validate
 from visaflow_cli.config import resolve
 from visaflow_cli.main import cli

@@ -21,10 +21,9 @@ import logging
 import os
 import re
 import shutil
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
-
-import numpy as np
+from typing import Any
 
 log = logging.getLogger("visaflow")
 
@@ -317,10 +316,10 @@ class Experiment:
         key = json.loads(json.dumps(key, default=str))
         if folder is not None:
             marker = folder / ".stage-key.json"
-            if folder.exists() and (not marker.exists() or json.loads(marker.read_text()) != key):
-                if self.run.done(name) is not None or marker.exists():
-                    log.info("%s: inputs changed, clearing %s", name, folder)
-                    shutil.rmtree(folder)
+            stale = folder.exists() and (not marker.exists() or json.loads(marker.read_text()) != key)
+            if stale and (self.run.done(name) is not None or marker.exists()):
+                log.info("%s: inputs changed, clearing %s", name, folder)
+                shutil.rmtree(folder)
 
             def wrapped():
                 folder.mkdir(parents=True, exist_ok=True)
@@ -481,5 +480,18 @@ class Experiment:
         return self._stage(f"eval-{slug(arm)}", out, key, fn)
 
     def run_all(self) -> dict[str, dict[str, Any]]:
-        """Every arm through evaluation -> {arm: metrics}."""
-        return {arm: self.evaluate(arm) for arm in self.arms}
+        """Every arm through evaluation -> {arm: metrics}; with eval.workers > 1 one local Ray serves every arm."""
+        workers = int(self.config["eval"]["workers"])
+        started = False
+        if workers > 1 and any(self.run.done(f"eval-{slug(arm)}") is None for arm in self.arms):
+            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+            import ray
+
+            if not ray.is_initialized():
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+                started = True
+        try:
+            return {arm: self.evaluate(arm) for arm in self.arms}
+        finally:
+            if started:
+                ray.shutdown()

@@ -54,9 +54,9 @@ DEFAULTS: dict[str, Any] = {
 #: `visaflow demo`: everything generated here, sized for <= 30 minutes on a 2-core CPU (see the README).
 DEMO: dict[str, Any] = {
     "demo": {
-        "videos": 120, "video_size": 200, "video_frames": [24, 32],
-        "scenes": ["A", "B", "C"], "per_task": 1, "tasks": None, "noise": 0.05, "record_workers": 2,
-        "mae": {"epochs": 4, "batch_size": 64, "max_frames": 4000, "lr": 1.5e-3,
+        "videos": 100, "video_size": 200, "video_frames": [24, 32],
+        "scenes": ["A", "B", "C"], "per_task": 1, "tasks": None, "noise": 0.05, "record_workers": 3,
+        "mae": {"epochs": 4, "batch_size": 64, "max_frames": 3000, "lr": 1.5e-3,
                 "config": {"image_size": 96, "hidden_size": 128, "num_hidden_layers": 3, "num_attention_heads": 4,
                            "intermediate_size": 512}},
     },
@@ -64,7 +64,7 @@ DEMO: dict[str, Any] = {
     "flow": {"points": 128},
     "pretrain": {"steps": 400, "batch_size": 32},
     "finetune": {"steps": 800, "batch_size": 32},
-    "eval": {"sequences": 8, "workers": 2, "videos": 1, "ep_len": 360},
+    "eval": {"sequences": 6, "workers": 2, "videos": 1, "ep_len": 360},
 }
 
 #: `visaflow demo --quick`: the same path at toy size (< 5 minutes on 2 cores; run by the tests).

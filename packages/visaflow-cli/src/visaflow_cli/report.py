@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
-
 from visaflow_encode.pipeline import StreamingFlow
 
 
@@ -31,14 +31,13 @@ class OverlayFlow(StreamingFlow):
 def draw_overlay(frame: np.ndarray, points: np.ndarray, visible: np.ndarray, radius: float) -> np.ndarray:
     """frame uint8 (H, W, 3), points (N, 2), visible (N,) -> uint8 (H, W, 3): Eq. 1 mask tinted, points dotted."""
     import cv2
-
     from visaflow_encode.mask import amplification_mask
 
     mask = amplification_mask(points[None], visible[None], frame.shape[:2], radius)[0][..., None]
     tint = np.array([255, 120, 0], np.float32)
     out = (frame.astype(np.float32) * (1 - 0.45 * mask) + 0.45 * mask * tint).astype(np.uint8)
     for (x, y), v in zip(points, visible):
-        cv2.circle(out, (int(round(x)), int(round(y))), 1, (0, 255, 0) if v else (255, 0, 0), -1)
+        cv2.circle(out, (round(float(x)), round(float(y))), 1, (0, 255, 0) if v else (255, 0, 0), -1)
     return out
 
 
@@ -98,7 +97,6 @@ def fig5(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clips: Sequ
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
     import torch
-
     from visaflow_core.featurestore import FeatureStore
     from visaflow_policy.modeling import VisaFlowPolicy, pool_obs_targets
 
@@ -196,8 +194,9 @@ def write_results(root: str | os.PathLike, experiment: str, rows: dict[str, dict
     tmp.write_text(json.dumps(payload, indent=2, default=_default))
     tmp.replace(root / "results.json")
     ev = config["eval"]
-    lines = [f"# {experiment}", "", table, f"CALVIN multistep protocol on {ev['env']} scene {ev['scene']}: "
-             f"{ev['sequences']} sequences of 5 subtasks, EP_LEN {ev['ep_len']}, seed {config['seed']}.", ""]
+    protocol = (f"CALVIN multistep protocol on {ev['env']} scene {ev['scene']}: {ev['sequences']} sequences of "
+                f"5 subtasks, EP_LEN {ev['ep_len']}, seed {config['seed']}.")
+    lines = [f"# {experiment}", "", table, protocol, ""]
     for arm, m in rows.items():
         lo, hi = m["ci95"]["avg_len"]
         lines.append(f"- {arm}: Avg. Len. {m['avg_len']:.2f} (95% CI {lo:.2f}-{hi:.2f})")

@@ -15,9 +15,10 @@ import logging
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from visaflow_cli.config import to_toml
 
@@ -29,9 +30,9 @@ log = logging.getLogger("visaflow")
 
 def git_revision() -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+        out = subprocess.run(["git", "rev-parse", "HEAD"], check=False, capture_output=True, text=True, timeout=5,
                              cwd=Path(__file__).parent)
-        dirty = subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True, timeout=5,
+        dirty = subprocess.run(["git", "status", "--porcelain"], check=False, capture_output=True, text=True, timeout=5,
                                cwd=Path(__file__).parent).stdout.strip()
     except (OSError, subprocess.TimeoutExpired):
         return None

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -100,53 +101,50 @@ def _setup(fn):
     return wrapper
 
 
-def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: list[str] = ()) -> None:
+def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: Sequence[str] = ()) -> None:
     """Training curves, Fig. 5, overlay rollouts, results.json/md, and the table on stdout."""
-    import functools as ft
-
     from visaflow_cli.compose import make_env, robot_roots, slug
     from visaflow_cli.report import fig5, overlay_rollouts, training_curves, write_results
 
-    run, config = exp.run, exp.config
-    train_dirs = {p.name: p for p in sorted(run.path("train").glob("*")) if p.is_dir()}
-    training_curves(train_dirs, run.path("training_curves.png"))
+    run, config, rep, ev = exp.run, exp.config, exp.config.get("report", {}), exp.config["eval"]
+    training_curves({p.name: p for p in sorted(run.path("train").glob("*")) if p.is_dir()},
+                    run.path("training_curves.png"))
     extra: dict[str, Any] = {"fig5": {}, "videos": {}}
-    rep = config.get("report", {})
     first = next(iter(exp.arms))
     if robot_roots(config):
         clips, _ = exp._clips("robot")
         bank = [c for _, c in zip(range(int(rep.get("fig5_clips", 4))), clips)]
-        arm = first
-        extra["fig5"][arm] = exp.run.stage(
-            f"fig5-{slug(arm)}",
-            lambda: fig5(run.path("train", f"finetune-{slug(arm)}"), run.path("features", f"robot-{exp.arms[arm]['variant']}"),
-                         bank, exp.language, run.path(f"fig5_{slug(arm)}.png"), rows=int(rep.get("fig5_rows", 4))),
-            key=run.done(f"finetune-{slug(arm)}")["key"])
-    ev = config["eval"]
-    for arm in list(exp.arms)[: int(rep.get("overlay_arms", 1))]:
-        if int(ev["videos"]) < 1:
-            break
-        extra["videos"][arm] = run.stage(
-            f"overlay-{slug(arm)}",
-            lambda: {"videos": overlay_rollouts(ft.partial(make_env, ev["env"], ev["scene"]),
-                                                exp.agent_factory(arm, overlay=True), int(ev["videos"]),
-                                                int(config["seed"]), int(ev["ep_len"]), run.root, slug(arm))},
-            key=run.done(f"eval-{slug(arm)}")["key"])["videos"]
+        name = slug(first)
+
+        def retrieval():
+            return fig5(run.path("train", f"finetune-{name}"), run.path("features", f"robot-{exp.arms[first]['variant']}"),
+                        bank, exp.language, run.path(f"fig5_{name}.png"), rows=int(rep.get("fig5_rows", 4)))
+
+        extra["fig5"][first] = run.stage(f"fig5-{name}", retrieval, key=run.done(f"finetune-{name}")["key"])
+    env_factory = functools.partial(make_env, ev["env"], ev["scene"])
+    for arm in list(exp.arms)[: int(rep.get("overlay_arms", 1))] if int(ev["videos"]) > 0 else []:
+        def rollouts(arm=arm):
+            return {"videos": overlay_rollouts(env_factory, exp.agent_factory(arm, overlay=True), int(ev["videos"]),
+                                               int(config["seed"]), int(ev["ep_len"]), run.root, slug(arm))}
+
+        extra["videos"][arm] = run.stage(f"overlay-{slug(arm)}", rollouts,
+                                         key=run.done(f"eval-{slug(arm)}")["key"])["videos"]
     extra["stage_seconds"] = {p.stem: json.loads(p.read_text()).get("seconds")
                               for p in sorted(run.path("stages").glob("*.json"))}
     extra["wall_s"] = round(time.time() - started, 1)
-    arm_notes = [f"- {arm}: flow variant `{spec['variant']}`, "
-                 + ("stage 1 on human video then " if spec.get("pretrain") or spec.get("init") else "no stage 1, ")
-                 + "stage 2 on robot demos" + (f" (first-K-per-task rule of {spec['percent']:g}%)" if spec.get("percent") else "")
-                 for arm, spec in exp.arms.items()]
-    table = write_results(run.root, experiment, rows, config, extra, notes=["Arms:"] + arm_notes + [""] + list(notes))
+    arm_notes = []
+    for arm, spec in exp.arms.items():
+        stage1 = "stage 1 on human video, then " if spec.get("pretrain") or spec.get("init") else "no stage 1, "
+        share = f" (first-K-per-task rule of {spec['percent']:g}%)" if spec.get("percent") else ""
+        arm_notes.append(f"- {arm}: flow variant `{spec['variant']}`, {stage1}stage 2 on robot demos{share}")
+    table = write_results(run.root, experiment, rows, config, extra, notes=["Arms:", *arm_notes, "", *notes])
     click.echo("")
     click.echo(table, nl=False)
     click.echo(f"\n{experiment}: {extra['wall_s'] / 60:.1f} min; run folder {run.root} (results.md, results.json, "
                f"success_rates.png, training_curves.png, fig5_*.png, videos/)")
 
 
-def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=None, notes: list[str] = ()) -> None:
+def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=None, notes: Sequence[str] = ()) -> None:
     from visaflow_cli.compose import Experiment, validate
     from visaflow_cli.runs import Run
 
@@ -322,7 +320,6 @@ def demo_cmd(quick: bool, **kwargs) -> None:
 
     def mae():
         import numpy as np
-
         from visaflow_encode.pretrain_mae import load_frames, pretrain_mae
 
         m = d["mae"]
@@ -331,7 +328,7 @@ def demo_cmd(quick: bool, **kwargs) -> None:
         frames = np.concatenate([load_frames(r, max_frames=cap // len(roots), seed=seed) for r in roots])
         pretrain_mae(frames, out / "mae", m.get("config", {}), epochs=int(m["epochs"]), batch_size=int(m["batch_size"]),
                      lr=float(m.get("lr", 1e-3)), seed=seed, log=click.echo)
-        return {"frames": int(len(frames))}
+        return {"frames": len(frames)}
 
     run.stage("demo-videos", videos, key={k: d[k] for k in ("videos", "video_size", "video_frames")} | {"seed": seed})
     run.stage("demo-robot", robot, key={k: d.get(k) for k in ("scenes", "per_task", "tasks", "noise")} | {"seed": seed})
@@ -341,9 +338,10 @@ def demo_cmd(quick: bool, **kwargs) -> None:
     plugins.update(validate(config, [a["variant"] for a in arms.values()], evaluate=False))
     exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
     rows = exp.run_all()
-    notes = [f"Demo data: {d['videos']} generated hand videos; {d['per_task']} expert demo(s) per task and scene "
-             f"({', '.join(d['scenes'])}; tasks: {'all 34' if not d.get('tasks') else ', '.join(d['tasks'])}), "
-             f"10% rule applied (first 52 per task, i.e. all of them at this size); MAE pre-trained here."]
+    tasks = ", ".join(d["tasks"]) if d.get("tasks") else "all 34"
+    notes = [(f"Demo data: {d['videos']} generated hand videos; {d['per_task']} expert demo(s) per task and scene "
+              f"({', '.join(d['scenes'])}; tasks: {tasks}); the 10% rule (first 52 per task) keeps all of them at "
+              "this size; the MAE encoder is pre-trained here on both domains' frames.")]
     finish(exp, "demo-quick" if quick else "demo", rows, started, notes)
 
 

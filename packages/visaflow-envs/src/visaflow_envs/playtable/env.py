@@ -116,7 +116,7 @@ class PlaytableEnv:
                        restitution=0.0)
             self.blocks[name] = uid
         orn = p.getQuaternionFromEuler((0, 0, math.pi / 2))
-        self.robot = self._call(p.loadURDF, f"{data_path}/franka_panda/panda.urdf", basePosition=S.ROBOT_BASE,
+        self.robot = self._call(p.loadURDF, self._lite_panda_urdf(data_path), basePosition=S.ROBOT_BASE,
                                 baseOrientation=orn, useFixedBase=True)
         for j in FINGER_JOINTS:
             self._call(p.changeDynamics, self.robot, j, lateralFriction=2.0, spinningFriction=0.01)
@@ -129,6 +129,19 @@ class PlaytableEnv:
                            self.slider: "slider", self.button: "button", self.switch: "switch", self.robot: "robot"}
         self.body_names.update({uid: name for name, uid in self.blocks.items()})
         self._seg_lut = self._segmentation_lut()
+
+    def _lite_panda_urdf(self, data_path: str) -> str:
+        """pybullet_data's Panda with its collision meshes (~3.5k triangles) also used as visuals.
+
+        The visual meshes have ~100k triangles and TinyRenderer's cost is dominated by them; physics
+        and segmentation are unchanged (physics always used the collision meshes).
+        """
+        root = f"{data_path}/franka_panda"
+        with open(f"{root}/panda.urdf") as f:
+            text = f.read()
+        text = text.replace("package://meshes/visual/", f"{root}/meshes/collision/")
+        text = text.replace("package://meshes/", f"{root}/meshes/")
+        return S.write_urdf(self._tmp, "panda_lite", text)
 
     def _texture_desk(self) -> None:
         """Put the scene's procedural wood texture on the desk and the drawer."""

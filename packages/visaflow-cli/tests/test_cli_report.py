@@ -1,0 +1,57 @@
+"""Reports: results.json / results.md / success plot from metrics, training curves, the flow overlay."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from visaflow_cli.compose import missing_paths
+from visaflow_cli.config import resolve
+from visaflow_cli.report import draw_overlay, training_curves, write_results
+from visaflow_envs.calvin.metrics import summarize
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def test_write_results_has_the_papers_table(tmp_path):
+    rows = {"ViSA-Flow": summarize([5, 3, 1, 0]), "w/o pre": summarize([1, 0, 0, 0])}
+    config = resolve(overrides=["eval.sequences=4"])
+    table = write_results(tmp_path, "ablate", rows, config, {"wall_s": 1.0}, notes=["a note"])
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["arms"]["ViSA-Flow"]["success_rates"] == [0.75, 0.5, 0.5, 0.25, 0.25]
+    assert data["arms"]["ViSA-Flow"]["avg_len"] == 2.25 and data["experiment"] == "ablate"
+    md = (tmp_path / "results.md").read_text()
+    assert table in md and "| ViSA-Flow | 75.0% | 50.0% | 50.0% | 25.0% | 25.0% | 2.25 |" in md
+    assert "4 sequences of 5 subtasks, EP_LEN 360" in md and "a note" in md
+    assert (tmp_path / "success_rates.png").read_bytes()[:8] == PNG
+
+
+def test_training_curves_from_metrics_jsonl(tmp_path):
+    for name, scale in (("pretrain-full", 1.0), ("finetune-visa-flow", 2.0)):
+        folder = tmp_path / name
+        folder.mkdir()
+        lines = [json.dumps({"step": s, "loss": scale / s}) for s in range(1, 11)]
+        (folder / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    (tmp_path / "empty").mkdir()  # a folder without metrics is skipped
+    training_curves({p.name: p for p in tmp_path.iterdir()}, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").read_bytes()[:8] == PNG
+
+
+def test_overlay_tints_the_mask_and_marks_lost_points():
+    frame = np.full((40, 50, 3), 100, np.uint8)
+    points = np.array([[10.0, 10.0], [30.0, 20.0]], np.float32)
+    out = draw_overlay(frame, points, np.array([True, False]), radius=4.0)
+    assert out.shape == frame.shape and out.dtype == np.uint8
+    assert tuple(out[10, 10]) == (0, 255, 0)  # a visible point
+    assert tuple(out[20, 30]) == (255, 0, 0)  # a lost point is drawn but lights no mask
+    assert out[10, 13, 0] > 100 and out[10, 13, 2] < 100  # orange tint inside the radius of the visible point
+    assert tuple(out[20, 34]) == (100, 100, 100)
+
+
+def test_missing_paths_tells_paths_from_hub_ids(tmp_path):
+    (tmp_path / "w.pth").write_bytes(b"")
+    options = {"weights": "facebook/cotracker3", "checkpoint": str(tmp_path / "w.pth"),
+               "config": str(tmp_path / "none.py"), "text_encoder": "./bert", "mode": "offline"}
+    assert missing_paths(options) == [("config", str(tmp_path / "none.py")), ("text_encoder", "./bert")]
+    assert missing_paths({"weights": "random"}) == []
