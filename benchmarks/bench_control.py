@@ -5,7 +5,9 @@ segmentation and rgb_gripper 84x84, pybullet TinyRenderer) + `agent.step(obs, in
 `visaflow` agent: StreamingFlow with sim grounding, 256 lk points, Eq. 1 + 2, the SMALL_CONFIG MAE, then
 the `tiny` policy transformer). The policy is untrained (latency does not depend on its weights) and its
 actions drive the env. Reported: the median step over 60 steps after 5 warm-up steps, and the breakdown
-(render timed by extra render calls at the same state, featurizer by a timing wrapper around it).
+(render timed by extra render calls at the same state, featurizer by a timing wrapper around it), with
+1 torch/OpenCV thread (the setting to use on 2 shared cores: see benchmarks/README.md), and the median
+of 20 steps with 2 threads for comparison.
 """
 
 from __future__ import annotations
@@ -50,53 +52,60 @@ def _agent(env, language):
     return VisaFlowAgent(run_dir, featurizer, language=language, entity_names=env.entity_names), featurizer
 
 
-def run(quick: bool = False) -> dict:
+def _loop(warmup: int, steps: int) -> dict:
+    """Median milliseconds of each part of a closed-loop step over `steps` steps after `warmup` steps."""
     from visaflow_envs.playtable import PlaytableEnv, SimulationError
 
-    warmup, steps = (1, 3) if quick else (5, 60)
-    with threads(2):
-        env = PlaytableEnv(scene="D", seed=0)
-        try:
-            agent, featurizer = _agent(env, language())
-            obs, _ = env.reset(seed=0)
-            action = agent.step(obs, INSTRUCTION)  # grounds on the first frame
-            env_s, agent_s, render_s, resets = [], [], [], 0
-            for i in range(warmup + steps):
-                t0 = time.perf_counter()
-                try:
-                    obs, *_ = env.step(action)
-                except SimulationError:  # an untrained policy may push the arm into a bad state: start over
-                    obs, _ = env.reset(seed=i)
-                    agent.reset()
-                    resets += 1
-                t1 = time.perf_counter()
-                action = agent.step(obs, INSTRUCTION)
-                t2 = time.perf_counter()
-                env.render_static()
-                env.render_gripper()
-                t3 = time.perf_counter()
-                if i >= warmup:
-                    env_s.append(t1 - t0)
-                    agent_s.append(t2 - t1)
-                    render_s.append(t3 - t2)
-        finally:
-            env.close()
+    env = PlaytableEnv(scene="D", seed=0)
+    try:
+        agent, featurizer = _agent(env, language())
+        obs, _ = env.reset(seed=0)
+        action = agent.step(obs, INSTRUCTION)  # grounds on the first frame
+        env_s, agent_s, render_s, resets = [], [], [], 0
+        for i in range(warmup + steps):
+            t0 = time.perf_counter()
+            try:
+                obs, *_ = env.step(action)
+            except SimulationError:  # an untrained policy may push the arm into a bad state: start over
+                obs, _ = env.reset(seed=i)
+                agent.reset()
+                resets += 1
+            t1 = time.perf_counter()
+            action = agent.step(obs, INSTRUCTION)
+            t2 = time.perf_counter()
+            env.render_static()
+            env.render_gripper()
+            t3 = time.perf_counter()
+            if i >= warmup:
+                env_s.append(t1 - t0)
+                agent_s.append(t2 - t1)
+                render_s.append(t3 - t2)
+    finally:
+        env.close()
     flow_s = featurizer.seconds[-steps:]
     total = np.array(env_s) + np.array(agent_s)
     med = lambda xs: float(np.median(xs)) * 1e3
-    step_ms = med(total)
-    breakdown = {"env_step_ms": med(env_s), "render_both_cameras_ms": med(render_s),
-                 "physics_ik_ms": med(env_s) - med(render_s), "agent_step_ms": med(agent_s),
-                 "streaming_flow_ms": med(flow_s), "policy_forward_ms": med(agent_s) - med(flow_s),
-                 "p90_step_ms": float(np.percentile(total, 90)) * 1e3, "resets": resets}
+    return {"step_ms": med(total), "env_step_ms": med(env_s), "render_both_cameras_ms": med(render_s),
+            "physics_ik_ms": med(env_s) - med(render_s), "agent_step_ms": med(agent_s),
+            "streaming_flow_ms": med(flow_s), "policy_forward_ms": med(agent_s) - med(flow_s),
+            "p90_step_ms": float(np.percentile(total, 90)) * 1e3, "resets": resets}
+
+
+def run(quick: bool = False) -> dict:
+    warmup, steps = (1, 3) if quick else (5, 60)
+    with threads(1):
+        b = _loop(warmup, steps)
+    with threads(2):
+        two = _loop(warmup, steps // 3)
     return {
         "what": f"closed-loop step latency, median of {steps} steps",
         "baseline": "30 Hz budget", "baseline_value": BUDGET_MS,
-        "candidate": "step", "candidate_value": step_ms,
-        "unit": "ms", "ratio": step_ms / BUDGET_MS, "target": "<= 1 (33.3 ms)", "met": step_ms <= BUDGET_MS,
-        "details": breakdown,
-        "notes": (f"render both cameras {breakdown['render_both_cameras_ms']:.1f} ms + physics/IK "
-                  f"{breakdown['physics_ik_ms']:.1f} ms + streaming flow {breakdown['streaming_flow_ms']:.1f} ms + "
-                  f"policy {breakdown['policy_forward_ms']:.1f} ms (+ agent glue); p90 {breakdown['p90_step_ms']:.1f} ms; "
-                  f"2 threads; {load_text()}"),
+        "candidate": "step", "candidate_value": b["step_ms"],
+        "unit": "ms", "ratio": b["step_ms"] / BUDGET_MS, "target": "<= 1 (33.3 ms)", "met": b["step_ms"] <= BUDGET_MS,
+        "details": {"threads_1": b, "threads_2": two},
+        "notes": (f"1 torch thread: render both cameras {b['render_both_cameras_ms']:.1f} ms + physics/IK "
+                  f"{b['physics_ik_ms']:.1f} ms + streaming flow {b['streaming_flow_ms']:.1f} ms + policy and agent "
+                  f"{b['policy_forward_ms']:.1f} ms; p90 {b['p90_step_ms']:.1f} ms; with 2 torch threads the median step "
+                  f"is {two['step_ms']:.0f} ms (flow {two['streaming_flow_ms']:.0f}, policy {two['policy_forward_ms']:.0f}); "
+                  f"{load_text()}"),
     }

@@ -39,20 +39,42 @@ def _steps_per_s(render: bool, steps: int) -> float:
         env.close()
 
 
+def _camera_ms(calls: int) -> tuple[float, float]:
+    """Median ms of render_static() (rgb + segmentation) and of render_gripper() at a reset state."""
+    import numpy as np
+    from visaflow_envs.playtable import PlaytableEnv
+
+    env = PlaytableEnv(scene="D", seed=0)
+    try:
+        env.reset(seed=0)
+        times: dict[str, list[float]] = {"static": [], "gripper": []}
+        for _ in range(calls):
+            for name, fn in (("static", env.render_static), ("gripper", env.render_gripper)):
+                start = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - start)
+        return float(np.median(times["static"])) * 1e3, float(np.median(times["gripper"])) * 1e3
+    finally:
+        env.close()
+
+
 def run(quick: bool = False) -> dict:
     steps = 5 if quick else 150
     cores = {min(os.sched_getaffinity(0))} if hasattr(os, "sched_getaffinity") else None
     with threads(1, cores):
         rendered = _steps_per_s(True, steps)
         physics = _steps_per_s(False, steps)
+        static_ms, gripper_ms = _camera_ms(3 if quick else 30)
     render_ms = 1e3 / rendered - 1e3 / physics
     return {
         "what": f"playtable steps/s, both cameras, {steps} expert steps",
         "baseline": "real time", "baseline_value": 30.0,
         "candidate": "playtable", "candidate_value": rendered,
         "unit": "steps/s", "ratio": rendered / 30.0, "target": ">= 2x", "met": rendered / 30.0 >= 2,
-        "details": {"steps_per_s_rendered": rendered, "steps_per_s_no_render": physics, "render_ms_per_step": render_ms},
+        "details": {"steps_per_s_rendered": rendered, "steps_per_s_no_render": physics, "render_ms_per_step": render_ms,
+                    "render_static_ms": static_ms, "render_gripper_ms": gripper_ms},
         "notes": (f"{1e3 / rendered:.1f} ms/step = physics+IK {1e3 / physics:.1f} ms ({physics:.0f} steps/s without "
-                  f"cameras) + rendering both cameras {render_ms:.1f} ms; pinned to core {sorted(cores or [])}, 1 thread; "
+                  f"cameras) + rendering both cameras {render_ms:.1f} ms (rgb_static + segmentation {static_ms:.1f} ms, "
+                  f"rgb_gripper {gripper_ms:.1f} ms, timed alone); pinned to core {sorted(cores or [])}, 1 thread; "
                   f"{load_text()}"),
     }

@@ -5,7 +5,7 @@ drawer). Candidate: the whole `FlowPipeline` call (sim grounding + segmentation 
 lk tracking, Eq. 1 mask, Eq. 2 modulation, encoding). Baseline: `encoder.encode(frames)` on the raw frames.
 Both sides alternate, best of 3. Encoder: the embedded CPU default, pretrain-mae's SMALL_CONFIG ViT-MAE
 (128 px, 65 tokens x 192, random weights: same cost as trained ones); the ViT-B/16 architecture of the
-`mae` plugin's default checkpoint is measured too and reported in the notes. 2 threads.
+`mae` plugin's default checkpoint is measured too and reported in the notes. 1 torch thread.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def run(quick: bool = False) -> dict:
     clip = Clip("bench", data["rgb_static"], INSTRUCTION, "robot", "open_drawer",
                 EntitySegmentation(data["seg_static"], data["entity_names"]))
     repeats = 1 if quick else 3
-    with threads(2):
+    with threads(1):
         small = _measure(registry.create("encoder", "mae", weights=str(small_mae())), clip, repeats)
         base = None
         if not quick:
@@ -52,7 +52,7 @@ def run(quick: bool = False) -> dict:
     if base is not None:
         notes += (f"; ViT-B/16 (197x768): raw {base['raw_fps']:.1f} -> flow {base['flow_fps']:.1f} frames/s, "
                   f"overhead {100 * base['overhead']:.0f}%")
-    notes += f"; entities {small['entities']}; 2 threads; {load_text()}"
+    notes += f"; entities {small['entities']}; 1 thread; {load_text()}"
     return {
         "what": f"extraction of {len(clip.frames)} playtable frames (sim, lk, mae small)",
         "baseline": "raw encode", "baseline_value": small["raw_fps"],

@@ -2,7 +2,7 @@
 
 `visaflow_policy.trainer.run_training("finetune", ...)` itself (data loading from the feature store,
 forward, Eq. 4 loss, backward, clipping, AdamW, schedule) on a store of 16 clips x 64 frames with
-z float16 (T, 65, 192), batch 32, 2 threads. Throughput is read from the trainer's own metrics.jsonl
+z float16 (T, 65, 192), batch 32, 1 torch thread. Throughput is read from the trainer's own metrics.jsonl
 (`time_s` at each logged step), from step 5 to the last step, so set-up, the start/end evaluations and
 the final checkpoint are excluded. fp32 and bf16 runs alternate, best of 2 each.
 """
@@ -53,7 +53,7 @@ def run(quick: bool = False) -> dict:
     clips, length, steps, repeats = (2, 16, 10, 1) if quick else (16, 64, 30, 2)
     store = _store(SCRATCH / f"train-store-{clips}x{length}", clips, length)
     best = {False: 0.0, True: 0.0}
-    with threads(2):
+    with threads(1):
         for r in range(repeats):
             for bf16 in (False, True):
                 out = SCRATCH / f"train-run-{'bf16' if bf16 else 'fp32'}-{r}"
@@ -66,5 +66,5 @@ def run(quick: bool = False) -> dict:
         "unit": "samples/s", "ratio": best[True] / best[False], "target": "report", "met": None,
         "details": {"fp32_samples_per_s": best[False], "bf16_samples_per_s": best[True], "cpu_native_bf16": amx},
         "notes": (f"tiny fp32 {best[False]:.0f} samples/s, bf16 autocast {best[True]:.0f} samples/s; CPU native bf16 "
-                  f"(AMX/AVX512-BF16): {amx}; 2 threads; {load_text()}"),
+                  f"(AMX/AVX512-BF16): {amx}; 1 thread; {load_text()}"),
     }

@@ -15,7 +15,8 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def test_write_results_has_the_papers_table(tmp_path):
-    rows = {"ViSA-Flow": summarize([5, 3, 1, 0]), "w/o pre": summarize([1, 0, 0, 0])}
+    # six failed sequences: the Wilson lower bound of a zero rate is 2.8e-17, which must not break the plot
+    rows = {"ViSA-Flow": summarize([5, 3, 1, 0]), "w/o pre": summarize([1, 0, 0, 0]), "baseline": summarize([0] * 6)}
     config = resolve(overrides=["eval.sequences=4"])
     table = write_results(tmp_path, "ablate", rows, config, {"wall_s": 1.0}, notes=["a note"])
     data = json.loads((tmp_path / "results.json").read_text())

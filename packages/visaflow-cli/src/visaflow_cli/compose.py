@@ -469,11 +469,16 @@ class Experiment:
 
         def fn():
             os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+            # out_dir=None: the per-arm files are written here (plot_success_rates of visaflow-envs fails on a
+            # Wilson bound of 2.8e-17 > 0 for zero successes; report.write_results guards against that)
             results = evaluate_multistep(functools.partial(make_env, ev["env"], ev["scene"]), self.agent_factory(arm),
                                          sequences=int(ev["sequences"]), seed=int(self.config["seed"]),
-                                         workers=int(ev["workers"]), out_dir=out, videos=0, progress=True,
+                                         workers=int(ev["workers"]), out_dir=None, videos=0, progress=True,
                                          ep_len=int(ev["ep_len"]), render=True, label=arm)
-            return {k: v for k, v in results.items() if k != "sequence_results"}
+            (out / "sequences.json").write_text(json.dumps(results["sequence_results"], indent=1, default=str))
+            compact = {k: v for k, v in results.items() if k != "sequence_results"}
+            (out / "results.json").write_text(json.dumps(compact, indent=2, default=str))
+            return compact
 
         key = {"model": self.run.done(f"finetune-{slug(arm)}")["key"], "eval": ev, "seed": self.config["seed"],
                "path": str(model)}

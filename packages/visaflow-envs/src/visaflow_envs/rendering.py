@@ -26,6 +26,21 @@ CANDIDATES = ("egl", "osmesa")
 _cached: str | None = None
 
 
+def _preload_triton() -> None:
+    """Load triton (torch's GPU compiler) before Mesa's GL libraries, if it is installed.
+
+    Both bundle LLVM: importing triton after MuJoCo has loaded Mesa's EGL/OSMesa (llvmpipe)
+    segfaults the process, and transformers imports triton through torch._dynamo. The other order is safe.
+    """
+    import importlib.util
+
+    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
+        try:
+            import triton  # noqa: F401
+        except Exception:  # a broken triton only matters to code that uses it
+            pass
+
+
 def probe(backend: str, timeout: float = 60.0) -> tuple[bool, str]:
     """Render an 8x8 image with `backend` in a fresh interpreter -> (works, last line of its stderr)."""
     env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
@@ -53,6 +68,7 @@ def mujoco_backend() -> str:
     global _cached
     if _cached is not None:
         return _cached
+    _preload_triton()
     chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
     if not chosen:
         errors = {}
