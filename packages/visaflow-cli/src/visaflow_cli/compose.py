@@ -259,9 +259,10 @@ class AgentFactory:
         if self._agent is None:
             from visaflow_core import registry
 
-            from visaflow_cli.report import OverlayAgent, OverlayFlow
+            from visaflow_cli.report import OverlayAgent
+            from visaflow_encode.pipeline import StreamingFlow
 
-            featurizer = OverlayFlow(build_pipeline(self.spec), domain="robot")
+            featurizer = StreamingFlow(build_pipeline(self.spec), domain="robot")
             language = registry.create("language", self.language["name"], **self.language.get("options", {}))
             agent = registry.create("policy", "visaflow", run_dir=self.run_dir, featurizer=featurizer,
                                     language=language, device=self.device)

@@ -17,17 +17,6 @@ import numpy as np
 from visaflow_encode.pipeline import StreamingFlow
 
 
-class OverlayFlow(StreamingFlow):
-    """StreamingFlow that keeps the last tracked points / visibility, for drawing what the policy saw."""
-
-    last_points: np.ndarray | None = None
-    last_visible: np.ndarray | None = None
-
-    def _encode(self, frame: np.ndarray, points: np.ndarray, visible: np.ndarray) -> np.ndarray:
-        self.last_points, self.last_visible = np.asarray(points, np.float32), np.asarray(visible, bool)
-        return super()._encode(frame, points, visible)
-
-
 def draw_overlay(frame: np.ndarray, points: np.ndarray, visible: np.ndarray, radius: float) -> np.ndarray:
     """frame uint8 (H, W, 3), points (N, 2), visible (N,) -> uint8 (H, W, 3): Eq. 1 mask tinted, points dotted."""
     import cv2
@@ -42,9 +31,9 @@ def draw_overlay(frame: np.ndarray, points: np.ndarray, visible: np.ndarray, rad
 
 
 class OverlayAgent:
-    """Wraps a policy over an OverlayFlow; `frames` collects [rgb_static | flow overlay] per step."""
+    """Wraps a policy over a StreamingFlow; `frames` collects [rgb_static | flow overlay] per step."""
 
-    def __init__(self, agent: Any, featurizer: OverlayFlow):
+    def __init__(self, agent: Any, featurizer: StreamingFlow):
         self.agent, self.featurizer = agent, featurizer
         self.entity_names = None
         self.frames: list[np.ndarray] = []

@@ -258,8 +258,12 @@ class StreamingFlow:
         self.info: dict[str, Any] = {}
         self._session = None
         self._size: tuple[int, int] | None = None
+        #: the points (N, 2) and visibility (N,) behind the last z, for drawing what the policy saw
+        self.last_points: np.ndarray | None = None
+        self.last_visible: np.ndarray | None = None
 
     def _encode(self, frame: np.ndarray, points: np.ndarray, visible: np.ndarray) -> np.ndarray:
+        self.last_points, self.last_visible = points, visible
         m = amplification_mask(points[None], visible[None], frame.shape[:2], self.pipeline.radius)
         return self.pipeline.encoder.encode(modulate(frame[None], m, self.pipeline.alpha))[0]
 

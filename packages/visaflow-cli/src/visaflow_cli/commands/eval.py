@@ -41,6 +41,26 @@ def registry_policy_factory(name: str, options: dict[str, Any]) -> Callable[[Any
     return factory
 
 
+def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str, **flow: Any):
+    """policy_factory(env, seed) of the `visaflow` agent over a StreamingFlow built from the flow flags
+    (validated first: unknown plugins or missing weights fail before any rollout)."""
+    from visaflow_cli.commands.run import build_config
+    from visaflow_cli.compose import AgentFactory, SetupError, flow_spec, validate
+
+    if env_name == "franka":
+        raise click.UsageError("--policy visaflow is evaluated on playtable or calvin (CALVIN's protocol)")
+    if "run_dir" not in options:
+        raise click.UsageError("--policy visaflow needs -o run_dir=DIR (a `visaflow finetune` / `visaflow run` "
+                               "model folder, e.g. RUN/train/finetune-visa-flow)")
+    config = build_config(None, **flow)
+    try:
+        validate(config, [variant], source=False, robot=False, evaluate=False)
+    except SetupError as exc:
+        raise click.ClickException(str(exc).replace("`-o ", "`--flow-option ")) from exc
+    return AgentFactory(str(options["run_dir"]), flow_spec(config, variant), config["language"],
+                        str(options.get("device", "cpu")))
+
+
 def franka_policy_factory(name: str, options: dict[str, Any], seed: int) -> Callable[[str], Any]:
     """policy_factory(setting) as evaluate_franka expects: Franka's scripted expert or a registered policy."""
     from visaflow_core import registry
@@ -105,12 +125,32 @@ def _make_env(env_name: str, scene: str, render: bool = True):
 @click.option("--render/--no-render", default=None, help="Render observations (default: on, off for the state-based expert).")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write the metrics JSON here.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), help="Run folder (results, table, plot, videos).")
-def eval_command(env_name, scene, policy_name, policy_options, sequences, seed, workers, videos, ep_len, render, json_out, out_dir) -> None:
-    """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs."""
+@click.option("--grounder", default=None, help="--policy visaflow: grounder of its featurizer [sim].")
+@click.option("--segmenter", default=None, help="--policy visaflow: segmenter [sim].")
+@click.option("--tracker", default=None, help="--policy visaflow: tracker [lk].")
+@click.option("--encoder", default=None, help="--policy visaflow: frozen encoder the features were extracted with [mae].")
+@click.option("--language", default=None, help="--policy visaflow: language encoder [minilm].")
+@click.option("--flow-option", "flow_options", multiple=True, metavar="STAGE.KEY=VALUE",
+              help="--policy visaflow: plugin option, e.g. --flow-option encoder.weights=runs/demo/mae.")
+@click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default="full",
+              show_default=True, help="--policy visaflow: flow variant (the one it was trained on).")
+def eval_command(env_name, scene, policy_name, policy_options, sequences, seed, workers, videos, ep_len, render, json_out,
+                 out_dir, grounder, segmenter, tracker, encoder, language, flow_options, variant) -> None:
+    """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs.
+
+    \b
+    The `visaflow` policy gets its streaming featurizer from the flow options, e.g.
+      visaflow eval --policy visaflow -o run_dir=runs/demo/train/finetune-visa-flow \\
+        --flow-option encoder.weights=runs/demo/mae --sequences 20
+    """
     from visaflow_envs.calvin.metrics import markdown_table
 
     options = parse_options(policy_options)
-    if env_name == "franka":
+    if policy_name == "visaflow":
+        factory = visaflow_policy_factory(env_name, options, variant, grounder=grounder, segmenter=segmenter,
+                                          tracker=tracker, encoder=encoder, language=language,
+                                          stage_options=flow_options)
+    elif env_name == "franka":
         factory = franka_policy_factory(policy_name, options, seed)
     else:
         factory = registry_policy_factory(policy_name, options)
