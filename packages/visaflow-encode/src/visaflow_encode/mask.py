@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -104,9 +104,10 @@ def modulate(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.ndarray:
         if not np.isin(mask, (0, 1)).all():
             raise ValueError("mask must be binary (Eq. 1 gives values in {0, 1})")
         mask = mask.astype(bool)
-    out = frames.astype(np.float32)
-    gain = np.float32(1) + np.float32(alpha) * np.float32(1)
-    np.multiply(out, gain, out=out, where=mask[..., None])  # o * (1 + alpha) inside; o * 1 == o outside
+    # One broadcast multiply in float32 (memory-bound; a masked `where=` multiply measured 0.6x of this),
+    # then the upper clip in place: o >= 0 and 1 + alpha > 0, so the lower clip of modulate_naive never acts.
+    factor = np.float32(1) + np.float32(alpha) * mask.astype(np.float32)[..., None]
+    out = frames.astype(np.float32) * factor
     return np.minimum(out, np.float32(255), out=out)
 
 
@@ -115,6 +116,16 @@ def modulate_naive(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.nda
     frames, mask, alpha = _check_modulation(frames, mask, alpha)
     factor = np.float32(1) + np.float32(alpha) * mask.astype(np.float32)[..., None]
     return np.clip(frames.astype(np.float32) * factor, np.float32(0), np.float32(255))
+
+
+def best_of(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
+    """(minimum seconds over `repeats` calls of fn, last result): the least-disturbed run on a noisy machine."""
+    times, out = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return min(times), out
 
 
 def benchmark(size: tuple[int, int] = (224, 224), num_points: int = 1024, num_frames: int = 16,
@@ -127,12 +138,7 @@ def benchmark(size: tuple[int, int] = (224, 224), num_points: int = 1024, num_fr
     frames = rng.integers(0, 256, (num_frames, h, w, 3), dtype=np.uint8)
 
     def best(fn):
-        times, out = [], None
-        for _ in range(repeats):
-            start = time.perf_counter()
-            out = fn()
-            times.append(time.perf_counter() - start)
-        return min(times), out
+        return best_of(fn, repeats)
 
     t_mask_fast, m_fast = best(lambda: amplification_mask(points, visible, size, radius))
     t_mask_naive, m_naive = best(lambda: amplification_mask_naive(points, visible, size, radius))

@@ -26,7 +26,7 @@ import numpy as np
 from visaflow_core import Clip, EntitySegmentation, Tracks, registry
 from visaflow_core.contracts import check_image, check_video
 
-from visaflow_encode.mask import amplification_mask, modulate
+from visaflow_encode.mask import amplification_mask, best_of, modulate
 
 #: Default mask radius r in pixels of the input frame (200x200 rgb_static: one 16-px ViT patch is 14 px there).
 DEFAULT_RADIUS = 4.0
@@ -217,15 +217,8 @@ class FlowPipeline:
     def timings(self, clip: Clip, repeats: int = 3) -> dict[str, float]:
         """Seconds per stage on `clip` (best of `repeats`) and the overhead of the full pipeline over
         encoding the raw frames: overhead = (ground + track + mask + modulate + encode) / encode(raw) - 1."""
-        import time
-
         def best(fn):
-            times, out = [], None
-            for _ in range(repeats):
-                start = time.perf_counter()
-                out = fn()
-                times.append(time.perf_counter() - start)
-            return min(times), out
+            return best_of(fn, repeats)
 
         frames = clip.frames
         t_ground, (queries, _) = best(lambda: self.queries(frames[0], clip.instruction, clip.domain, clip.segmentation))

@@ -172,6 +172,8 @@ def _run_local(runner_args, jobs, bar) -> list[dict]:
 
 def _start_ray(ray, workers: int, attempts: int = 2) -> None:
     """ray.init for a local cluster of `workers` CPUs; Ray waits 30 s for its raylet, so a loaded machine gets a retry."""
+    # Ray would otherwise start every worker through `uv run` (re-resolving the project) when the driver was.
+    os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
     for attempt in range(attempts):
         try:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
