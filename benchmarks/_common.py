@@ -46,14 +46,6 @@ def threads(n: int, cores: set[int] | None = None):
             os.sched_setaffinity(0, affinity)
 
 
-def best_of(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
-    """(minimum seconds over `repeats` calls of fn, last result): the least-disturbed run on a noisy machine."""
-    times, out = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - start)
-    return min(times), out
 
 
 def alternate(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, float]:
