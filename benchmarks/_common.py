@@ -46,8 +46,6 @@ def threads(n: int, cores: set[int] | None = None):
             os.sched_setaffinity(0, affinity)
 
 
-
-
 def alternate(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, float]:
     """Best seconds per named fn, calling them in turn `repeats` times so machine load hits both sides alike."""
     best = {name: float("inf") for name in fns}
