@@ -1,7 +1,6 @@
 import textwrap
 
 import pytest
-
 from visaflow_core import registry
 
 

@@ -5,7 +5,6 @@ import signal
 
 import numpy as np
 import pytest
-
 from visaflow_core.featurestore import FeatureStore, FeatureStoreError, FeatureStoreWriter
 
 META = {"encoder": "mae", "radius": 6, "alpha": 0.5}

@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from visaflow_core import Clip, Detection, EntitySegmentation, Tracks, WeightsNotFoundError, resolve_weights
 from visaflow_core.contracts import check_queries, check_video
 from visaflow_core.video import VideoError, VideoWriter, iter_frames, read_video, video_info, write_video
@@ -42,10 +41,9 @@ def test_corrupt_and_missing_videos_raise_video_error(tmp_path):
 
 def test_writer_failure_leaves_no_file(tmp_path):
     path = tmp_path / "torn.mp4"
-    with pytest.raises(RuntimeError):
-        with VideoWriter(path) as writer:
-            writer.write(np.zeros((16, 16, 3), np.uint8))
-            raise RuntimeError("crash mid-write")
+    with pytest.raises(RuntimeError), VideoWriter(path) as writer:
+        writer.write(np.zeros((16, 16, 3), np.uint8))
+        raise RuntimeError("crash mid-write")
     assert not path.exists() and not list(tmp_path.iterdir())
 
 

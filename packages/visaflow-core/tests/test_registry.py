@@ -5,7 +5,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from visaflow_core import hookimpl, hookspecs, registry
 
 TRACKER_PLUGIN = """

@@ -15,6 +15,7 @@ eval/<arm>/. Arms that share a variant share its extractions and its stage-1 mod
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import json
 import logging
@@ -258,9 +259,9 @@ class AgentFactory:
     def __call__(self, env, seed: int):
         if self._agent is None:
             from visaflow_core import registry
+            from visaflow_encode.pipeline import StreamingFlow
 
             from visaflow_cli.report import OverlayAgent
-            from visaflow_encode.pipeline import StreamingFlow
 
             featurizer = StreamingFlow(build_pipeline(self.spec), domain="robot")
             language = registry.create("language", self.language["name"], **self.language.get("options", {}))
@@ -349,8 +350,14 @@ class Experiment:
         percent = self.robot_percent()
         for root in robot_roots(self.config):
             ds = CalvinDataset(root, data.get("robot_split", "training"))
-            chosen += [(ds, a) for a in select_split(ds.annotations, percent=percent)]
-        return (ds.clip(a) for ds, a in chosen), len(chosen)
+            chosen += [(root.name, ds, a) for a in select_split(ds.annotations, percent=percent)]
+
+        def clip(folder: str, ds, annotation):
+            # CALVIN clip ids (<split>_<start>_<end>) are unique within one folder only: prefix the folder
+            found = ds.clip(annotation)
+            return dataclasses.replace(found, clip_id=f"{folder}-{found.clip_id}")
+
+        return (clip(*c) for c in chosen), len(chosen)
 
     # -- stages ----------------------------------------------------------------------------------
 

@@ -5,9 +5,9 @@ from importlib.metadata import PackageNotFoundError, version
 from visaflow_core import registry
 from visaflow_core.contracts import (
     Clip,
-    EntitySegmentation,
     Detection,
     Encoder,
+    EntitySegmentation,
     Env,
     Featurizer,
     Grounder,
@@ -28,9 +28,9 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 __all__ = [
     "Clip",
-    "EntitySegmentation",
     "Detection",
     "Encoder",
+    "EntitySegmentation",
     "Env",
     "Featurizer",
     "Grounder",

@@ -112,7 +112,7 @@ class EntitySegmentation:
             raise ValueError(f"EntitySegmentation.ids must be int (H, W) or (T, H, W), got {self.ids.dtype} {self.ids.shape}")
         self.names = {int(k): str(v) for k, v in self.names.items()}
 
-    def frame(self, t: int) -> "EntitySegmentation":
+    def frame(self, t: int) -> EntitySegmentation:
         """The (H, W) segmentation of frame t (a 2-D segmentation is returned as is)."""
         return self if self.ids.ndim == 2 else EntitySegmentation(self.ids[t], self.names)
 

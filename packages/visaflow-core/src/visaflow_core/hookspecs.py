@@ -5,7 +5,7 @@ Each hook receives `register(name, factory)`; `factory(**options)` returns the i
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import pluggy
 

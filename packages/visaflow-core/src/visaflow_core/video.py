@@ -6,8 +6,8 @@ Frames are uint8 (H, W, 3) RGB; a clip is uint8 (T, H, W, 3).
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -97,8 +97,9 @@ class VideoWriter:
         self._stream = None
 
     def _open(self, height: int, width: int) -> None:
-        import av
         from fractions import Fraction
+
+        import av
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         codec, pix_fmt = CODECS[self.path.suffix]
@@ -135,7 +136,7 @@ class VideoWriter:
         self._container = None
         os.replace(self._tmp, self.path)
 
-    def __enter__(self) -> "VideoWriter":
+    def __enter__(self) -> VideoWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -81,7 +81,7 @@ def _version(dist: str) -> str | None:
 
 def _probe(code: str, env: dict[str, str] | None = None, timeout: float = 60) -> tuple[bool, str]:
     try:
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
+        out = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=timeout,
                              env={**os.environ, **(env or {})})
     except subprocess.TimeoutExpired:
         return False, "timed out"
@@ -105,7 +105,7 @@ def render_backends() -> dict[str, tuple[bool, str]]:
 def torch_summary() -> str:
     try:
         import torch
-    except Exception as exc:  # never crash on a missing optional part
+    except Exception as exc:  # noqa: BLE001 - never crash on a missing optional part
         return f"not available ({exc.__class__.__name__})"
     cuda = torch.cuda.is_available()
     device = f"cuda ({torch.cuda.get_device_name(0)})" if cuda else "cpu"
@@ -127,7 +127,7 @@ def info(as_json: bool) -> None:
         from visaflow_envs.rendering import mujoco_backend
 
         report["mujoco_backend"] = mujoco_backend()
-    except Exception as exc:  # the envs package may be absent or its backend unavailable
+    except Exception as exc:  # noqa: BLE001 - the envs package may be absent or its backend unavailable
         report["mujoco_backend"] = f"unavailable ({exc.__class__.__name__}: {exc})"
     if as_json:
         click.echo(json.dumps(report, indent=2))
