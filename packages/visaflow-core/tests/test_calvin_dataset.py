@@ -131,12 +131,38 @@ def test_packed_reader_returns_the_npz_windows(calvin_root, tmp_path):
             assert a.extras[key].dtype == b.extras[key].dtype
         np.testing.assert_array_equal(a.segmentation.ids, b.segmentation.ids)
         assert a.segmentation.names == b.segmentation.names
+        assert a.meta["instructions"] == b.meta["instructions"]
+
+
+def test_instructions_are_every_paraphrase_of_the_task(calvin_root, tmp_path):
+    """Without the sidecar: the task's distinct annotations in the split, sorted, the clip's own among them."""
+    ds = CalvinDataset(calvin_root, "training")
+    for ann in ds.annotations:
+        instructions = ds.clip(ann).meta["instructions"]
+        assert instructions == sorted({a.instruction for a in ds.annotations if a.task == ann.task})
+        assert ann.instruction in instructions and len(instructions) == 2
+    # with the sidecar: its list per task, plus an annotation it lacks; tasks it lacks fall back
+    _write_split(tmp_path / "training", n_frames=30, windows=((0, 9), (10, 19), (20, 29)))
+    sidecar = {"open_drawer": ["open the drawer", "pull the drawer"], "stack_block": ["stack the blocks"]}
+    (tmp_path / "training" / "lang_annotations" / "paraphrases.json").write_text(json.dumps(sidecar))
+    ds = CalvinDataset(tmp_path, "training")
+    first, second = ds.annotations[:2]
+    assert ds.clip(first).meta["instructions"] == ["do open_drawer (0)", "open the drawer", "pull the drawer"]
+    assert ds.clip(second).meta["instructions"] == ["do turn_on_led (1)"]
+    assert ds.paraphrases["stack_block"] == ["stack the blocks"]
+    # a packed subset keeps the whole split's table
+    pack_calvin(tmp_path, tmp_path / "p", "training", per_task=1)
+    assert PackedCalvinDataset(tmp_path / "p", "training").paraphrases == ds.paraphrases
+    (tmp_path / "training" / "lang_annotations" / "paraphrases.json").write_text(json.dumps({"open_drawer": []}))
+    with pytest.raises(CalvinDatasetError, match="non-empty list"):
+        CalvinDataset(tmp_path, "training")
 
 
 def test_packed_subset_and_errors(calvin_root, tmp_path):
     pack_calvin(calvin_root, tmp_path / "p", "training", per_task=1)
     packed = PackedCalvinDataset(tmp_path / "p", "training")
     assert [a.task for a in packed.annotations] == TASKS
+    assert packed.clip(packed.annotations[0]).meta["instructions"] == ["do open_drawer (0)", "do open_drawer (3)"]
     missing = CalvinDataset(calvin_root, "training").annotations[5]
     with pytest.raises(CalvinDatasetError, match="was not packed"):
         packed.load_window(missing)

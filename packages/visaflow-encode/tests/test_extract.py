@@ -49,6 +49,8 @@ def test_extract_writes_documented_shapes_and_resumes(tmp_path, clips, tiny_mae)
     info = store.info(clips[1].clip_id)
     assert info["instruction"] == "push the blue block to the left" and info["task"] == "push_blue_block_left"
     assert info["entities"] == ["gripper", "blue block"] and info["domain"] == "robot" and info["length"] == 8
+    # the task's paraphrases (here its only annotation), for sampling one per training window
+    assert info["instructions"] == ["push the blue block to the left"] and "instructions" not in info["meta"]
     before = store_files(out)
     again = extract(clips, out, spec(tiny_mae), clips_per_shard=3, progress=False)
     assert again["written"] == 0 and again["skipped"] == 4 and store_files(out) == before
@@ -138,6 +140,7 @@ def test_cli_extract_sthv2_grounds_hand_and_placeholders(tmp_path, tiny_mae, plu
     store = FeatureStore(out)
     info = store.info("7")
     assert info["domain"] == "human" and info["entities"] == ["hand", "cup", "box"]
+    assert info["instructions"] == ["Putting cup into box"]
     assert info["points_per_entity"] == [10, 10, 10]
     arrays = store.load("7")
     assert set(arrays) == {"z", "points", "visible"} and arrays["z"].shape == (6, 17, 32)

@@ -9,7 +9,8 @@ import pytest
 from click.testing import CliRunner
 from visaflow_cli.main import cli
 from visaflow_core.datasets.calvin import CalvinDataset, PackedCalvinDataset
-from visaflow_envs.calvin.recording import record_split
+from visaflow_envs.calvin.recording import _paraphrase, record_split
+from visaflow_envs.calvin.sequences import TASK_NAMES
 from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
 
 
@@ -46,8 +47,12 @@ def test_layout_keys_and_shapes(recorded):
 def test_read_back_as_clips(recorded):
     ds = CalvinDataset(recorded, "training")
     (ann,) = ds.annotations
-    assert ann.task == "turn_on_led" and ann.scene == "A" and ann.instruction in TRAIN_INSTRUCTIONS["turn_on_led"]
+    assert ann.task == "turn_on_led" and ann.scene == "A" and ann.instruction == _paraphrase(0, "training", "turn_on_led", 0)
     clip = ds.clip(ann)
+    # the sidecar lists every training paraphrase of the task; the clip carries them for per-window sampling
+    sidecar = json.loads((recorded / "training" / "lang_annotations" / "paraphrases.json").read_text())
+    assert sidecar == {"turn_on_led": TRAIN_INSTRUCTIONS["turn_on_led"]}
+    assert clip.meta["instructions"] == sorted(TRAIN_INSTRUCTIONS["turn_on_led"])
     assert clip.frames.shape == (ann.length, 200, 200, 3) and clip.extras["robot_obs"].shape == (ann.length, 15)
     assert np.abs(clip.extras["rel_actions"]).max() <= 1.0
     # the LED turns on within the annotated window (scene_obs[5] is its logical state)
@@ -72,6 +77,7 @@ def test_resume_after_a_crash_and_pack(recorded, tmp_path):
         assert "rgb_static" in f.files
     ds = CalvinDataset(recorded, "training")
     assert [a.task for a in ds.annotations] == ["turn_on_led"] * 2 and ds.episodes.tolist()[1][0] == end + 1
+    assert [a.instruction for a in ds.annotations] == [_paraphrase(0, "training", "turn_on_led", k) for k in (0, 1)]
     # nothing left to do: a rerun records nothing
     assert record_split(recorded, "training", scenes=("A",), per_task=2, tasks=["turn_on_led"], language=None, progress=False)["episodes"] == 2
 
@@ -86,3 +92,56 @@ def test_resume_after_a_crash_and_pack(recorded, tmp_path):
         np.testing.assert_array_equal(a.segmentation.ids, b.segmentation.ids)
     info = CliRunner().invoke(cli, ["data", "info", "--root", str(tmp_path / "packed"), "--packed"])
     assert info.exit_code == 0 and "scene A: 2 windows over 1 tasks" in info.output
+
+
+def test_demonstrations_cover_the_paraphrases():
+    """Demonstration k of a task gets paraphrase k mod n of a seeded shuffle: n demonstrations see all n."""
+    for task in TASK_NAMES:
+        n = len(TRAIN_INSTRUCTIONS[task])
+        assert sorted(_paraphrase(0, "training", task, k) for k in range(n)) == sorted(TRAIN_INSTRUCTIONS[task])
+        assert _paraphrase(0, "training", task, n + 2) == _paraphrase(0, "training", task, 2)
+    firsts = [_paraphrase(s, "training", "open_drawer", 0) for s in range(20)]
+    assert len(set(firsts)) > 1  # the order depends on the seed
+
+
+class _WordsEncoder:
+    """Bag-of-words 'language encoder' (B, V) over a fixed vocabulary: fast and deterministic."""
+
+    def __init__(self):
+        words = {w for texts in TRAIN_INSTRUCTIONS.values() for t in texts for w in t.replace(",", "").split()}
+        self.vocab = {w: i for i, w in enumerate(sorted(words))}
+
+    def encode(self, texts):
+        out = np.zeros((len(texts), len(self.vocab) + 1), np.float32)
+        for row, text in zip(out, texts):
+            for w in text.lower().replace(",", "").split():
+                row[self.vocab.get(w, len(self.vocab))] += 1
+        return out
+
+
+def test_data_language_reports_the_confusion(recorded, tmp_path):
+    from visaflow_core import registry
+    from visaflow_core.hookspecs import hookimpl
+
+    class Plugin:
+        @hookimpl
+        def register_language_encoders(self, register):
+            register("words-test", _WordsEncoder)
+
+    name = registry.register_plugin(Plugin(), name="words-test-plugin")
+    try:
+        out = tmp_path / "lang.json"
+        result = CliRunner().invoke(cli, ["data", "language", "--language", "words-test", "--json", str(out)])
+        assert result.exit_code == 0, result.output
+        report = json.loads(out.read_text())["paraphrases"]
+        assert len(report["tasks"]) == 34 and report["summary"]["tasks"] == 34
+        row = report["tasks"]["open_drawer"]
+        assert row["paraphrase_margin"] == pytest.approx(row["paraphrase_own"] - row["paraphrase_other"])
+        assert row["nearest_other"]["task"] != "open_drawer"
+        wrong = sum(r["paraphrase_margin"] <= 0 for r in report["tasks"].values())
+        assert f"{wrong} of 34 validation instructions are nearer another task's training sentence" in result.output
+        # the recording holds one task only: comparing with its annotations needs all 34
+        result = CliRunner().invoke(cli, ["data", "language", "--language", "words-test", "--root", str(recorded)])
+        assert result.exit_code != 0 and "annotate no window of" in result.output
+    finally:
+        registry.unregister_plugin(name)

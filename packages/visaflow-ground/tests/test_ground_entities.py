@@ -5,37 +5,37 @@ from pathlib import Path
 
 import pytest
 from visaflow_ground import entities, normalize_phrase, sthv2_entities
+from visaflow_ground.entities import canonical_name, entity_names, task_objects
 
 _spec = importlib.util.spec_from_file_location("calvin_instructions", Path(__file__).with_name("calvin_instructions.py"))
 calvin = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(calvin)
 
 
-def _expected(task: str) -> tuple[set[str], set[str]]:
-    """(required, allowed) object entities of a CALVIN task."""
+def _expected(task: str) -> list[str]:
+    """Canonical object names of a CALVIN task, in OBJECT_ORDER."""
     color = next((c for c in calvin.COLORS if f"_{c}_" in task), None)
+    drawer = ["drawer handle", "drawer"]
     if task.startswith(("rotate_", "push_")) and color or task.startswith("lift_") and task.endswith("_table"):
-        return {f"{color} block"}, {f"{color} block"}
+        return [f"{color} block"]
     if task.startswith("lift_") and task.endswith("_slider"):
-        return {f"{color} block", "slider"}, {f"{color} block", "slider"}
+        return [f"{color} block", "slider"]
     if task.startswith("lift_") and task.endswith("_drawer"):
-        return {f"{color} block", "drawer"}, {f"{color} block", "drawer"}
+        return [f"{color} block", *drawer]
     if task.startswith("move_slider"):
-        return {"slider"}, {"slider"}
+        return ["slider"]
     if task in ("open_drawer", "close_drawer"):
-        return set(), {"drawer", "drawer handle"}
+        return drawer
     if task == "place_in_slider":
-        return {"slider"}, {"slider", "block"}
-    if task == "place_in_drawer":
-        return {"drawer"}, {"drawer", "block"}
-    if task == "push_into_drawer":
-        return {"block", "drawer"}, {"block", "drawer"}
+        return ["block", "slider"]
+    if task in ("place_in_drawer", "push_into_drawer"):
+        return ["block", *drawer]
     if task in ("stack_block", "unstack_block"):
-        return {"block"}, {"block"}
+        return ["block"]
     if "lightbulb" in task:
-        return set(), {"switch", "lightbulb"}
+        return ["switch", "lightbulb"]
     if "led" in task:
-        return set(), {"button", "led"}
+        return ["button", "led"]
     raise AssertionError(f"unknown CALVIN task {task}")
 
 
@@ -44,21 +44,40 @@ def test_every_calvin_instruction(split):
     table = calvin.TRAIN if split == "train" else calvin.VALIDATION
     assert len(table) == 34
     for task, instructions in table.items():
-        required, allowed = _expected(task)
         for text in instructions:
             found = entities(text, "robot")
             assert found[0] == "gripper", text
-            objects = set(found[1:])
-            assert objects, f"{task}: no object in {text!r}"
-            assert required <= objects <= allowed, f"{task}: {text!r} -> {found}"
-            assert len(found) == len(set(found))
+            assert entity_names(text) == ["gripper", *_expected(task)], f"{task}: {text!r} -> {found}"
+            assert len(found) == len(set(found)) == len(entity_names(text))
+            assert [canonical_name(p) for p in found] == entity_names(text), f"{task}: {text!r} -> {found}"
+
+
+def test_train_and_validation_ground_the_same_entities():
+    """The policy trains on any paraphrase and is evaluated on the validation sentence: one entity set per task."""
+    for task in calvin.TRAIN:
+        sets = {tuple(entity_names(t)) for t in calvin.TRAIN[task] + calvin.VALIDATION[task]}
+        assert len(sets) == 1, f"{task}: {sorted(sets)}"
+
+
+def test_grounding_phrases_keep_the_instruction_words():
+    assert entities("push the sliding door to the left side") == ["gripper", "sliding door"]
+    assert entities("move the door to the left") == ["gripper", "door"]
+    # jargon and implied parts get a phrase naming the visible thing
+    assert entities("lift the red block lying in the slider") == ["gripper", "red block", "sliding door"]
+    assert entities("place in slider") == ["gripper", "block", "sliding door"]
+    assert entities("open the drawer") == ["gripper", "drawer handle", "drawer"]
+    assert entities("turn on the yellow lamp") == ["gripper", "light switch", "yellow lamp"]
+    assert entities("stack the object on top of another object") == ["gripper", "block"]
+    assert [e.name for e in task_objects("slide up the switch")] == ["switch", "lightbulb"]
+    assert canonical_name("The sliding door") == "slider" and canonical_name("pen") == "pen"
 
 
 def test_order_manipulator_alternatives_and_no_object():
     assert entities("pull the handle to open the drawer") == ["gripper", "drawer handle", "drawer"]
-    assert entities("press the button to turn on the led light") == ["gripper", "button", "led"]
+    assert entities("press the button to turn on the led light") == ["gripper", "button", "led light"]
     assert entities("lift the red block", manipulator="robot arm") == ["robot arm", "red block"]
     assert entities("Lift The Red Block", "human") == ["hand", "red block"]
+    assert entity_names("Lift The Red Cube", "human") == ["hand", "red block"]
     assert entities("wave around", "robot") == ["gripper"]
     assert entities("", "human") == ["hand"]
 
@@ -88,3 +107,5 @@ def test_bad_input():
         sthv2_entities({"label": "Moving part of drawer"})
     with pytest.raises(ValueError, match="manipulator"):
         entities("lift", manipulator="  ")
+    with pytest.raises(TypeError, match="str"):
+        entity_names(None)

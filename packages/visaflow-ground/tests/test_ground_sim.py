@@ -65,6 +65,28 @@ def test_sim_segmenter_by_phrase_and_by_overlap(scene):
     np.testing.assert_array_equal(clipped[0], seg.ids == 1)
 
 
+def test_sim_finds_entities_by_their_grounding_phrase():
+    """entities() asks for the instruction's words ("sliding door"); sim maps them to the renderer's names."""
+    from visaflow_ground import entities
+    from visaflow_ground.sim import entity_ids
+
+    names = {3: "gripper", 7: "drawer", 8: "drawer handle", 9: "slider", 12: "switch", 13: "lightbulb"}
+    ids = np.zeros((30, 60), np.int16)
+    for k, i in enumerate(names):
+        ids[5:10, 8 * k:8 * k + 6] = i
+    seg = EntitySegmentation(ids, names)
+    phrases = entities("push the sliding door to the left side")
+    assert phrases == ["gripper", "sliding door"]
+    dets = registry.create("grounder", "sim").ground(np.zeros((30, 60, 3), np.uint8), phrases, segmentation=seg)
+    assert [d.phrase for d in dets] == phrases and dets[1].box == (24, 5, 30, 10)
+    for phrase, name in [("door", "slider"), ("shelf", "slider"), ("handle of the drawer", "drawer handle"),
+                         ("drawer", "drawer"), ("yellow lamp", "lightbulb"), ("light switch", "switch")]:
+        assert [names[i] for i in entity_ids(seg, phrase)] == [name], phrase
+    masks = registry.create("segmenter", "sim").segment(np.zeros((30, 60, 3), np.uint8), np.array([d.box for d in dets]),
+                                                       segmentation=seg, phrases=phrases)
+    np.testing.assert_array_equal(masks[1], ids == 9)
+
+
 def test_box_segmenter_and_box_masks(scene):
     image, _ = scene
     masks = registry.create("segmenter", "box").segment(image, np.array([[10, 2, 20, 10], [0, 0, 0.4, 0.4]]))

@@ -16,7 +16,7 @@ def _inputs(cfg, b=2, steps=None, seed=0):
     return {
         "z": torch.randn(b, steps, cfg.z_tokens, cfg.z_dim, generator=g),
         "lang": torch.randn(b, cfg.lang_dim, generator=g),
-        "state": torch.randn(b, steps, 7, generator=g),
+        "state": torch.randn(b, steps, cfg.state_dim, generator=g),
     }
 
 

@@ -9,11 +9,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 from visaflow_policy import NonFiniteLossError, TrainConfig, finetune, pretrain
-from visaflow_policy.datasets import WindowDataset, open_stores
+from visaflow_policy.datasets import WindowDataset, collect_clips, open_stores, split_holdout
 
 
 def _train(stage, **overrides):
-    base = {"batch_size": 16, "warmup_epochs": 0.5, "progress_bar": False, "log_every": 5, "eval_windows": 96}
+    base = {"batch_size": 16, "warmup_fraction": 0.1, "progress_bar": False, "log_every": 5, "eval_windows": 96}
     return TrainConfig.for_stage(stage, **{**base, **overrides})
 
 
@@ -74,18 +74,44 @@ def test_non_finite_loss_stops_naming_the_step(tmp_path, make_store, tiny_config
 def test_dataset_windows_targets_and_errors(tmp_path, human_store, robot_store, tiny_config, tiny_language):
     stores = open_stores([robot_store])
     cfg = tiny_config.replace(z_tokens=17, z_dim=32, lang_dim=tiny_language.dim)
-    ds = WindowDataset(stores, cfg, tiny_language, "finetune", per_task=3)
+    ds = WindowDataset(collect_clips(stores, "finetune", per_task=3), cfg, tiny_language, "finetune")
     assert len(ds.clips) == 6 and ds.tasks == {"task0": 3, "task1": 3} and len(ds) == 6 * 24
     first = ds[0]  # window ending at step 0: only the last step is real
     assert first["valid"].tolist() == [False, False, False, True]
     assert first["obs_target"].shape == (cfg.history, cfg.fwd_n, cfg.obs_targets, 32)
+    assert first["state"].shape == (cfg.history, cfg.state_dim)
     last = ds[23]  # window ending at the clip's last step: no future, chunk truncated
     assert not last["obs_mask"][-1].any() and last["action_mask"][-1].tolist() == [True, False, False]
     assert last["progress"][-1] == 1.0 and set(last["actions"][..., -1].unique().tolist()) <= {0.0, 1.0}
+    assert torch.equal(ds[5]["obs_current"][-1], ds[4]["obs_target"][-1, 0])  # copy-current z = pooled z_t
     with pytest.raises(ValueError, match="stage 2 needs robot features"):
-        WindowDataset(open_stores([human_store]), cfg, tiny_language, "finetune")
+        collect_clips(open_stores([human_store]), "finetune")
     with pytest.raises(ValueError, match="no usable clips"):
-        WindowDataset(stores, cfg, tiny_language, "pretrain", domain="human")
+        collect_clips(stores, "pretrain", domain="human")
+
+
+def test_holdout_keeps_small_tasks_whole(robot_store):
+    clips = collect_clips(open_stores([robot_store]), "finetune")
+    n = len(clips)
+    train, held = split_holdout(clips, 0.1, min_clips=100)
+    assert len(train) == n and held == []
+    train, held = split_holdout(clips, 0.25, min_clips=2)
+    tasks = {c[2]["task"] for c in held}
+    assert held and len(train) + len(held) == n and tasks == {c[2]["task"] for c in clips}
+    assert not {c[1] for c in held} & {c[1] for c in train}
+
+
+def test_language_sampled_per_window_from_the_paraphrases(robot_store, tiny_config, tiny_language):
+    clips = collect_clips(open_stores([robot_store]), "finetune", per_task=1)
+    clips = [(s, cid, {**info, "instructions": [info["instruction"], "another way to say it"]}) for s, cid, info in clips]
+    cfg = tiny_config.replace(z_tokens=17, z_dim=32, lang_dim=tiny_language.dim)
+    fixed = WindowDataset(clips, cfg, tiny_language, "finetune")
+    sampled = WindowDataset(clips, cfg, tiny_language, "finetune", sample_language=True)
+    own = fixed[0]["lang"]
+    assert all(torch.equal(fixed[0]["lang"], own) for _ in range(5))
+    torch.manual_seed(0)
+    draws = {tuple(sampled[0]["lang"][:4].tolist()) for _ in range(20)}
+    assert len(draws) == 2
 
 
 def test_bf16_autocast_and_checkpoint_rotation(tmp_path, robot_store, tiny_config, tiny_language):

@@ -184,7 +184,7 @@ def missing_paths(options: dict[str, Any]) -> list[tuple[str, str]]:
     out = []
     for option in WEIGHT_OPTIONS:
         value = options.get(option)
-        if not isinstance(value, str) or value in ("", "random"):
+        if not isinstance(value, str) or value in ("", "random", "embedded"):
             continue
         parts = value.split("/")
         hub_id = len(parts) == 2 and all(parts) and not value.startswith((".", "/", "~"))
@@ -398,12 +398,20 @@ class Experiment:
         from visaflow_policy.trainer import TrainConfig
 
         section = self.config[stage]
-        steps = int(section["steps"])
+        steps = section.get("steps")
+        extra = {k: section[k] for k in ("warmup_fraction", "holdout", "weight_decay") if section.get(k) is not None}
         return TrainConfig.for_stage(
-            stage, max_steps=steps, batch_size=int(section["batch_size"]), lr=float(section["lr"]),
-            seed=int(self.config["seed"]), device=self.config.get("device", "cpu"),
-            log_every=max(1, min(10, steps // 20)), checkpoint_every=max(1, steps // 2), eval_windows=128,
+            stage, epochs=float(section["epochs"]), max_steps=int(steps) if steps else None,
+            batch_size=int(section["batch_size"]), lr=float(section["lr"]), seed=int(self.config["seed"]),
+            device=self.config.get("device", "cpu"), log_every=10 if not steps else max(1, min(10, int(steps) // 20)),
+            checkpoint_every=500 if not steps else max(1, int(steps) // 2), eval_windows=256, **extra,
         )
+
+    def _write_flow(self, model_dir: Path, variant: str) -> None:
+        """MODEL_DIR/flow.json: the flow spec and language the features were made with (read by `visaflow eval`)."""
+        (model_dir / "flow.json").write_text(json.dumps(
+            {"spec": flow_spec(self.config, variant), "language": self.config["language"], "variant": variant},
+            indent=2, default=str))
 
     def _model_config(self):
         from visaflow_policy.configuration import VisaFlowConfig
@@ -421,8 +429,11 @@ class Experiment:
 
         def fn():
             info = pretrain([store], out, config=self._model_config(), train=train, language=self.language)
-            self.echo(f"stage 1 ({variant}): {info['steps']} steps on {info['windows']} windows, "
-                      f"loss -> {info['eval_end']['loss']:.4f}")
+            self._write_flow(out, variant)
+            end = info["eval_end"]
+            self.echo(f"stage 1 ({variant}): {info['steps']} steps on {info['windows']} windows; scored on "
+                      f"{info['eval_on']}: [OBS] MSE {end['obs']:.4f} (copy-current z "
+                      f"{end['baseline_obs_copy_current_z']:.4f})")
             return {"path": str(out), "steps": info["steps"], "eval_start": info["eval_start"],
                     "eval_end": info["eval_end"], "wall_s": info.get("wall_s")}
 
@@ -450,8 +461,14 @@ class Experiment:
         def fn():
             info = finetune([store], out, init=init, config=self._model_config(), train=train, language=self.language,
                             per_task=per_task)
-            self.echo(f"stage 2 ({arm}): {info['steps']} steps on {info['clips']} clips / {info['windows']} windows, "
-                      f"loss -> {info['eval_end']['loss']:.4f}" + (f", from {init}" if init else ", from scratch"))
+            self._write_flow(out, variant)
+            end = info["eval_end"]
+            self.echo(f"stage 2 ({arm}): {info['steps']} steps ({info['epochs']:.0f} epochs) on {info['clips']} clips "
+                      f"/ {info['windows']} windows" + (f", from {init}" if init else ", from scratch"))
+            self.echo(f"  scored on {info['eval_on']}: arm Smooth L1 {end['arm']:.4f} (task-mean action "
+                      f"{end['baseline_arm_task_mean']:.4f}), gripper BCE {end['gripper']:.4f} (task mean "
+                      f"{end['baseline_gripper_task_mean']:.4f}), [OBS] MSE {end['obs']:.4f} (copy-current z "
+                      f"{end['baseline_obs_copy_current_z']:.4f})")
             return {"path": str(out), "steps": info["steps"], "clips": info["clips"], "eval_end": info["eval_end"],
                     "init": str(init) if init else None, "wall_s": info.get("wall_s")}
 

@@ -45,8 +45,9 @@ DEFAULTS: dict[str, Any] = {
     },
     "extract": {"engine": "local", "workers": 2, "z_dtype": "float16"},
     "policy": {"config": "tiny", "overrides": {}},
-    "pretrain": {"steps": 2000, "batch_size": 32, "lr": 3.6e-4},
-    "finetune": {"steps": 4000, "batch_size": 32, "lr": 1e-3},
+    # schedules in epochs over the training windows (`steps` caps them); see visaflow-policy's README
+    "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4},
+    "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3},
     "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360},
     "report": {"fig5_clips": 4, "fig5_rows": 4, "overlay_arms": 1},
 }

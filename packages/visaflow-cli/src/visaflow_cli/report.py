@@ -87,6 +87,7 @@ def fig5(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clips: Sequ
     import matplotlib.pyplot as plt
     import torch
     from visaflow_core.featurestore import FeatureStore
+    from visaflow_policy.geometry import state_features
     from visaflow_policy.modeling import VisaFlowPolicy, pool_obs_targets
 
     model = VisaFlowPolicy.from_pretrained(model_dir).eval()
@@ -105,7 +106,7 @@ def fig5(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clips: Sequ
     first = clips[0]
     z = torch.from_numpy(store.load(first.clip_id, keys=["z"])["z"])
     robot_obs = np.asarray(first.extras["robot_obs"], np.float32)
-    state = torch.from_numpy(np.concatenate([robot_obs[:, :6], robot_obs[:, 14:15]], 1))
+    state = torch.from_numpy(state_features(robot_obs))
     lang = torch.from_numpy(np.asarray(language.encode([first.instruction]), np.float32))
     h, length = cfg.history, len(z)
     hits, ranks, picks = 0, [], []

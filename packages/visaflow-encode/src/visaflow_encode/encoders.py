@@ -23,7 +23,22 @@ from typing import Any
 
 import numpy as np
 
+#: `weights` value of the `mae` encoder that selects the MAE shipped inside this package.
+EMBEDDED = "embedded"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
+
+
+def embedded_mae_path() -> Path:
+    """The save_pretrained folder of the embedded MAE (visaflow_encode/weights/mae-playtable).
+
+    128 px, 16-px patches, width 192, 4 layers (65 tokens of 192); how it was made is in its training.json
+    and the package README. Raises FileNotFoundError if the package was installed without it.
+    """
+    path = Path(__file__).parent / "weights" / "mae-playtable"
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(f"the embedded MAE weights are missing from {path}: reinstall visaflow-encode, or pass "
+                                "-o encoder.weights=DIR (a `visaflow encode pretrain-mae` folder) or a hub id")
+    return path
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
@@ -112,13 +127,15 @@ class FrozenEncoder:
 class MAEEncoder(FrozenEncoder):
     """Frozen ViT-MAE encoder (kind "encoder", name "mae").
 
-    weights: a folder saved with `save_pretrained` (ViTMAEModel or ViTMAEForPreTraining, e.g. from
-    `visaflow encode pretrain-mae`) or a hub id such as "facebook/vit-mae-base" (transformers backend);
+    weights: "embedded" (the default: the small MAE shipped in this package, pre-trained on playtable
+    and hand-video frames, see `embedded_mae_path`), a folder saved with `save_pretrained` (ViTMAEModel or
+    ViTMAEForPreTraining, e.g. from `visaflow encode pretrain-mae`) or a hub id such as
+    "facebook/vit-mae-base" (transformers backend);
     for backend="timm", a checkpoint file (.safetensors / .pth) or None to let timm fetch
     `timm_model`'s pretrained weights. model_kwargs go to `timm.create_model` (e.g. img_size).
     """
 
-    def __init__(self, weights: str | os.PathLike | None = "facebook/vit-mae-base", backend: str = "transformers",
+    def __init__(self, weights: str | os.PathLike | None = EMBEDDED, backend: str = "transformers",
                  timm_model: str = "vit_base_patch16_224.mae", model_kwargs: dict[str, Any] | None = None,
                  batch_size: int = 32, bf16: bool | str = "auto", device: str = "cpu"):
         from visaflow_core import resolve_weights
@@ -130,6 +147,8 @@ class MAEEncoder(FrozenEncoder):
             import torch
             from transformers import ViTMAEModel
 
+            if str(weights) == EMBEDDED:
+                weights = embedded_mae_path()
             path = resolve_weights(weights, what="mae encoder (ViT-MAE)", files=("config.json",))
             self.model = ViTMAEModel.from_pretrained(str(path), mask_ratio=0.0)
             processor = _processor_config(path)

@@ -4,8 +4,9 @@ Each stored clip holds `z` (T, n_tokens, D) in `z_dtype` (float16 by default; `F
 returns float32), `points` float32 (T, N, 2), `visible` bool (T, N), and the clip's extras (robot
 data: actions (T, 7), rel_actions (T, 7), robot_obs (T, 15), scene_obs (T, 24); images such as
 rgb_gripper only when asked for by name). The info
-holds instruction, task, domain, length, phrases, entities found, points per entity, visible
-fraction and warnings.
+holds instruction, instructions (the task's paraphrases from clip.meta["instructions"], else
+[instruction]: list[str], non-empty), task, domain, length, phrases, entities found, points per
+entity, visible fraction and warnings.
 
 Resumable: clips already in the store are skipped, and results are written in input order on both
 engines, so a run killed at any moment and restarted ends with the same store as an uninterrupted run.
@@ -74,7 +75,10 @@ def clip_record(pipeline: FlowPipeline, clip: Clip, z_dtype: str = "float16",
         if key not in clip.extras:
             raise KeyError(f"clip {clip.clip_id} has no extras[{key!r}]; it has {sorted(clip.extras)}")
         arrays[key] = np.asarray(clip.extras[key])
-    info.update(instruction=clip.instruction, task=clip.task, domain=clip.domain, meta=_jsonable_meta(clip.meta))
+    meta = dict(clip.meta)
+    instructions = [str(t) for t in meta.pop("instructions", None) or [clip.instruction]]
+    info.update(instruction=clip.instruction, instructions=instructions, task=clip.task, domain=clip.domain,
+                meta=_jsonable_meta(meta))
     return arrays, info
 
 

@@ -78,20 +78,95 @@ def load_frames(source: str | Path, stride: int = 1, max_frames: int | None = No
     return out
 
 
+def build_mae(config):
+    """ViTMAEForPreTraining(config) with the decoder's fixed 2-D sin-cos position table filled in.
+
+    transformers (4.57) runs the decoder's own sin-cos initialisation and then `_init_weights`, which
+    zeros `decoder.decoder_pos_embed` (frozen, requires_grad=False) and the mask token: the decoder then
+    cannot tell one masked patch from another and the reconstruction loss stays near chance (0.96 after
+    30 epochs on playtable frames, vs 0.16 with the table). MAE's own code fills the table; so do we.
+    """
+    from transformers import ViTMAEForPreTraining
+
+    model = ViTMAEForPreTraining(config)
+    decoder = model.decoder
+    num_patches = decoder.decoder_pos_embed.shape[1] - 1
+    decoder.initialize_weights(num_patches)
+    if not bool(decoder.decoder_pos_embed.abs().sum() > 0):
+        raise RuntimeError("ViT-MAE decoder position table is still zero after initialisation (transformers changed?)")
+    return model
+
+
+def _pixels(frames: np.ndarray, image_size: int):
+    """uint8 (B, H, W, 3) -> ImageNet-normalised float (B, 3, S, S), the `mae` encoder's preprocessing."""
+    import torch
+    import torch.nn.functional as F
+
+    from visaflow_encode.encoders import IMAGENET_MEAN, IMAGENET_STD
+
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+    if x.shape[-2:] != (image_size, image_size):
+        x = F.interpolate(x, size=(image_size, image_size), mode="bilinear", align_corners=False, antialias=True)
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    return (x - mean) / std
+
+
+def _targets(model, pixels):
+    """The MAE's reconstruction targets (B, patches, patch_size**2 * 3), normalised per patch when norm_pix_loss."""
+    target = model.patchify(pixels)
+    if model.config.norm_pix_loss:
+        mean, var = target.mean(-1, keepdim=True), target.var(-1, keepdim=True)
+        target = (target - mean) / (var + 1.0e-6) ** 0.5
+    return target
+
+
+def evaluate_mae(model, frames: np.ndarray, reference: np.ndarray, seed: int = 0, batch_size: int = 64) -> dict[str, float]:
+    """Held-out reconstruction loss beside the trivial baselines, on frames uint8 (N, H, W, 3).
+
+    - loss: the MAE's own masked-patch loss (seeded masks, eval mode);
+    - mean_image: predicting, for every patch position, the mean target over `reference` frames (the
+      training frames), the best constant image;
+    - zero: predicting 0 (with norm_pix_loss, 1.0 = chance).
+    """
+    import torch
+
+    size = int(model.config.image_size)
+    was_training = model.training
+    model.eval()
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        mean_target = sum(_targets(model, _pixels(reference[i: i + batch_size], size)).sum(0)
+                          for i in range(0, len(reference), batch_size)) / len(reference)
+        sums = {"loss": 0.0, "mean_image": 0.0, "zero": 0.0}
+        for i in range(0, len(frames), batch_size):
+            pixels = _pixels(frames[i: i + batch_size], size)
+            n = len(pixels)
+            noise = torch.rand(n, mean_target.shape[0], generator=generator)
+            sums["loss"] += float(model(pixel_values=pixels, noise=noise).loss) * n
+            target = _targets(model, pixels)
+            sums["mean_image"] += float(((target - mean_target) ** 2).mean()) * n
+            sums["zero"] += float((target**2).mean()) * n
+    model.train(was_training)
+    return {k: v / len(frames) for k, v in sums.items()}
+
+
 def pretrain_mae(frames: np.ndarray, out: str | Path, config: dict[str, Any] | None = None, *, epochs: int = 10,
                  batch_size: int = 64, lr: float = 1e-3, weight_decay: float = 0.05, warmup_epochs: float = 1.0,
                  seed: int = 0, bf16: bool | str = "auto", progress: bool | None = None,
+                 eval_frames: np.ndarray | None = None, encoder_only: bool = False,
                  log: Callable[[str], None] | None = None) -> Path:
     """Train ViTMAEForPreTraining on frames uint8 (N, H, W, 3), save to `out`; returns `out`.
 
     config: ViTMAEConfig fields over SMALL_CONFIG. AdamW with linear warmup then cosine decay;
     frames are resized (bilinear, antialiased) to config image_size and ImageNet-normalised, the same
-    preprocessing the `mae` encoder applies. training.json records the mean loss per epoch.
+    preprocessing the `mae` encoder applies. training.json records the mean loss per epoch and, with
+    `eval_frames` (held-out frames), `evaluate_mae` before and after training. encoder_only saves the
+    ViTMAEModel alone (what the `mae` encoder loads; the decoder is only needed to continue pre-training).
     """
     import torch
-    import torch.nn.functional as F
     from tqdm.auto import tqdm
-    from transformers import ViTImageProcessor, ViTMAEConfig, ViTMAEForPreTraining
+    from transformers import ViTImageProcessor, ViTMAEConfig
 
     from visaflow_encode.encoders import IMAGENET_MEAN, IMAGENET_STD, bf16_supported
 
@@ -104,15 +179,15 @@ def pretrain_mae(frames: np.ndarray, out: str | Path, config: dict[str, Any] | N
     if cfg.image_size % cfg.patch_size:
         raise ValueError(f"image_size {cfg.image_size} must be a multiple of patch_size {cfg.patch_size}")
     torch.manual_seed(seed)
-    model = ViTMAEForPreTraining(cfg).train()
+    model = build_mae(cfg).train()
     use_bf16 = bf16_supported() if bf16 == "auto" else bool(bf16)
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.95))
     steps_per_epoch = math.ceil(len(frames) / batch_size)
     total, warmup = epochs * steps_per_epoch, max(1, int(warmup_epochs * steps_per_epoch))
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: (s + 1) / warmup if s < warmup else 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, total - warmup))))
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    held_out = np.asarray(eval_frames) if eval_frames is not None and len(eval_frames) else None
+    eval_start = evaluate_mae(model, held_out, frames, seed) if held_out is not None else None
     generator = torch.Generator().manual_seed(seed)
     history, start = [], time.perf_counter()
     bar = tqdm(total=total, desc="pretrain-mae", unit="step", disable=None if progress is None else not progress)
@@ -120,11 +195,9 @@ def pretrain_mae(frames: np.ndarray, out: str | Path, config: dict[str, Any] | N
         order = torch.randperm(len(frames), generator=generator).numpy()
         losses = []
         for i in range(0, len(frames), batch_size):
-            x = torch.from_numpy(frames[np.sort(order[i: i + batch_size])]).permute(0, 3, 1, 2).float() / 255.0
-            if x.shape[-2:] != (cfg.image_size, cfg.image_size):
-                x = F.interpolate(x, size=(cfg.image_size, cfg.image_size), mode="bilinear", align_corners=False, antialias=True)
+            pixels = _pixels(frames[np.sort(order[i: i + batch_size])], cfg.image_size)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
-                loss = model(pixel_values=(x - mean) / std).loss
+                loss = model(pixel_values=pixels).loss
             optimizer.zero_grad(set_to_none=True)
             loss.float().backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -136,14 +209,18 @@ def pretrain_mae(frames: np.ndarray, out: str | Path, config: dict[str, Any] | N
         if log is not None:
             log(f"epoch {epoch + 1}/{epochs}: loss {history[-1]['loss']:.4f}")
     bar.close()
+    eval_end = evaluate_mae(model, held_out, frames, seed) if held_out is not None else None
+    if eval_end is not None and log is not None:
+        log(f"held-out loss {eval_end['loss']:.4f} (mean image {eval_end['mean_image']:.4f}, zero {eval_end['zero']:.4f})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    model.save_pretrained(out)
+    (model.vit if encoder_only else model).save_pretrained(out)
     ViTImageProcessor(size={"height": cfg.image_size, "width": cfg.image_size}, image_mean=list(IMAGENET_MEAN),
                       image_std=list(IMAGENET_STD)).save_pretrained(out)
     (out / "training.json").write_text(json.dumps({
         "frames": len(frames), "frame_size": list(frames.shape[1:3]), "epochs": epochs, "batch_size": batch_size,
         "lr": lr, "weight_decay": weight_decay, "seed": seed, "bf16": use_bf16, "seconds": time.perf_counter() - start,
+        "eval_frames": 0 if held_out is None else len(held_out), "eval_start": eval_start, "eval_end": eval_end,
         "history": history,
     }, indent=1))
     return out

@@ -13,7 +13,7 @@ import numpy as np
 from visaflow_core import Detection, EntitySegmentation
 from visaflow_core.contracts import check_image
 
-from visaflow_ground.entities import normalize_phrase
+from visaflow_ground.entities import canonical_name, normalize_phrase
 from visaflow_ground.result import record_missing
 
 
@@ -35,13 +35,21 @@ def _segmentation(context: dict[str, Any], image: np.ndarray, who: str) -> Entit
 
 
 def entity_ids(seg: EntitySegmentation, phrase: str) -> list[int]:
-    """Ids whose entity name matches `phrase`: the exact name, else names ending in it ("block" -> every "* block")."""
+    """Ids whose entity name matches `phrase`, tried as written, then as its vocabulary name ("sliding door"
+    -> "slider", `visaflow_ground.entities.canonical_name`): the exact name, else names ending in it
+    ("block" -> every "* block")."""
     want = normalize_phrase(phrase)
+    keys = list(dict.fromkeys((want, canonical_name(want))))
     names = {i: normalize_phrase(n) for i, n in seg.names.items()}
-    exact = [i for i, n in names.items() if n == want]
-    if exact:
-        return exact
-    return [i for i, n in names.items() if want and n.endswith(" " + want)]
+    for key in keys:
+        exact = [i for i, n in names.items() if n == key]
+        if exact:
+            return exact
+    for key in keys:
+        tail = [i for i, n in names.items() if key and n.endswith(" " + key)]
+        if tail:
+            return tail
+    return []
 
 
 def _bbox(mask: np.ndarray) -> tuple[float, float, float, float]:

@@ -46,14 +46,16 @@ class VisaFlowConfig:
     fwd_n: int = 3
     obs_grid: int = 2
     obs_target_norm: bool = True
+    cvae: bool = True
     cvae_latent: int = 8
     cvae_dim: int = 64
     cvae_layers: int = 1
     cvae_heads: int = 4
     arm_dim: int = 6
+    state_dim: int = 10
 
     def __post_init__(self) -> None:
-        for name in ("z_tokens", "z_dim", "lang_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",
+        for name in ("z_tokens", "z_dim", "lang_dim", "state_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",
                      "resampler_latents", "resampler_depth", "cvae_latent", "cvae_dim", "cvae_layers", "obs_grid"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"VisaFlowConfig.{name} must be >= 1, got {getattr(self, name)}")

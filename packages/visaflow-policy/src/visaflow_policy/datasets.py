@@ -4,14 +4,16 @@ A sample is the window of `history` steps ending at step t of one clip (left-pad
 before the clip starts, as the closed-loop agent sees it); every valid step of the window is supervised:
 
 - z (h, z_tokens, z_dim) inputs, obs_target (h, fwd_n, obs_targets, z_dim) = pooled z_{p+1..p+n} with
-  obs_mask (h, fwd_n) false past the clip's end;
-- stage 2 only: state (h, 7) = robot_obs tcp xyz + euler + gripper action; actions (h, chunk, 7) =
-  a_{p..p+k-1} in the end-effector frame (GR-MG; see geometry.py) with action_mask (h, chunk);
+  obs_mask (h, fwd_n) false past the clip's end, obs_current (h, obs_targets, z_dim) = pooled z_p (the
+  copy-current-z baseline of [OBS]);
+- stage 2 only: state (h, 10) = `geometry.state_features` (tcp xyz, sin/cos euler, gripper action);
+  actions (h, chunk, 7) = a_{p..p+k-1} in the end-effector frame (GR-MG; see geometry.py) with action_mask (h, chunk);
   progress (h,) = p / (T - 1), GR-MG's (t - start) / (end - start) over the annotated clip.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -22,7 +24,7 @@ import numpy as np
 import torch
 
 from visaflow_policy.configuration import VisaFlowConfig
-from visaflow_policy.geometry import world_relative_to_absolute, world_to_ee_actions
+from visaflow_policy.geometry import state_features, world_relative_to_absolute, world_to_ee_actions
 from visaflow_policy.modeling import pool_obs_targets
 
 STAGES = ("pretrain", "finetune")
@@ -58,53 +60,87 @@ def z_shape(stores) -> tuple[int, int]:
     return next(iter(shapes.values()))
 
 
-class WindowDataset(torch.utils.data.Dataset):
-    """Windows over the clips of `stores` for `stage` ("pretrain": [OBS] only; "finetune": all targets).
+def collect_clips(stores, stage: str, per_task: int | None = None, domain: str | None = None) -> list[tuple[Any, str, dict]]:
+    """(store, clip id, info) of every usable clip: `domain` filter, the first `per_task` clips of each task."""
+    if stage not in STAGES:
+        raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+    clips: list[tuple[Any, str, dict]] = []
+    counts: dict[str, int] = {}
+    for store in stores:
+        for cid in store.clip_ids:
+            info = store.info(cid)
+            if domain is not None and info.get("domain") != domain:
+                continue
+            task = clip_task(info)
+            if per_task is not None and counts.get(task, 0) >= per_task:
+                continue
+            if int(info["length"]) < 2:
+                continue
+            if not info.get("instruction"):
+                raise ValueError(f"clip {cid!r} in {store.root} has no instruction in its info")
+            if stage == "finetune":
+                keys = set(info.get("keys", []))
+                if "robot_obs" not in keys or not ({"actions", "rel_actions"} & keys):
+                    raise ValueError(
+                        f"clip {cid!r} in {store.root} has no robot_obs and actions/rel_actions (keys: "
+                        f"{sorted(keys)}); stage 2 needs robot features; use stage 1 for videos"
+                    )
+            counts[task] = counts.get(task, 0) + 1
+            clips.append((store, cid, info))
+    if not clips:
+        raise ValueError(f"no usable clips (domain={domain!r}, per_task={per_task}) in "
+                         f"{', '.join(str(s.root) for s in stores)}")
+    return clips
 
-    per_task keeps the first `per_task` clips of each task in store order (the 10% rule of GR-MG is 52);
-    domain filters clips by info["domain"]. Language embeddings of each clip's instruction come from
-    `language` (an object with encode(list[str]) -> (B, D)) and are computed once.
+
+def clip_task(info: dict) -> str:
+    """The task a clip belongs to (its label when it has no task name)."""
+    return str(info.get("task") or info.get("instruction"))
+
+
+def split_holdout(clips: list, fraction: float, min_clips: int = 10) -> tuple[list, list]:
+    """(train, held out): the last ceil(fraction * n) clips of each task with n >= min_clips are held out.
+
+    Tasks with fewer clips keep all of them for training (a few demos cannot spare one); store order is
+    recording order, so the held-out clips are the task's last demos.
+    """
+    by_task: dict[str, list[int]] = {}
+    for i, (_, _, info) in enumerate(clips):
+        by_task.setdefault(clip_task(info), []).append(i)
+    held = set()
+    for members in by_task.values():
+        if fraction > 0 and len(members) >= min_clips:
+            held.update(members[-max(1, math.ceil(fraction * len(members))):])
+    return [c for i, c in enumerate(clips) if i not in held], [c for i, c in enumerate(clips) if i in held]
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Windows over `clips` (from `collect_clips`) for `stage` ("pretrain": [OBS] only; "finetune": all targets).
+
+    Language: each clip's paraphrases (info["instructions"], else its own instruction) are embedded once
+    by `language` (encode(list[str]) -> (B, D)); with `sample_language` each window draws one of them
+    (torch's RNG), else it uses the clip's own instruction.
     """
 
-    def __init__(self, stores, config: VisaFlowConfig, language, stage: str, per_task: int | None = None,
-                 domain: str | None = None, window_stride: int = 1, cache_clips: int = 64):
+    def __init__(self, clips: list[tuple[Any, str, dict]], config: VisaFlowConfig, language, stage: str,
+                 window_stride: int = 1, cache_clips: int = 64, sample_language: bool = False):
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
         if window_stride < 1:
             raise ValueError(f"window_stride must be >= 1, got {window_stride}")
+        if not clips:
+            raise ValueError("WindowDataset needs at least one clip")
         self.config, self.stage, self.cache_clips = config, stage, cache_clips
-        self.clips: list[tuple[Any, str, dict]] = []
-        counts: dict[str, int] = {}
-        for store in stores:
-            for cid in store.clip_ids:
-                info = store.info(cid)
-                if domain is not None and info.get("domain") != domain:
-                    continue
-                task = str(info.get("task") or info.get("instruction"))
-                if per_task is not None and counts.get(task, 0) >= per_task:
-                    continue
-                if int(info["length"]) < 2:
-                    continue
-                if not info.get("instruction"):
-                    raise ValueError(f"clip {cid!r} in {store.root} has no instruction in its info")
-                if stage == "finetune":
-                    keys = set(info.get("keys", []))
-                    if "robot_obs" not in keys or not ({"actions", "rel_actions"} & keys):
-                        raise ValueError(
-                            f"clip {cid!r} in {store.root} has no robot_obs and actions/rel_actions (keys: "
-                            f"{sorted(keys)}); stage 2 needs robot features; use stage 1 for videos"
-                        )
-                counts[task] = counts.get(task, 0) + 1
-                self.clips.append((store, cid, info))
-        if not self.clips:
-            raise ValueError(f"no usable clips (domain={domain!r}, per_task={per_task}) in "
-                             f"{', '.join(str(s.root) for s in stores)}")
-        instructions = sorted({info["instruction"] for _, _, info in self.clips})
-        embeddings = np.asarray(language.encode(instructions), dtype=np.float32)
-        if embeddings.shape != (len(instructions), config.lang_dim):
+        self.clips, self.sample_language = list(clips), sample_language
+        self.tasks: dict[str, int] = {}
+        for _, _, info in self.clips:
+            self.tasks[clip_task(info)] = self.tasks.get(clip_task(info), 0) + 1
+        self.paraphrases = [sorted({info["instruction"], *info.get("instructions", [])}) for _, _, info in self.clips]
+        texts = sorted({t for group in self.paraphrases for t in group})
+        embeddings = np.asarray(language.encode(texts), dtype=np.float32)
+        if embeddings.shape != (len(texts), config.lang_dim):
             raise ValueError(f"language encoder gave {embeddings.shape}, the model expects (B, {config.lang_dim})")
-        self.lang = {text: torch.from_numpy(e) for text, e in zip(instructions, embeddings)}
-        self.tasks = counts
+        self.lang = {text: torch.from_numpy(e) for text, e in zip(texts, embeddings)}
         self.index = [(c, t) for c, (_, _, info) in enumerate(self.clips)
                       for t in range(0, int(info["length"]), window_stride)]
         self._cache: OrderedDict[int, dict[str, torch.Tensor]] = OrderedDict()
@@ -130,7 +166,7 @@ class WindowDataset(torch.utils.data.Dataset):
             robot_obs = np.asarray(arrays["robot_obs"], np.float64)
             absolute = arrays["actions"] if "actions" in arrays else world_relative_to_absolute(robot_obs, arrays["rel_actions"])
             data["actions"] = torch.from_numpy(world_to_ee_actions(robot_obs, absolute))
-            data["state"] = torch.from_numpy(np.concatenate([robot_obs[:, :6], robot_obs[:, 14:15]], 1).astype(np.float32))
+            data["state"] = torch.from_numpy(state_features(robot_obs))
         self._cache[c] = data
         while len(self._cache) > self.cache_clips:
             self._cache.popitem(last=False)
@@ -145,9 +181,15 @@ class WindowDataset(torch.utils.data.Dataset):
         valid = pos >= 0
         p = pos.clamp_min(0)
         future = p[:, None] + torch.arange(1, cfg.fwd_n + 1)[None]
+        if self.sample_language:
+            group = self.paraphrases[c]
+            text = group[int(torch.randint(len(group), ()))]
+        else:
+            text = self.clips[c][2]["instruction"]
         item = {
             "z": data["z"][p] * valid[:, None, None],
-            "lang": self.lang[self.clips[c][2]["instruction"]],
+            "lang": self.lang[text],
+            "obs_current": data["target"][p],
             "valid": valid,
             "obs_target": data["target"][future.clamp_max(length - 1)],
             "obs_mask": valid[:, None] & (future < length),

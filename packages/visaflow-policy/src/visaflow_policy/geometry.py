@@ -69,3 +69,18 @@ def ee_to_world_action(robot_obs: np.ndarray, arm_ee: np.ndarray, gripper_open: 
     drot = _wrap(target - robot_obs[3:6]) * ROT_SCALE
     action = np.concatenate([dpos, drot, [1.0 if gripper_open else -1.0]])
     return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+#: Width of `state_features`: tcp xyz (3) + sin, cos of the tcp euler angles (6) + gripper action (1).
+STATE_DIM = 10
+
+
+def state_features(robot_obs: np.ndarray) -> np.ndarray:
+    """robot_obs (..., 15) -> policy state (..., 10) float32: tcp xyz, sin(euler), cos(euler), gripper (+1/-1).
+
+    Raw Euler angles wrap: the gripper's roll sits at +-pi, so half the frames of a demo read ~-pi and the
+    rest ~+pi. sin/cos is continuous; the dataset and the agent both call this one function.
+    """
+    robot_obs = np.asarray(robot_obs, np.float64)
+    euler = robot_obs[..., 3:6]
+    return np.concatenate([robot_obs[..., :3], np.sin(euler), np.cos(euler), robot_obs[..., 14:15]], -1).astype(np.float32)

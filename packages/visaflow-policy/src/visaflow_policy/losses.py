@@ -51,8 +51,11 @@ def finetune_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     arm = _masked_mean(F.smooth_l1_loss(out["arm"].float(), batch["actions"][..., :-1].float(), reduction="none"), amask)
     gripper = _masked_mean(F.binary_cross_entropy_with_logits(
         out["gripper_logit"].float(), batch["actions"][..., -1].float(), reduction="none"), amask)
-    mu, logvar = out["mu"].float(), out["logvar"].float()
-    kl = _masked_mean((-0.5 * (1 + logvar - mu**2 - logvar.exp())).sum(-1), valid)
+    if "mu" in out:
+        mu, logvar = out["mu"].float(), out["logvar"].float()
+        kl = _masked_mean((-0.5 * (1 + logvar - mu**2 - logvar.exp())).sum(-1), valid)
+    else:  # the prior mean (evaluation of the actions the model would execute) or no CVAE
+        kl = torch.zeros((), device=arm.device)
     act = weights.arm * arm + weights.gripper * gripper + weights.kl * kl
     obs = obs_loss(out["obs"], batch["obs_target"], batch["obs_mask"])
     progress = _masked_mean((out["progress"].float() - batch["progress"].float()) ** 2, valid)

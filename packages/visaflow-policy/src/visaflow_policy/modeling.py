@@ -80,20 +80,23 @@ class ActionCVAE(nn.Module):
     """GR-MG-style conditional VAE action head over the [ACT] embedding.
 
     Encoder: [CLS, act_emb, a_1..a_k] -> (mu, logvar) of a `cvae_latent`-d latent. Decoder:
-    [latent, act_emb, q_1..q_k] -> per step arm (6) and gripper logit (1).
+    [latent, act_emb, q_1..q_k] -> per step arm (6) and gripper logit (1). config.cvae False: no encoder,
+    a deterministic chunk decoder (latent 0).
     """
 
     def __init__(self, config: VisaFlowConfig):
         super().__init__()
         c, k = config.cvae_dim, config.chunk
         self.latent_dim, self.chunk = config.cvae_latent, k
-        self.enc_cond = nn.Linear(config.hidden, c)
-        self.enc_action = nn.Linear(config.arm_dim + 1, c)
-        self.enc_cls = nn.Parameter(torch.zeros(c))
-        self.enc_pos = nn.Parameter(torch.randn(k + 2, c) * 0.02)
-        self.encoder = nn.ModuleList(Block(c, config.cvae_heads, 4.0, config.dropout) for _ in range(config.cvae_layers))
-        self.enc_norm = nn.LayerNorm(c)
-        self.to_stats = nn.Linear(c, 2 * config.cvae_latent)
+        if config.cvae:  # the posterior encoder exists only for a CVAE; without it the decoder gets latent 0
+            self.enc_cond = nn.Linear(config.hidden, c)
+            self.enc_action = nn.Linear(config.arm_dim + 1, c)
+            self.enc_cls = nn.Parameter(torch.zeros(c))
+            self.enc_pos = nn.Parameter(torch.randn(k + 2, c) * 0.02)
+            self.encoder = nn.ModuleList(Block(c, config.cvae_heads, 4.0, config.dropout)
+                                         for _ in range(config.cvae_layers))
+            self.enc_norm = nn.LayerNorm(c)
+            self.to_stats = nn.Linear(c, 2 * config.cvae_latent)
         self.dec_latent = nn.Linear(config.cvae_latent, c)
         self.dec_cond = nn.Linear(config.hidden, c)
         self.dec_queries = nn.Parameter(torch.randn(k, c) * 0.02)
@@ -134,7 +137,7 @@ class VisaFlowPolicy(nn.Module):
         h, d = config.hidden, config.z_dim
         self.z_norm = nn.LayerNorm(d)
         self.lang_proj = nn.Linear(config.lang_dim, h)
-        self.arm_proj = nn.Linear(config.arm_dim, h)
+        self.arm_proj = nn.Linear(config.state_dim - 1, h)
         self.gripper_proj = nn.Linear(2, h)
         self.state_proj = nn.Linear(2 * h, h)
         self.cls_proj = nn.Linear(d, h)
@@ -175,7 +178,7 @@ class VisaFlowPolicy(nn.Module):
 
     # ----- forward ----------------------------------------------------------------------------------------
     def embed_state(self, state: torch.Tensor) -> torch.Tensor:
-        """state (..., 7): arm 6 + gripper (+1 open / -1 closed) -> (..., hidden)."""
+        """state (..., state_dim): arm (geometry.state_features) + gripper (+1 open / -1 closed) -> (..., hidden)."""
         gripper = F.one_hot((state[..., -1] > 0).long(), 2).to(state.dtype)
         return self.state_proj(torch.cat([self.arm_proj(state[..., :-1]), self.gripper_proj(gripper)], -1))
 
@@ -191,10 +194,10 @@ class VisaFlowPolicy(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Run g_psi over a history window.
 
-        z (B, h, z_tokens, z_dim); lang (B, lang_dim); state (B, h, 7) or None (no state: its tokens are
+        z (B, h, z_tokens, z_dim); lang (B, lang_dim); state (B, h, state_dim) or None (no state: its tokens are
         masked out, as for human videos); valid bool (B, h) (False = left padding); actions (B, h, k, 7)
         and action_mask bool (B, h, k) feed the CVAE posterior (sampled in training, its mean in eval;
-        None: the prior mean, latent 0).
+        None: the prior mean, latent 0). With config.cvae False the head is a plain decoder: latent 0 always.
         Returns obs (B, h, fwd_n, obs_targets, z_dim), progress (B, h) and, with `with_actions`,
         arm (B, h, k, 6), gripper_logit (B, h, k), plus mu / logvar (B, h, latent) when actions are given.
         """
@@ -241,7 +244,7 @@ class VisaFlowPolicy(nn.Module):
         }
         if with_actions:
             cond = x[:, :, i_act].reshape(b * steps, c.hidden)
-            if actions is not None:
+            if actions is not None and c.cvae:
                 if action_mask is None:
                     action_mask = torch.ones(actions.shape[:3], dtype=torch.bool, device=z.device)
                 mu, logvar = self.action_head.encode(cond, actions.reshape(b * steps, c.chunk, -1).to(cond.dtype),

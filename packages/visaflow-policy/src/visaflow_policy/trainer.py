@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from visaflow_policy.configuration import VisaFlowConfig
-from visaflow_policy.datasets import WindowDataset, open_stores, z_shape
+from visaflow_policy.datasets import WindowDataset, clip_task, collect_clips, open_stores, split_holdout, z_shape
 from visaflow_policy.language import create_language_encoder
 from visaflow_policy.losses import LossWeights, finetune_loss, pretrain_loss
 from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowPolicy
@@ -45,14 +45,19 @@ class NonFiniteLossError(FloatingPointError):
 
 @dataclass
 class TrainConfig:
-    """Optimisation and bookkeeping; defaults follow GR-MG (see `for_stage`)."""
+    """Optimisation and bookkeeping; defaults follow GR-MG (see `for_stage`).
+
+    The schedule is sized in epochs (`max_steps` caps it); warm-up is `warmup_fraction` of all steps.
+    `holdout`: fraction of each task's clips (tasks with >= `holdout_min_clips` clips) held out of training
+    and scored at the start and the end; with none held out the training clips are scored (run.json says which).
+    """
 
     epochs: float = 50.0
     max_steps: int | None = None
     batch_size: int = 32
     lr: float = 1e-3
     weight_decay: float = 0.01
-    warmup_epochs: float = 1.0
+    warmup_fraction: float = 0.03
     min_lr_ratio: float = 0.0
     grad_clip: float = 1.0
     bf16: bool = False
@@ -63,6 +68,8 @@ class TrainConfig:
     checkpoint_every: int = 500
     keep_checkpoints: int = 2
     eval_windows: int = 256
+    holdout: float = 0.1
+    holdout_min_clips: int = 10
     resume: bool = True
     stop_after: int | None = None
     progress_bar: bool | None = None
@@ -173,19 +180,56 @@ def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def _forward(model, batch: dict[str, torch.Tensor], stage: str, weights: LossWeights) -> dict[str, torch.Tensor]:
+def _forward(model, batch: dict[str, torch.Tensor], stage: str, weights: LossWeights,
+             posterior: bool = True) -> dict[str, torch.Tensor]:
+    """Loss terms of one batch; posterior=False decodes actions from the CVAE prior (what the agent executes)."""
     if stage == "pretrain":
         out = model(batch["z"], batch["lang"], valid=batch["valid"], with_actions=False)
         return pretrain_loss(out, batch)
     out = model(batch["z"], batch["lang"], state=batch["state"], valid=batch["valid"],
-                actions=batch["actions"], action_mask=batch["action_mask"])
+                actions=batch["actions"] if posterior else None, action_mask=batch["action_mask"])
     return finetune_loss(out, batch, weights)
+
+
+def task_mean_actions(dataset: WindowDataset) -> dict[str, torch.Tensor]:
+    """{task: mean EE-frame action (7,)} over every frame of the dataset's clips (the task-mean baseline)."""
+    sums: dict[str, torch.Tensor] = {}
+    counts: dict[str, int] = {}
+    for c, (_, _, info) in enumerate(dataset.clips):
+        actions = dataset._clip(c)["actions"].double()
+        task = clip_task(info)
+        sums[task] = sums.get(task, torch.zeros(actions.shape[-1], dtype=torch.float64)) + actions.sum(0)
+        counts[task] = counts.get(task, 0) + len(actions)
+    return {t: (sums[t] / counts[t]).float() for t in sums}
+
+
+def _baselines(batch: dict[str, torch.Tensor], stage: str, action_means: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    """Trivial predictors scored like the model: copy-current z for [OBS]; task-mean action (B, 7) for [ACT]."""
+    import torch.nn.functional as F
+
+    from visaflow_policy.losses import _masked_mean, obs_loss
+
+    current = batch["obs_current"][:, :, None].expand_as(batch["obs_target"])
+    out = {"obs_copy_current_z": obs_loss(current, batch["obs_target"], batch["obs_mask"])}
+    if stage == "finetune" and action_means is not None:
+        target, mask = batch["actions"], batch["action_mask"]
+        mean = action_means[:, None, None].expand_as(target)
+        out["arm_task_mean"] = _masked_mean(F.smooth_l1_loss(mean[..., :-1], target[..., :-1], reduction="none"), mask)
+        p = mean[..., -1].clamp(1e-4, 1 - 1e-4)
+        out["gripper_task_mean"] = _masked_mean(F.binary_cross_entropy(p, target[..., -1], reduction="none"), mask)
+    return out
 
 
 @torch.no_grad()
 def evaluate(model: VisaFlowPolicy, dataset: WindowDataset, stage: str, weights: LossWeights,
-             device: torch.device, max_windows: int = 256, batch_size: int = 32) -> dict[str, float]:
-    """Mean loss terms over a fixed, evenly spaced subset of windows (eval mode: no dropout, CVAE mean)."""
+             device: torch.device, max_windows: int = 256, batch_size: int = 32,
+             action_means: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
+    """Mean loss terms over a fixed, evenly spaced subset of windows, beside the trivial baselines.
+
+    Eval mode (no dropout) and actions decoded from the CVAE prior (latent 0), as the agent runs: the
+    posterior would see the target actions. `baseline_*` terms: copy-current z for [OBS] and, with
+    `action_means` ({task: (7,)}, from the training clips), the task-mean action for arm and gripper.
+    """
     was_training = model.training
     model.eval()
     idx = np.unique(np.linspace(0, len(dataset) - 1, min(max_windows, len(dataset))).astype(int)).tolist()
@@ -193,7 +237,14 @@ def evaluate(model: VisaFlowPolicy, dataset: WindowDataset, stage: str, weights:
     for i in range(0, len(idx), batch_size):
         chunk = idx[i:i + batch_size]
         batch = _to(torch.utils.data.default_collate([dataset[j] for j in chunk]), device)
-        for k, v in _forward(model, batch, stage, weights).items():
+        terms = _forward(model, batch, stage, weights, posterior=False)
+        means = None
+        if action_means is not None:
+            tasks = [clip_task(dataset.clips[dataset.index[j][0]][2]) for j in chunk]
+            fallback = torch.stack(list(action_means.values())).mean(0)
+            means = torch.stack([action_means.get(t, fallback) for t in tasks]).to(device)
+        terms.update({f"baseline_{k}": v for k, v in _baselines(batch, stage, means).items()})
+        for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v) * len(chunk)
     model.train(was_training)
     return {k: v / len(idx) for k, v in sums.items()}
@@ -257,11 +308,20 @@ def _untrained_modules(model: VisaFlowPolicy) -> list[str]:
 
 
 def _summary(info: dict[str, Any]) -> str:
-    """Markdown table of every loss term at the start and the end of the run."""
+    """Markdown table of every loss term at the start and the end of the run, beside its trivial baseline."""
     start, end = info.get("eval_start") or {}, info["eval_end"]
-    rows = [f"| {k} | {start.get(k, float('nan')):.4g} | {v:.4g} |" for k, v in end.items()]
-    return (f"# visaflow {info['stage']}: {info['steps']} steps, {info['windows']} windows of {info['clips']} clips\n\n"
-            "| loss term | start | end |\n|---|---|---|\n" + "\n".join(rows) + "\n")
+    baseline = {"obs": "baseline_obs_copy_current_z", "arm": "baseline_arm_task_mean",
+                "gripper": "baseline_gripper_task_mean"}
+    rows = []
+    for k, v in end.items():
+        if k.startswith("baseline_"):
+            continue
+        ref = f"{end[baseline[k]]:.4g} ({baseline[k][9:]})" if baseline.get(k) in end else ""
+        rows.append(f"| {k} | {start.get(k, float('nan')):.4g} | {v:.4g} | {ref} |")
+    return (f"# visaflow {info['stage']}: {info['steps']} steps ({info.get('epochs', 0):.1f} epochs), "
+            f"{info['windows']} windows of {info['clips']} clips\n\n"
+            f"Scored on {info.get('eval_on', 'the training clips')}; actions from the CVAE prior (latent 0).\n\n"
+            "| loss term | start | end | trivial baseline |\n|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
 def _resolve_config(config: VisaFlowConfig | str | None, init_config: VisaFlowConfig | None) -> VisaFlowConfig:
@@ -331,11 +391,15 @@ def run_training(
     model.to(d.device)
     torch.manual_seed(train.seed + 7919 * (d.rank + 1))  # per-rank dropout / CVAE noise streams
 
-    dataset = WindowDataset(stores, cfg, language, stage, per_task=per_task, domain=domain,
-                            window_stride=window_stride)
+    clips = collect_clips(stores, stage, per_task=per_task, domain=domain)
+    train_clips, held_out = split_holdout(clips, train.holdout, train.holdout_min_clips)
+    dataset = WindowDataset(train_clips, cfg, language, stage, window_stride=window_stride, sample_language=True)
+    eval_set = WindowDataset(held_out or train_clips, cfg, language, stage)
+    action_means = task_mean_actions(dataset) if stage == "finetune" else None
     steps_per_epoch = len(_epoch_batches(len(dataset), train.batch_size, d.world, d.rank, train.seed, 0))
-    total = train.max_steps or max(1, math.ceil(train.epochs * steps_per_epoch))
-    warmup = min(total, max(1, round(train.warmup_epochs * steps_per_epoch)))
+    total = max(1, math.ceil(train.epochs * steps_per_epoch))
+    total = min(total, train.max_steps) if train.max_steps else total
+    warmup = min(total, max(1, round(train.warmup_fraction * total)))
 
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "emb" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "emb" not in n)]
@@ -360,7 +424,7 @@ def run_training(
         _set_rng_state(state["rng"][d.rank])
         start_step, resumed_from = int(state["position"]["step"]), str(last)
 
-    eval_start = evaluate(model, dataset, stage, train.loss, d.device, train.eval_windows) \
+    eval_start = evaluate(model, eval_set, stage, train.loss, d.device, train.eval_windows, action_means=action_means) \
         if d.main and resumed_from is None else None
     _barrier(d)
 
@@ -437,7 +501,10 @@ def run_training(
 
     info: dict[str, Any] = {
         "stage": stage, "out_dir": str(out_dir), "steps": step, "total_steps": total,
-        "steps_per_epoch": steps_per_epoch, "windows": len(dataset), "clips": len(dataset.clips),
+        "steps_per_epoch": steps_per_epoch, "epochs": step / steps_per_epoch, "windows": len(dataset),
+        "clips": len(dataset.clips), "eval_on": f"{len(held_out)} held-out clips" if held_out else
+        f"the {len(train_clips)} training clips (no task has {train.holdout_min_clips} clips to hold some out)",
+        "held_out_clips": [cid for _, cid, _ in held_out],
         "tasks": len(dataset.tasks), "world_size": d.world, "parameters": model.num_parameters(),
         "init": init_report, "resumed_from": resumed_from, "stopped_at": stopped_at,
         "checkpoint": str(latest_checkpoint(out_dir)) if d.main else None,
@@ -446,7 +513,8 @@ def run_training(
     if stopped_at is None:
         if d.main:
             info["eval_start"] = eval_start
-            info["eval_end"] = evaluate(model, dataset, stage, train.loss, d.device, train.eval_windows)
+            info["eval_end"] = evaluate(model, eval_set, stage, train.loss, d.device, train.eval_windows,
+                                        action_means=action_means)
             model.save_pretrained(out_dir)
         info["wall_s"] = round(time.time() - started, 3)
         if d.main:

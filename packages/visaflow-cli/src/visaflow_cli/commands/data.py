@@ -1,4 +1,5 @@
-"""`visaflow data generate | pack | info`: CALVIN-format demonstrations, the packed format, a summary."""
+"""`visaflow data generate | pack | info | language`: CALVIN-format demonstrations, the packed format, a summary,
+and how far CALVIN's validation instructions are from the training paraphrases."""
 
 from __future__ import annotations
 
@@ -103,5 +104,86 @@ def info(root, split, packed, percent, json_out) -> None:
     if json_out is not None:
         json_out.write_text(json.dumps(report, indent=2))
 
+
+def language_confusion(encoder, train: dict[str, list[str]], validation: dict[str, str]) -> dict:
+    """Is each task's validation sentence nearest (cosine) to its own training paraphrases?
+
+    encoder.encode(list[str]) -> (B, D) (re-normalised here). Per task: own / other best cosine to a
+    paraphrase and to a task centroid (mean paraphrase embedding), their margins (own - other, > 0 is
+    right) and the nearest other paraphrase; summary counts of the tasks that are wrong.
+    """
+    import numpy as np
+
+    tasks = list(validation)
+    texts = [t for task in tasks for t in train[task]]
+    owner = np.array([i for i, task in enumerate(tasks) for _ in train[task]])
+    emb = np.asarray(encoder.encode(texts + [validation[t] for t in tasks]), dtype=np.float64)
+    if emb.ndim != 2 or len(emb) != len(texts) + len(tasks):
+        raise click.ClickException(f"language encoder returned shape {emb.shape}, expected ({len(texts) + len(tasks)}, D)")
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True).clip(1e-12)
+    para, val = emb[: len(texts)], emb[len(texts):]
+    centroids = np.stack([para[owner == i].mean(0) for i in range(len(tasks))])
+    centroids /= np.linalg.norm(centroids, axis=1, keepdims=True).clip(1e-12)
+    cos_para, cos_cent = val @ para.T, val @ centroids.T
+    report: dict = {"tasks": {}}
+    for i, task in enumerate(tasks):
+        own, other = owner == i, owner != i
+        j = int(np.flatnonzero(other)[cos_para[i, other].argmax()])
+        c = np.delete(cos_cent[i], i)
+        k = int(np.delete(np.arange(len(tasks)), i)[c.argmax()])
+        report["tasks"][task] = {
+            "validation": validation[task],
+            "paraphrase_own": float(cos_para[i, own].max()), "paraphrase_other": float(cos_para[i, j]),
+            "paraphrase_margin": float(cos_para[i, own].max() - cos_para[i, j]),
+            "nearest_other": {"task": tasks[owner[j]], "text": texts[j]},
+            "centroid_own": float(cos_cent[i, i]), "centroid_other": float(cos_cent[i, k]),
+            "centroid_margin": float(cos_cent[i, i] - cos_cent[i, k]), "nearest_other_centroid": tasks[k],
+        }
+    rows = report["tasks"].values()
+    report["summary"] = {"tasks": len(tasks),
+                         "nearer_other_paraphrase": sum(r["paraphrase_margin"] <= 0 for r in rows),
+                         "nearer_other_centroid": sum(r["centroid_margin"] <= 0 for r in rows)}
+    return report
+
+
+@data.command("language")
+@click.option("--language", "name", default="minilm", show_default=True, help="Registered language encoder.")
+@click.option("--root", "roots", multiple=True, type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Also compare with the annotations recorded in ROOT/<split> (repeatable; one paraphrase per clip).")
+@click.option("--split", default="training", show_default=True, help="Split of each --root.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path))
+def language(name, roots, split, json_out) -> None:
+    """Per task: is CALVIN's validation instruction nearer its own training paraphrases than another task's?"""
+    from visaflow_core import registry
+    from visaflow_core.datasets.calvin import CalvinDataset
+    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION
+
+    encoder = registry.create("language", name)
+    tables = {"paraphrases": TRAIN_INSTRUCTIONS}
+    if roots:
+        recorded: dict[str, set[str]] = {}
+        for root in roots:
+            for ann in CalvinDataset(root, split).annotations:
+                recorded.setdefault(ann.task, set()).add(ann.instruction)
+        missing = sorted(set(VALIDATION_INSTRUCTION) - set(recorded))
+        if missing:
+            raise click.ClickException(f"the --root splits annotate no window of {', '.join(missing)}")
+        tables["recorded"] = {task: sorted(v) for task, v in recorded.items()}
+    report = {"language": name, "roots": [str(r) for r in roots]}
+    for label, train in tables.items():
+        result = report[label] = language_confusion(encoder, train, VALIDATION_INSTRUCTION)
+        n = sum(len(train[t]) for t in VALIDATION_INSTRUCTION)
+        click.echo(f"\n{label}: validation instruction vs {n} training sentences ({name}, cosine)")
+        click.echo(f"{'task':<24} {'paraphrase':>10} {'margin':>7}  {'centroid':>8} {'margin':>7}  nearest other sentence")
+        for task, r in result["tasks"].items():
+            para = "own" if r["paraphrase_margin"] > 0 else "OTHER"
+            cent = "own" if r["centroid_margin"] > 0 else "OTHER"
+            click.echo(f"{task:<24} {para:>10} {r['paraphrase_margin']:+7.3f}  {cent:>8} {r['centroid_margin']:+7.3f}  "
+                       f"{r['nearest_other']['task']}: {r['nearest_other']['text']!r}")
+        s = result["summary"]
+        click.echo(f"{s['nearer_other_paraphrase']} of {s['tasks']} validation instructions are nearer another task's "
+                   f"training sentence ({s['nearer_other_centroid']} of {s['tasks']} nearer another task's centroid)")
+    if json_out is not None:
+        json_out.write_text(json.dumps(report, indent=2))
 
 COMMANDS = [data]

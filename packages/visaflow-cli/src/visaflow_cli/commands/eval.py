@@ -1,4 +1,5 @@
-"""`visaflow eval`: CALVIN's multistep protocol on the playtable (or real calvin_env), Franka's on franka."""
+"""`visaflow eval`: CALVIN's multistep protocol on the playtable (or real calvin_env), Franka's on franka;
+with --tasks, single-task evaluation (N one-subtask episodes per task, visaflow_envs.calvin.single)."""
 
 from __future__ import annotations
 
@@ -41,9 +42,79 @@ def registry_policy_factory(name: str, options: dict[str, Any]) -> Callable[[Any
     return factory
 
 
-def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str, **flow: Any):
-    """policy_factory(env, seed) of the `visaflow` agent over a StreamingFlow built from the flow flags
-    (validated first: unknown plugins or missing weights fail before any rollout)."""
+#: flow.json keys of the flow flags (the rest of the spec comes from the model alone)
+FLOW_FLAGS = ("grounder", "segmenter", "tracker", "encoder")
+
+
+def _same(model: Any, given: Any) -> bool:
+    """Equal, or two spellings of one existing path (runs/x/mae vs ./runs/x/mae)."""
+    if model == given:
+        return True
+    if isinstance(model, str) and isinstance(given, str) and Path(model).expanduser().exists():
+        return Path(model).expanduser().resolve() == Path(given).expanduser().resolve()
+    return False
+
+
+def check_flow_flags(model: dict[str, Any], source: Path, variant: str | None, language: str | None = None,
+                     stage_options: tuple[str, ...] = (), **flags: Any) -> dict[str, Any]:
+    """The model's flow.json spec, with `STAGE.device=` flow options applied (placement, not a flow setting).
+
+    Every other flag given (not None) must agree with the model: a ClickException names each key that
+    disagrees, with the model's and the given value.
+    """
+    import copy
+
+    from visaflow_cli.commands.run import STAGES
+    from visaflow_cli.config import ConfigError, parse_override
+
+    spec = copy.deepcopy(model["spec"])
+    lang = model["language"]
+    given: list[tuple[str, Any, Any]] = [(k, spec.get(k), flags.get(k)) for k in FLOW_FLAGS]
+    given += [("language", lang["name"], language), ("variant", model.get("variant"), variant)]
+    for text in stage_options:
+        try:
+            path, value = parse_override(text)
+        except ConfigError as exc:
+            raise click.UsageError(str(exc)) from exc
+        if len(path) < 2 or path[0] not in STAGES:
+            raise click.UsageError(f"--flow-option {text!r}: expected STAGE.KEY=VALUE with STAGE one of {', '.join(STAGES)}")
+        options = lang.setdefault("options", {}) if path[0] == "language" else spec[f"{path[0]}_options"]
+        if path[1:] == ["device"]:
+            options["device"] = value
+            continue
+        node: Any = options
+        for part in path[1:]:
+            node = node.get(part, "<unset>") if isinstance(node, dict) else "<unset>"
+        key = "language.options" if path[0] == "language" else f"{path[0]}_options"
+        given.append((".".join([key, *path[1:]]), node, value))
+    wrong = [f"{key}: model {m!r}, given {g!r}" for key, m, g in given if g is not None and not _same(m, g)]
+    if wrong:
+        raise click.ClickException(f"the flow flags disagree with the model's flow settings ({source}):\n"
+                                   + "\n".join(f"  - {w}" for w in wrong)
+                                   + "\nDrop these flags (the model's flow.json decides) or pick the model trained on them.")
+    return spec
+
+
+def _config_for_spec(spec: dict[str, Any], language: dict[str, Any]) -> dict[str, Any]:
+    """A run config whose `flow_spec(config, "full")` is `spec` (so `validate` builds exactly its plugins)."""
+    from visaflow_cli.commands.run import build_config
+
+    config = build_config(None)
+    config["flow"].update({k: spec[k] for k in (*FLOW_FLAGS, *(f"{k}_options" for k in FLOW_FLAGS),
+                                                "radius", "alpha", "use_segmentation", "manipulator")})
+    config["flow"]["points"] = spec["num_points"]
+    config["language"] = language
+    return config
+
+
+def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str | None, **flow: Any):
+    """policy_factory(env, seed) of the `visaflow` agent over a StreamingFlow.
+
+    The flow settings come from RUN_DIR/flow.json (written by `visaflow finetune`); flow flags that disagree
+    with it are an error, raised before anything is built. Without flow.json they are built from the flags
+    (defaults where not given), with a warning. The plugins are then built once, so unknown plugins or
+    missing weights fail before any rollout.
+    """
     from visaflow_cli.commands.run import build_config
     from visaflow_cli.compose import AgentFactory, SetupError, flow_spec, validate
 
@@ -52,13 +123,22 @@ def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str
     if "run_dir" not in options:
         raise click.UsageError("--policy visaflow needs -o run_dir=DIR (a `visaflow finetune` / `visaflow run` "
                                "model folder, e.g. RUN/train/finetune-visa-flow)")
-    config = build_config(None, **flow)
+    run_dir = Path(str(options["run_dir"]))
+    saved = run_dir / "flow.json"
+    if saved.is_file():
+        model = json.loads(saved.read_text())
+        spec, language = check_flow_flags(model, saved, variant, **flow), model["language"]
+        config = _config_for_spec(spec, language)
+    else:
+        click.echo(f"warning: no {saved}: the flow settings are assumed from the flags and defaults, not checked "
+                   "against the model", err=True)
+        config = build_config(None, **flow)
+        spec, language = flow_spec(config, variant or "full"), config["language"]
     try:
-        validate(config, [variant], source=False, robot=False, evaluate=False)
+        validate(config, ["full"] if saved.is_file() else [variant or "full"], source=False, robot=False, evaluate=False)
     except SetupError as exc:
         raise click.ClickException(str(exc).replace("`-o ", "`--flow-option ")) from exc
-    return AgentFactory(str(options["run_dir"]), flow_spec(config, variant), config["language"],
-                        str(options.get("device", "cpu")))
+    return AgentFactory(str(run_dir), spec, language, str(options.get("device", "cpu")))
 
 
 def franka_policy_factory(name: str, options: dict[str, Any], seed: int) -> Callable[[str], Any]:
@@ -112,15 +192,34 @@ def _make_env(env_name: str, scene: str, render: bool = True):
     return registry.create("env", env_name, scene=scene, render=render)
 
 
+def parse_tasks(text: str) -> list[str]:
+    """'T1,T2' -> [T1, T2]; unknown names are a click error listing the valid ones."""
+    from visaflow_envs.calvin.sequences import TASK_NAMES
+
+    tasks = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in TASK_NAMES]
+    if unknown or not tasks:
+        raise click.BadParameter(f"unknown task(s) {', '.join(unknown) or '(none given)'}; tasks: {', '.join(TASK_NAMES)}",
+                                 param_hint="--tasks")
+    return tasks
+
+
 @click.command("eval")
 @click.option("--env", "env_name", type=click.Choice(["playtable", "calvin", "franka"]), default="playtable", show_default=True)
 @click.option("--scene", default="D", show_default=True, help="Evaluation scene (CALVIN ABC->D evaluates on D).")
 @click.option("--policy", "policy_name", required=True, help="Registered policy name (`visaflow plugins list`), e.g. expert.")
 @click.option("--option", "-o", "policy_options", multiple=True, metavar="KEY=VALUE", help="Policy option (JSON value), repeatable.")
 @click.option("--sequences", default=1000, show_default=True, help="Number of 5-task sequences (CALVIN: 1000).")
+@click.option("--tasks", "task_list", default=None, metavar="T1,T2",
+              help="Single-task evaluation of these tasks (then --sequences is ignored).")
+@click.option("--episodes", default=30, show_default=True, help="--tasks: episodes per task.")
+@click.option("--start-noise", default=0.0, show_default=True, metavar="CM",
+              help="--tasks: move the start tcp this many cm in a random (seeded) direction.")
+@click.option("--action-noise", default=0.0, show_default=True, metavar="STD",
+              help="--tasks: Gaussian std added to the 6 arm dims of every executed (relative) action.")
 @click.option("--seed", default=0, show_default=True, help="Sequence sampling / layout seed (0 = CALVIN's sequence list).")
 @click.option("--workers", default=1, show_default=True, help="Parallel Ray workers on this machine (1: in process).")
-@click.option("--videos", default=3, show_default=True, help="MP4s of the first N rollouts in RUN_DIR/videos.")
+@click.option("--videos", default=3, show_default=True, help="MP4s of the first N rollouts (per task with --tasks) in RUN_DIR/videos.")
 @click.option("--ep-len", default=None, type=int, help="Steps per subtask (default CALVIN's 360).")
 @click.option("--render/--no-render", default=None, help="Render observations (default: on, off for the state-based expert).")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write the metrics JSON here.")
@@ -132,19 +231,29 @@ def _make_env(env_name: str, scene: str, render: bool = True):
 @click.option("--language", default=None, help="--policy visaflow: language encoder [minilm].")
 @click.option("--flow-option", "flow_options", multiple=True, metavar="STAGE.KEY=VALUE",
               help="--policy visaflow: plugin option, e.g. --flow-option encoder.weights=runs/demo/mae.")
-@click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default="full",
-              show_default=True, help="--policy visaflow: flow variant (the one it was trained on).")
-def eval_command(env_name, scene, policy_name, policy_options, sequences, seed, workers, videos, ep_len, render, json_out,
-                 out_dir, grounder, segmenter, tracker, encoder, language, flow_options, variant) -> None:
-    """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs.
+@click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default=None,
+              help="--policy visaflow: flow variant (the one it was trained on) [full].")
+def eval_command(env_name, scene, policy_name, policy_options, sequences, task_list, episodes, start_noise, action_noise,
+                 seed, workers, videos, ep_len, render, json_out, out_dir, grounder, segmenter, tracker, encoder, language,
+                 flow_options, variant) -> None:
+    """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs;
+    with --tasks, N one-subtask episodes per task: success rate per task with Wilson 95% CIs.
 
     \b
-    The `visaflow` policy gets its streaming featurizer from the flow options, e.g.
-      visaflow eval --policy visaflow -o run_dir=runs/demo/train/finetune-visa-flow \\
-        --flow-option encoder.weights=runs/demo/mae --sequences 20
+    The `visaflow` policy's flow settings come from its model folder's flow.json (flow flags must agree), e.g.
+      visaflow eval --policy visaflow -o run_dir=runs/demo/train/finetune-visa-flow --sequences 20
+      visaflow eval --policy visaflow -o run_dir=... --tasks open_drawer,turn_on_led --episodes 30
     """
     from visaflow_envs.calvin.metrics import markdown_table
 
+    tasks = None
+    if task_list is not None:
+        if env_name == "franka":
+            raise click.UsageError("--tasks evaluates CALVIN tasks on playtable or calvin; franka runs its own protocol "
+                                   "(drop --tasks)")
+        if workers != 1:
+            raise click.UsageError("--tasks runs in process: drop --workers")
+        tasks = parse_tasks(task_list)
     options = parse_options(policy_options)
     if policy_name == "visaflow":
         factory = visaflow_policy_factory(env_name, options, variant, grounder=grounder, segmenter=segmenter,
@@ -155,8 +264,20 @@ def eval_command(env_name, scene, policy_name, policy_options, sequences, seed, 
     else:
         factory = registry_policy_factory(policy_name, options)
     render = (policy_name != "expert") if render is None else render
-    results = run_evaluation(env_name, scene, factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
-                             videos=videos, progress=True, render=render, label=policy_name, ep_len=ep_len)
+    if tasks is not None:
+        from functools import partial
+
+        from visaflow_envs.calvin.evaluate import EP_LEN
+        from visaflow_envs.calvin.single import evaluate_single
+        from visaflow_envs.calvin.single import markdown_table as single_table
+
+        results = evaluate_single(partial(_make_env, env_name, scene), factory, tasks, episodes=episodes, seed=seed,
+                                  ep_len=ep_len or EP_LEN, start_noise_cm=start_noise, action_noise=action_noise,
+                                  out_dir=out_dir, videos=videos, progress=True, render=render, label=policy_name)
+        click.echo(single_table(results), nl=False)
+    else:
+        results = run_evaluation(env_name, scene, factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
+                                 videos=videos, progress=True, render=render, label=policy_name, ep_len=ep_len)
     if "success_rates" in results and "avg_len" in results:
         click.echo(markdown_table({policy_name: results}), nl=False)
         lo, hi = results["ci95"]["avg_len"]

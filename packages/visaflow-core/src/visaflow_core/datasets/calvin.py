@@ -7,11 +7,15 @@ Layout of one split folder (`root/training`, `root/validation`)::
                                    visaflow recordings add seg_static int16 (200,200) entity ids
     ep_start_end_ids.npy           (E, 2) first / last frame id of each recorded episode (inclusive)
     lang_annotations/auto_lang_ann.npy   pickled dict: ['language']['ann'|'task'|'emb'], ['info']['indx']
+    lang_annotations/paraphrases.json    visaflow sidecar: {task: [every training paraphrase]} (optional)
     entities.json                  visaflow sidecar: entity id -> name for seg_static (optional)
     scene_info.npy                 {"calvin_scene_A": [first, last], ...} (optional, as in real CALVIN;
                                    a list of [first, last] ranges per scene is accepted too)
 
-Annotation windows `(start, end)` are inclusive frame ids, as in CALVIN. The split rule "first K
+Annotation windows `(start, end)` are inclusive frame ids, as in CALVIN. Each Clip's
+`meta["instructions"]` lists its task's paraphrases (list[str], sorted, non-empty, holding the clip's
+own annotation): the sidecar's list when it has the task, else every distinct annotation of the task in
+the split (real CALVIN annotates each window with a random paraphrase), so a policy can sample one per window. The split rule "first K
 annotated trajectories per task" (GR-MG's `task_num`) is `select_split`; percentages are relative to
 CALVIN ABC's 17870 annotations spread over 34 tasks: K = floor(17870 * percent / 100 / 34), so
 5% -> 26, 10% -> 52 (34 x 52 = 1768), 50% -> 262, 100% -> every annotation.
@@ -44,6 +48,8 @@ CLIP_EXTRAS = ("actions", "rel_actions", "robot_obs", "scene_obs", "rgb_gripper"
 DEFAULT_KEYS = ("rgb_static",) + CLIP_EXTRAS + ("seg_static",)
 PACKED_FORMAT = "visaflow-calvin-packed"
 PACKED_VERSION = 1
+#: Sidecar of the language folder: {task: [every training paraphrase]}.
+PARAPHRASES = "paraphrases.json"
 
 class CalvinDatasetError(ValueError):
     """A CALVIN folder is missing a file or holds something unexpected."""
@@ -117,6 +123,27 @@ def load_language_annotations(split_dir: Path, lang_folder: str = "lang_annotati
     return data
 
 
+def load_paraphrases(split_dir: Path, lang_folder: str = "lang_annotations") -> dict[str, list[str]]:
+    """The {task: [paraphrase, ...]} sidecar of a split folder ({} when absent)."""
+    path = Path(split_dir) / lang_folder / PARAPHRASES
+    if not path.is_file():
+        return {}
+    data = json.loads(path.read_text())
+    if not isinstance(data, dict) or not all(
+        isinstance(v, list) and v and all(isinstance(x, str) for x in v) for v in data.values()
+    ):
+        raise CalvinDatasetError(f"{path} must map each task to a non-empty list of paraphrases (str)")
+    return {str(k): list(v) for k, v in data.items()}
+
+
+def task_paraphrases(annotations: Sequence[CalvinAnnotation], sidecar: dict[str, list[str]]) -> dict[str, list[str]]:
+    """{task: sorted paraphrases}: the sidecar's list where it has the task, else the task's distinct annotations."""
+    derived: dict[str, set[str]] = {}
+    for ann in annotations:
+        derived.setdefault(ann.task, set()).add(ann.instruction)
+    return {task: sorted(sidecar.get(task) or derived.get(task, ())) for task in {*sidecar, *derived}}
+
+
 def _scene_ranges(split_dir: Path) -> list[tuple[int, int, str]]:
     path = split_dir / "scene_info.npy"
     if not path.is_file():
@@ -153,6 +180,8 @@ class _CalvinReaderBase:
     split: str
     annotations: list[CalvinAnnotation]
     embeddings: np.ndarray | None
+    #: {task: sorted paraphrases} (`task_paraphrases`)
+    paraphrases: dict[str, list[str]]
 
     def load_window(self, annotation: CalvinAnnotation, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         raise NotImplementedError
@@ -175,7 +204,8 @@ class _CalvinReaderBase:
         if "seg_static" in arrays and names is not None:
             segmentation = EntitySegmentation(arrays["seg_static"], names)
         extras = {k: arrays[k] for k in CLIP_EXTRAS if k in arrays}
-        meta = {"index": annotation.index, "start": annotation.start, "end": annotation.end, "scene": annotation.scene, "split": self.split}
+        meta = {"index": annotation.index, "start": annotation.start, "end": annotation.end, "scene": annotation.scene,
+                "split": self.split, "instructions": self.instructions(annotation)}
         if self.embeddings is not None:
             meta["lang_emb"] = self.embeddings[annotation.index]
         return Clip(
@@ -188,6 +218,10 @@ class _CalvinReaderBase:
             extras=extras,
             meta=meta,
         )
+
+    def instructions(self, annotation: CalvinAnnotation) -> list[str]:
+        """The paraphrases of the annotation's task, sorted (always holding its own instruction)."""
+        return sorted({*self.paraphrases.get(annotation.task, ()), annotation.instruction})
 
     def iter_clips(self, percent: float | None = None, per_task: int | None = None) -> Iterator[Clip]:
         """Clips of the split's annotations (first K per task when percent / per_task is given)."""
@@ -226,6 +260,7 @@ class CalvinDataset(_CalvinReaderBase):
             CalvinAnnotation(i, int(s), int(e), str(t), str(a), _lookup(scenes, int(s)))
             for i, (a, t, (s, e)) in enumerate(zip(anns, tasks, indx))
         ]
+        self.paraphrases = task_paraphrases(self.annotations, load_paraphrases(split_dir, lang_folder))
         emb = lang["language"].get("emb")
         self.embeddings = None if emb is None or len(emb) == 0 else np.asarray(emb, dtype=np.float32).reshape(len(anns), -1)
         self._entities = _entity_ranges(split_dir)
@@ -327,6 +362,7 @@ def pack_calvin(
     index = {
         "format": PACKED_FORMAT, "version": PACKED_VERSION, "source": str(Path(root).resolve()), "split": split,
         "percent": percent, "per_task": per_task, "keys": spec, "shards": shard, "annotations": records,
+        "paraphrases": source.paraphrases,
     }
     tmp = out_dir / "index.json.tmp"
     tmp.write_text(json.dumps(index, indent=1))
@@ -354,6 +390,7 @@ class PackedCalvinDataset(_CalvinReaderBase):
         recs = index["annotations"]
         self.annotations = [CalvinAnnotation(r["index"], r["start"], r["end"], r["task"], r["instruction"], r["scene"]) for r in recs]
         self._records = {r["index"]: r for r in recs}
+        self.paraphrases = task_paraphrases(self.annotations, index.get("paraphrases") or {})
         self.embeddings = None
         if recs and recs[0]["row"] is not None:
             rows = [self._read(r["shard"], "lang_emb", r["row"], r["row"] + 1)[0] for r in recs]

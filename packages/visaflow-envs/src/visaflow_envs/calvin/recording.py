@@ -7,12 +7,18 @@ preparatory tasks and then the task, each checked by the task oracle. The whole 
 (frames 0..T, the last one showing the result with a hold action); only the task's own part is
 language-annotated, so each split holds exactly len(scenes) x 34 x per_task annotated windows.
 
+Language: demonstration k = rep * len(scenes) + (scene's position in `scenes`) of a task is annotated with
+paraphrase k mod n of a seeded shuffle of the task's n training paraphrases, so the demonstrations of a
+task cover its paraphrases (all of them once len(scenes) x per_task >= n); the full lists go to the
+sidecar lang_annotations/paraphrases.json ({task: [every training paraphrase]}, ignored by CALVIN's tools),
+from which the readers give each clip meta["instructions"].
+
 Per frame (`episode_%07d.npz`): rgb_static uint8 (200,200,3), rgb_gripper uint8 (84,84,3), actions
 float64 (7,) absolute tcp target (xyz m, euler rad, gripper +1/-1) = obs tcp + rel * (1/50, 1/20),
 rel_actions float64 (7,) the executed relative action, robot_obs (15,), scene_obs (24,), seg_static int16
 (200,200) entity ids. Split files: ep_start_end_ids.npy, scene_info.npy, entities.json (id -> name),
 lang_annotations/auto_lang_ann.npy (['language']['ann'|'task'|'emb'] with `minilm` 384-d embeddings,
-['info']['indx'|'episodes']), recording.json (the resumable manifest).
+['info']['indx'|'episodes']), lang_annotations/paraphrases.json, recording.json (the resumable manifest).
 
 A demonstration's frames are written only once it succeeded, and the manifest and index files are then
 replaced atomically, so a crash never lists a half-written episode; rerunning skips what is done.
@@ -38,6 +44,15 @@ FORMAT_VERSION = 1
 
 class RecordingError(RuntimeError):
     """A demonstration could not be recorded."""
+
+
+def _paraphrase(seed: int, split: str, task: str, k: int) -> str:
+    """Training paraphrase of the task's k-th demonstration: item k mod n of a shuffle seeded by (seed, split, task)."""
+    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
+
+    paraphrases = TRAIN_INSTRUCTIONS[task]
+    order = np.random.default_rng([seed, sum(map(ord, split)), TASK_NAMES.index(task)]).permutation(len(paraphrases))
+    return paraphrases[int(order[k % len(paraphrases)])]
 
 
 def _episode_seed(seed: int, split: str, scene: str, task: str, rep: int, attempt: int) -> int:
@@ -152,6 +167,8 @@ class _Embedder:
 
 
 def _write_index(split_dir: Path, manifest: dict, embed: _Embedder, entity_names: dict[int, str]) -> None:
+    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
+
     episodes = manifest["episodes"]
     ids = np.array([[e["start"], e["end"]] for e in episodes], dtype=np.int64).reshape(-1, 2)
     _save_npy(split_dir / "ep_start_end_ids.npy", ids)
@@ -171,6 +188,8 @@ def _write_index(split_dir: Path, manifest: dict, embed: _Embedder, entity_names
     }
     (split_dir / "lang_annotations").mkdir(exist_ok=True)
     _save_npy(split_dir / "lang_annotations" / "auto_lang_ann.npy", lang)
+    paraphrases = {t: TRAIN_INSTRUCTIONS[t] for t in dict.fromkeys(e["task"] for e in episodes)}
+    _atomic_write(split_dir / "lang_annotations" / "paraphrases.json", lambda p: p.write_text(json.dumps(paraphrases, indent=1)))
     _atomic_write(split_dir / "entities.json", lambda p: p.write_text(json.dumps({"names": {str(k): v for k, v in entity_names.items()}}, indent=1)))
     _atomic_write(split_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
 
@@ -194,8 +213,6 @@ def record_split(
     """
     from tqdm.auto import tqdm
     from visaflow_core import registry
-
-    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
 
     tasks = list(TASK_NAMES if tasks is None else tasks)
     unknown = sorted(set(tasks) - set(TASK_NAMES))
@@ -231,12 +248,10 @@ def record_split(
             frames, task_start = result
             for i, fr in enumerate(frames):
                 np.savez_compressed(split_dir / f"episode_{next_frame + i:07d}.npz", **fr)
-            rng = np.random.default_rng(ep_seed)
-            paraphrases = TRAIN_INSTRUCTIONS[task]
             manifest["episodes"].append({
                 "scene": scene, "task": task, "rep": rep, "seed": ep_seed, "start": next_frame,
                 "end": next_frame + len(frames) - 1, "ann_start": next_frame + task_start,
-                "instruction": paraphrases[int(rng.integers(len(paraphrases)))],
+                "instruction": _paraphrase(seed, split, task, rep * len(scenes) + list(scenes).index(scene)),
             })
             next_frame += len(frames)
             _write_index(split_dir, manifest, embed, env.entity_names)
