@@ -70,7 +70,7 @@ def test_overfit_two_demos_then_succeed_in_closed_loop(overfit):
 
 def test_broken_action_conversion_fails(overfit, monkeypatch):
     """The same policy with the EE -> world conversion's rotation dropped (a plausible frame bug) fails."""
-    import visaflow_policy.agent as agent
+    from visaflow_policy import agent
     from visaflow_policy.geometry import ee_to_world_action
 
     def broken(robot_obs, arm_ee, gripper_open):

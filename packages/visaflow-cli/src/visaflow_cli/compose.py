@@ -347,10 +347,11 @@ class Experiment:
         from visaflow_core.datasets.calvin import CalvinDataset, select_split
 
         chosen = []
-        percent = self.robot_percent()
+        per_task = data.get("per_task")
+        percent = None if per_task else self.robot_percent()
         for root in robot_roots(self.config):
             ds = CalvinDataset(root, data.get("robot_split", "training"))
-            chosen += [(root.name, ds, a) for a in select_split(ds.annotations, percent=percent)]
+            chosen += [(root.name, ds, a) for a in select_split(ds.annotations, percent=percent, per_task=per_task)]
 
         def clip(folder: str, ds, annotation):
             # CALVIN clip ids (<split>_<start>_<end>) are unique within one folder only: prefix the folder
@@ -369,7 +370,8 @@ class Experiment:
         data = self.config["data"]
         source = ([data["source"], data.get("source_split"), data.get("source_stride"), data.get("source_max_frames"),
                    data.get("source_size")] if domain == "human"
-                  else [[str(r) for r in robot_roots(self.config)], data.get("robot_split"), self.robot_percent()])
+                  else [[str(r) for r in robot_roots(self.config)], data.get("robot_split"), self.robot_percent(),
+                        data.get("per_task")])
         out = self.run.path("features", f"{domain}-{variant}")
         ex = self.config.get("extract", {})
 

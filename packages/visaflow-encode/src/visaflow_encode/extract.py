@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from collections import deque
 from collections.abc import Iterable
@@ -129,6 +130,12 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
         # driver runs under uv; local workers share this interpreter and environment, so skip that.
         os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
     import ray
+
+    constants = sys.modules.get("ray._private.ray_constants")
+    if address is None and hasattr(constants, "RAY_ENABLE_UV_RUN_RUNTIME_ENV"):
+        # Ray reads that flag once, on its first import: when Ray was imported before this call (by the
+        # caller, pytest.importorskip("ray"), ...) the line above came too late, so apply it now.
+        constants.RAY_ENABLE_UV_RUN_RUNTIME_ENV = os.environ["RAY_ENABLE_UV_RUN_RUNTIME_ENV"].lower() in ("1", "true")
 
     started_ray = not ray.is_initialized()
     if started_ray:

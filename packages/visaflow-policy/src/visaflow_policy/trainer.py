@@ -31,7 +31,14 @@ import numpy as np
 import torch
 
 from visaflow_policy.configuration import VisaFlowConfig
-from visaflow_policy.datasets import WindowDataset, clip_task, collect_clips, open_stores, split_holdout, z_shape
+from visaflow_policy.datasets import (
+    WindowDataset,
+    clip_task,
+    collect_clips,
+    open_stores,
+    split_holdout,
+    z_shape,
+)
 from visaflow_policy.language import create_language_encoder
 from visaflow_policy.losses import LossWeights, finetune_loss, pretrain_loss
 from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowPolicy
