@@ -57,9 +57,14 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     log = (out / "run.log").read_text()
     assert "stage finetune-visa-flow already finished" in log and "stage eval-wo-pre already finished" in log
 
-    # the trained agent is also evaluated by `visaflow eval`, which builds its featurizer from the flow flags
-    ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={out / 'train' / 'finetune-visa-flow'}",
-                   "--flow-option", f"encoder.weights={out / 'mae'}", "--flow-option", "tracker.win_size=15",
+    # the trained agent is also evaluated by `visaflow eval`, which takes the flow settings from the model's
+    # flow.json (the demo's own MAE, 32 points); a flag that agrees is accepted, one that disagrees is refused
+    model = out / "train" / "finetune-visa-flow"
+    assert json.loads((model / "flow.json").read_text())["spec"]["num_points"] == 32
+    wrong = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "--flow-option", "tracker.win_size=15",
+                      "--sequences", "1", "--ep-len", "3", "--videos", "0")
+    assert wrong.returncode != 0 and "tracker_options.win_size" in wrong.stderr
+    ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "--flow-option", f"encoder.weights={out / 'mae'}",
                    "--sequences", "1", "--ep-len", "3", "--videos", "0", "--json", str(tmp_path / "eval.json"))
     assert ev.returncode == 0, ev.stderr[-3000:]
     assert len(json.loads((tmp_path / "eval.json").read_text())["success_rates"]) == 5
