@@ -83,3 +83,18 @@ def test_encode_rejects_bad_frames(tiny_mae):
     enc = registry.create("encoder", "mae", weights=str(tiny_mae))
     with pytest.raises(ValueError, match=r"\(T, H, W, 3\)"):
         enc.encode(np.zeros((4, 4, 3), np.uint8))
+
+
+def test_default_mae_is_the_embedded_encoder_and_needs_no_flags():
+    """`mae` with no options loads the MAE shipped in the package (no hub, no path)."""
+    import json
+
+    from visaflow_encode.encoders import embedded_mae_path
+
+    enc = registry.create("encoder", "mae", bf16=False)
+    assert (enc.n_tokens, enc.dim) == (65, 192)
+    frames = np.random.default_rng(0).integers(0, 256, (2, 200, 200, 3), dtype=np.uint8)
+    z = enc.encode(frames)
+    assert z.shape == (2, 65, 192) and np.isfinite(z).all() and z.std() > 0
+    log = json.loads((embedded_mae_path() / "training.json").read_text())
+    assert log["eval_end"]["loss"] < log["eval_end"]["mean_image"]  # it learned: below the best constant image
