@@ -26,6 +26,7 @@ import numpy as np
 #: `weights` value of the `mae` encoder that selects the MAE shipped inside this package.
 EMBEDDED = "embedded"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def embedded_mae_path() -> Path:
@@ -39,7 +40,6 @@ def embedded_mae_path() -> Path:
         raise FileNotFoundError(f"the embedded MAE weights are missing from {path}: reinstall visaflow-encode, or pass "
                                 "-o encoder.weights=DIR (a `visaflow encode pretrain-mae` folder) or a hub id")
     return path
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def bf16_supported() -> bool:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from visaflow_policy.geometry import STATE_DIM, ee_to_world_action, state_features
+from visaflow_policy.geometry import ee_to_world_action, state_features
 from visaflow_policy.language import create_language_encoder
 from visaflow_policy.modeling import VisaFlowPolicy
 
@@ -90,7 +90,7 @@ class VisaFlowAgent:
         self._state.append(state_features(robot_obs))
         n, h = len(self._z), cfg.history
         zs = np.zeros((h, cfg.z_tokens, cfg.z_dim), np.float32)
-        states = np.zeros((h, STATE_DIM), np.float32)
+        states = np.zeros((h, cfg.state_dim), np.float32)
         zs[h - n:], states[h - n:] = np.stack(self._z), np.stack(self._state)
         valid = torch.arange(h, device=self.device) >= h - n
         with torch.no_grad():

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from visaflow_policy.geometry import STATE_DIM
+
 CONFIG_NAME = "config.json"
 
 
@@ -52,7 +54,7 @@ class VisaFlowConfig:
     cvae_layers: int = 1
     cvae_heads: int = 4
     arm_dim: int = 6
-    state_dim: int = 10
+    state_dim: int = STATE_DIM
 
     def __post_init__(self) -> None:
         for name in ("z_tokens", "z_dim", "lang_dim", "state_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -132,9 +132,7 @@ class WindowDataset(torch.utils.data.Dataset):
             raise ValueError("WindowDataset needs at least one clip")
         self.config, self.stage, self.cache_clips = config, stage, cache_clips
         self.clips, self.sample_language = list(clips), sample_language
-        self.tasks: dict[str, int] = {}
-        for _, _, info in self.clips:
-            self.tasks[clip_task(info)] = self.tasks.get(clip_task(info), 0) + 1
+        self.tasks = dict(Counter(clip_task(info) for _, _, info in self.clips))
         self.paraphrases = [sorted({info["instruction"], *info.get("instructions", [])}) for _, _, info in self.clips]
         texts = sorted({t for group in self.paraphrases for t in group})
         embeddings = np.asarray(language.encode(texts), dtype=np.float32)
@@ -148,14 +146,30 @@ class WindowDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    @staticmethod
+    def _robot_keys(info: dict) -> list[str]:
+        return ["robot_obs", "actions" if "actions" in info["keys"] else "rel_actions"]
+
+    @staticmethod
+    def _ee_actions(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, torch.Tensor]:
+        """Stored robot arrays -> robot_obs float64 (T, 15), EE-frame actions (T, 7) (see geometry.py)."""
+        robot_obs = np.asarray(arrays["robot_obs"], np.float64)
+        absolute = arrays["actions"] if "actions" in arrays else world_relative_to_absolute(robot_obs, arrays["rel_actions"])
+        return robot_obs, torch.from_numpy(world_to_ee_actions(robot_obs, absolute))
+
+    def clip_actions(self, c: int) -> torch.Tensor:
+        """EE-frame actions (T, 7) of clip c, read without its z (for statistics over every clip)."""
+        if c in self._cache:
+            return self._cache[c]["actions"]
+        store, cid, info = self.clips[c]
+        return self._ee_actions(store.load(cid, keys=self._robot_keys(info)))[1]
+
     def _clip(self, c: int) -> dict[str, torch.Tensor]:
         if c in self._cache:
             self._cache.move_to_end(c)
             return self._cache[c]
         store, cid, info = self.clips[c]
-        keys = ["z"]
-        if self.stage == "finetune":
-            keys += ["robot_obs", "actions" if "actions" in info["keys"] else "rel_actions"]
+        keys = ["z"] + (self._robot_keys(info) if self.stage == "finetune" else [])
         arrays = store.load(cid, keys=keys)
         z = torch.from_numpy(np.ascontiguousarray(arrays["z"], dtype=np.float32))
         cfg = self.config
@@ -163,9 +177,7 @@ class WindowDataset(torch.utils.data.Dataset):
             raise ValueError(f"clip {cid!r}: z is {tuple(z.shape)}, the model expects (T, {cfg.z_tokens}, {cfg.z_dim})")
         data = {"z": z, "target": pool_obs_targets(z, cfg)}
         if self.stage == "finetune":
-            robot_obs = np.asarray(arrays["robot_obs"], np.float64)
-            absolute = arrays["actions"] if "actions" in arrays else world_relative_to_absolute(robot_obs, arrays["rel_actions"])
-            data["actions"] = torch.from_numpy(world_to_ee_actions(robot_obs, absolute))
+            robot_obs, data["actions"] = self._ee_actions(arrays)
             data["state"] = torch.from_numpy(state_features(robot_obs))
         self._cache[c] = data
         while len(self._cache) > self.cache_clips:

@@ -203,7 +203,7 @@ def task_mean_actions(dataset: WindowDataset) -> dict[str, torch.Tensor]:
     sums: dict[str, torch.Tensor] = {}
     counts: dict[str, int] = {}
     for c, (_, _, info) in enumerate(dataset.clips):
-        actions = dataset._clip(c)["actions"].double()
+        actions = dataset.clip_actions(c).double()
         task = clip_task(info)
         sums[task] = sums.get(task, torch.zeros(actions.shape[-1], dtype=torch.float64)) + actions.sum(0)
         counts[task] = counts.get(task, 0) + len(actions)
@@ -241,14 +241,14 @@ def evaluate(model: VisaFlowPolicy, dataset: WindowDataset, stage: str, weights:
     model.eval()
     idx = np.unique(np.linspace(0, len(dataset) - 1, min(max_windows, len(dataset))).astype(int)).tolist()
     sums: dict[str, float] = {}
+    fallback = torch.stack(list(action_means.values())).mean(0) if action_means else None  # a task not trained on
     for i in range(0, len(idx), batch_size):
         chunk = idx[i:i + batch_size]
         batch = _to(torch.utils.data.default_collate([dataset[j] for j in chunk]), device)
         terms = _forward(model, batch, stage, weights, posterior=False)
         means = None
-        if action_means is not None:
+        if action_means:
             tasks = [clip_task(dataset.clips[dataset.index[j][0]][2]) for j in chunk]
-            fallback = torch.stack(list(action_means.values())).mean(0)
             means = torch.stack([action_means.get(t, fallback) for t in tasks]).to(device)
         terms.update({f"baseline_{k}": v for k, v in _baselines(batch, stage, means).items()})
         for k, v in terms.items():
