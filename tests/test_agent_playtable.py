@@ -113,3 +113,47 @@ def test_agent_runs_in_playtable_after_two_stages(tmp_path, models):
         assert not np.allclose(obs["robot_obs"][:6], start[:6])
     finally:
         env.close()
+
+
+def test_gripper_camera_stream_from_recording_to_agent(tmp_path, models):
+    """z_gripper (the unmodulated gripper camera) is stored beside z, trained on, and streamed by the agent."""
+    from visaflow_core.featurestore import FeatureStoreWriter
+    from visaflow_policy import TrainConfig, VisaFlowConfig, finetune
+
+    env = registry.create("env", "playtable", scene="D", seed=0)
+    try:
+        expert = registry.create("policy", "expert", env=env)
+        flow = _featurizer(models)
+        text = INSTRUCTIONS[0]
+        with FeatureStoreWriter(tmp_path / "robot", {"encoder": "mae-tiny", "n_tokens": 17, "D": 32}) as robot:
+            for i in range(2):
+                obs, _ = env.reset(seed=i)
+                expert.reset()
+                z, zg, robot_obs, actions = [], [], [], []
+                for t in range(8):
+                    seg = EntitySegmentation(obs["seg_static"], env.entity_names)
+                    z.append(flow.reset(obs["rgb_static"], text, segmentation=seg) if t == 0
+                             else flow.step(obs["rgb_static"], segmentation=seg))
+                    zg.append(flow.encode_gripper(obs["rgb_gripper"]))
+                    robot_obs.append(obs["robot_obs"])
+                    actions.append(expert.step(obs, text))
+                    obs, *_ = env.step(actions[-1])
+                robot.add(f"ep{i}", {"z": np.stack(z), "z_gripper": np.stack(zg), "robot_obs": np.stack(robot_obs),
+                                     "rel_actions": np.stack(actions)},
+                          {"instruction": text, "task": "open_drawer", "domain": "robot"})
+        config = VisaFlowConfig.preset("tiny", gripper_stream=True, language_options={"weights": str(models / "lm")})
+        quick = {"batch_size": 4, "max_steps": 3, "progress_bar": False, "eval_windows": 8}
+        finetune(tmp_path / "robot", tmp_path / "run", config=config, train=TrainConfig.for_stage("finetune", **quick))
+
+        agent = registry.create("policy", "visaflow", run_dir=str(tmp_path / "run"), featurizer=_featurizer(models),
+                                entity_names=env.entity_names)
+        obs, _ = env.reset(seed=5)
+        for _ in range(3):
+            action = agent.step(obs, text)
+            assert action.shape == (7,) and np.isfinite(action).all()
+            obs, *_ = env.step(action)
+        assert len(agent._gripper) == 3
+        with pytest.raises(KeyError, match="rgb_gripper"):
+            agent.step({k: v for k, v in obs.items() if k != "rgb_gripper"}, text)
+    finally:
+        env.close()

@@ -50,6 +50,10 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     for model in ("pretrain-full", "finetune-visa-flow", "finetune-wo-pre", "finetune-no-flow-gr-1-style"):
         assert (out / "train" / model / "model.safetensors").is_file()
         assert (out / "train" / model / "metrics.jsonl").is_file()
+        if model.startswith("finetune"):  # predicted vs expert actions, drawn after every stage 2
+            assert (out / "train" / model / "action_predictions.png").read_bytes()[:8] == PNG
+            scores = json.loads((out / "train" / model / "action_predictions.json").read_text())["r2"]
+            assert scores and all(set(r) == {"x", "y", "z", "roll", "pitch", "yaw", "gripper"} for r in scores.values())
 
     again = _visaflow("demo", "--quick", "--out", str(out))  # resumable: every finished stage is skipped
     assert again.returncode == 0, again.stderr[-3000:]

@@ -58,6 +58,14 @@ def test_extract_writes_documented_shapes_and_resumes(tmp_path, clips, tiny_mae)
         extract(clips, out, spec(tiny_mae, radius=5.0), clips_per_shard=3, progress=False)
 
 
+def test_extract_gripper_stream(tmp_path, clips, tiny_mae):
+    extract(clips[:2], tmp_path / "feats", spec(tiny_mae, gripper=True), progress=False)
+    store = FeatureStore(tmp_path / "feats")
+    arrays = store.load(clips[0].clip_id)
+    assert arrays["z_gripper"].shape == (8, 17, 32) and "rgb_gripper" not in arrays
+    assert "z_gripper" in store.info(clips[0].clip_id)["keys"] and store.meta["gripper"] is True
+
+
 def _cli_args(calvin_dir, out, weights):
     return ["extract", "--dataset", str(calvin_dir), "--format", "calvin", "--grounder", "sim", "--segmenter", "sim",
             "--tracker", "lk", "--encoder", "mae", "--encoder-weights", str(weights), "--radius", "3", "--alpha", "1",

@@ -1,5 +1,7 @@
 """The flow pipeline offline and streaming, its ablation switches and fallbacks (registry plugins)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from visaflow_core import Featurizer, registry
@@ -114,6 +116,22 @@ def test_streaming_equals_offline_with_static_tracking(sim, plugin, encoder, mak
     # a new instruction re-grounds on the current frame
     flow.step(clip.frames[2], instruction="push the blue block", segmentation=clip.segmentation.frame(2))
     assert flow.info["entities"] == ["gripper", "blue block"]
+
+
+def test_gripper_stream_encodes_the_unmodulated_gripper_camera(sim, plugin, encoder, make_clip):
+    rng = np.random.default_rng(0)
+    gripper = rng.integers(0, 255, (6, 84, 84, 3), dtype=np.uint8)
+    plain = make_clip()
+    clip = dataclasses.replace(plain, extras={**plain.extras, "rgb_gripper": gripper})
+    pipe = FlowPipeline(*sim, plugin("tracker", "static"), encoder, num_points=24, gripper=True)
+    arrays = pipe(clip)[0]
+    assert arrays["z_gripper"].shape == arrays["z"].shape
+    assert np.allclose(arrays["z_gripper"], encoder.encode(gripper), atol=1e-5)  # phi(o^gripper), no Eq. 2
+    assert pipe.config()["gripper"] is True
+    assert np.allclose(StreamingFlow(pipe).encode_gripper(gripper[3]), arrays["z_gripper"][3], atol=1e-5)
+    # off by default, and a clip without a gripper camera (a human video) simply has no z_gripper
+    assert "z_gripper" not in FlowPipeline(*sim, plugin("tracker", "static"), encoder, num_points=24)(clip)[0]
+    assert "z_gripper" not in pipe(plain)[0]
 
 
 def test_streaming_errors(sim, plugin, encoder, make_clip):

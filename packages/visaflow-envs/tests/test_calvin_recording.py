@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 from visaflow_cli.main import cli
 from visaflow_core.datasets.calvin import CalvinDataset, PackedCalvinDataset
-from visaflow_envs.calvin.recording import _paraphrase, record_split
+from visaflow_envs.calvin.recording import RecordingError, _paraphrase, record_split, start_offset
 from visaflow_envs.calvin.sequences import TASK_NAMES
 from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
 
@@ -145,3 +145,19 @@ def test_data_language_reports_the_confusion(recorded, tmp_path):
         assert result.exit_code != 0 and "annotate no window of" in result.output
     finally:
         registry.unregister_plugin(name)
+
+
+def test_start_noise_varies_the_first_robot_pose(recorded, tmp_path):
+    """--start-noise: the demonstration starts at a seeded tcp offset (<= CM cm), and the setting cannot be mixed."""
+    noisy = tmp_path / "noisy"
+    record_split(noisy, "training", scenes=("A",), per_task=1, tasks=["turn_on_led"], language=None, progress=False,
+                 start_noise_cm=4.0)
+    plain = CalvinDataset(recorded, "training").clip(CalvinDataset(recorded, "training").annotations[0])
+    moved = CalvinDataset(noisy, "training").clip(CalvinDataset(noisy, "training").annotations[0])
+    # the same seed draws the same layout, so the first tcp differs by the offset only (0 < |d| <= 4 cm + tolerance)
+    offset = np.linalg.norm(moved.extras["robot_obs"][0, :3] - plain.extras["robot_obs"][0, :3])
+    assert 0.0 < offset <= 0.041
+    assert json.loads((noisy / "training" / "recording.json").read_text())["start_noise_cm"] == 4.0
+    with pytest.raises(RecordingError, match="start noise 4 cm"):
+        record_split(noisy, "training", scenes=("A",), per_task=2, tasks=["turn_on_led"], language=None, progress=False)
+    assert 0.0 < np.linalg.norm(start_offset(np.random.default_rng(0), 4.0)) <= 0.04

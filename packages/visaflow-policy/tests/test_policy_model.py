@@ -73,6 +73,25 @@ def test_padding_and_missing_state_are_masked():
     assert set(no_state) == {"obs", "progress"} and torch.isfinite(no_state["obs"]).all()
 
 
+def test_gripper_stream_feeds_the_action_and_is_masked_when_absent():
+    torch.manual_seed(0)
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, gripper_stream=True)
+    assert cfg.tokens_per_step == VisaFlowConfig.preset("tiny").tokens_per_step + 1 + cfg.resampler_latents
+    model = VisaFlowPolicy(cfg).eval()
+    x = _inputs(cfg, b=1)
+    zg = torch.randn(1, cfg.history, 17, 32)
+    a = model(**x, z_gripper=zg)
+    b = model(**x, z_gripper=zg + torch.randn_like(zg))
+    assert not torch.allclose(a["arm"], b["arm"], atol=1e-4)  # the gripper camera reaches [ACT]
+    # human videos have no gripper camera: its tokens are masked out, whatever the placeholders hold
+    no_cam = model(x["z"], x["lang"], state=None, with_actions=False)
+    assert torch.isfinite(no_cam["obs"]).all()
+    with pytest.raises(ValueError, match="z_gripper must be"):
+        model(**x, z_gripper=zg[:, :, :5])
+    with pytest.raises(ValueError, match="without gripper_stream"):
+        VisaFlowPolicy(cfg.replace(gripper_stream=False))(**x, z_gripper=zg)
+
+
 def test_obs_targets_pool_cls_and_grid():
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=8, obs_grid=2, obs_target_norm=False)
     z = torch.randn(3, 17, 8)

@@ -46,6 +46,21 @@ def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store
                        train=_train("finetune", max_steps=5))
     assert scratch["init"] is None and scratch["steps"] == 5
 
+    # predicted vs expert actions over a whole clip, as the agent would act (what action_predictions.png draws)
+    from visaflow_policy import VisaFlowPolicy
+    from visaflow_policy.diagnostics import predict_clip_actions, r2_per_dim
+
+    model = VisaFlowPolicy.from_pretrained(run2)
+    dataset = WindowDataset(collect_clips(open_stores(robot_store), "finetune"), model.config, tiny_language, "finetune")
+    run = predict_clip_actions(model, dataset, 1)
+    length = int(dataset.clips[1][2]["length"])
+    assert run["predicted"].shape == run["expert"].shape == (length, 7)
+    assert ((run["predicted"][:, 6] >= 0) & (run["predicted"][:, 6] <= 1)).all()
+    assert set(run["expert"][:, 6].tolist()) <= {0.0, 1.0}
+    assert r2_per_dim(run["expert"], run["expert"])["x"] == 1.0
+    with pytest.raises(ValueError, match="stage-2"):
+        predict_clip_actions(model, WindowDataset(dataset.clips, model.config, tiny_language, "pretrain"), 0)
+
 
 def test_killed_and_resumed_run_matches_uninterrupted(tmp_path, robot_store, tiny_config, tiny_language):
     cfg = tiny_config.replace(dropout=0.1)  # dropout and CVAE sampling both draw from the RNG

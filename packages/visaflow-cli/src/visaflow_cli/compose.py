@@ -96,6 +96,7 @@ def flow_spec(config: dict[str, Any], variant: str = "full") -> dict[str, Any]:
         "num_points": DEFAULT_NUM_POINTS if f.get("points") is None else int(f["points"]),
         "use_segmentation": bool(f.get("use_segmentation", True)),
         "manipulator": bool(f.get("manipulator", True)),
+        "gripper": bool(f.get("gripper", False)),
     }
     spec.update(VARIANTS[variant])
     if spec["tracker"] == "static":
@@ -419,7 +420,8 @@ class Experiment:
         from visaflow_policy.configuration import VisaFlowConfig
 
         policy = self.config["policy"]
-        return VisaFlowConfig.preset(policy.get("config", "tiny"), **policy.get("overrides", {}))
+        overrides = {"gripper_stream": bool(self.config["flow"].get("gripper", False)), **policy.get("overrides", {})}
+        return VisaFlowConfig.preset(policy.get("config", "tiny"), **overrides)
 
     def pretrain(self, variant: str) -> Path:
         """Stage 1 (Eq. 3) on the human-video features of `variant` -> model folder."""
@@ -464,6 +466,7 @@ class Experiment:
             info = finetune([store], out, init=init, config=self._model_config(), train=train, language=self.language,
                             per_task=per_task)
             self._write_flow(out, variant)
+            self._plot_actions(out, store, info)
             end = info["eval_end"]
             self.echo(f"stage 2 ({arm}): {info['steps']} steps ({info['epochs']:.0f} epochs) on {info['clips']} clips "
                       f"/ {info['windows']} windows" + (f", from {init}" if init else ", from scratch"))
@@ -480,6 +483,23 @@ class Experiment:
                "language": self.config["language"]}
         self._stage(f"finetune-{slug(arm)}", out, key, fn)
         return out
+
+    def _plot_actions(self, model_dir: Path, store: Path, info: dict[str, Any]) -> None:
+        """MODEL_DIR/action_predictions.png (+ .json R^2) on up to 3 held-out clips (else training clips, so named)."""
+        from visaflow_core.featurestore import FeatureStore
+
+        from visaflow_cli.report import action_predictions
+
+        held = info.get("held_out_clips") or []
+        clips = held[:3] if held else [cid for _, cid in zip(range(3), FeatureStore(store).clip_ids)]
+        scores = action_predictions(model_dir, store, clips, self.language, model_dir / "action_predictions.png")
+        (model_dir / "action_predictions.json").write_text(json.dumps(
+            {"clips": "held out" if held else "training (none held out)", "r2": scores}, indent=2))
+        dims = next(iter(scores.values()))
+        means = {d: [r[d] for r in scores.values() if r[d] == r[d]] for d in dims}  # r == r: not nan
+        self.echo(f"  predicted vs expert actions, mean R^2 over {len(scores)} {'held-out' if held else 'training'} "
+                  "clips: " + ", ".join(f"{d} {sum(v) / len(v):.2f}" if v else f"{d} -" for d, v in means.items())
+                  + f" -> {model_dir / 'action_predictions.png'}")
 
     def agent_factory(self, arm: str, overlay: bool = False) -> AgentFactory:
         model = self.run.path("train", f"finetune-{slug(arm)}")

@@ -25,6 +25,7 @@ DEFAULTS: dict[str, Any] = {
         "radius": None,  # None: the encode package's documented default
         "alpha": None,
         "points": None,
+        "gripper": False,  # also encode the gripper camera (z_gripper, a second token stream of the policy)
         "grounder_options": {},
         "segmenter_options": {},
         "tracker_options": {},

@@ -142,6 +142,47 @@ def fig5(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clips: Sequ
             "median_rank_of_true_next": float(np.median(ranks)) if ranks else float("nan")}
 
 
+def action_predictions(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clip_ids: Sequence[str],
+                       language: Any, path: str | os.PathLike) -> dict[str, dict[str, float]]:
+    """action_predictions.png: predicted (CVAE prior, as executed) vs expert actions over whole clips, one column
+    per clip, one row per action dimension (EE frame); returns {clip_id: R^2 per dimension}."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from visaflow_policy.datasets import WindowDataset, collect_clips, open_stores
+    from visaflow_policy.diagnostics import ACTION_DIMS, predict_clip_actions, r2_per_dim
+    from visaflow_policy.modeling import VisaFlowPolicy
+
+    model = VisaFlowPolicy.from_pretrained(model_dir).eval()
+    wanted = set(clip_ids)
+    clips = [c for c in collect_clips(open_stores(store_dir), "finetune", gripper=model.config.gripper_stream)
+             if c[1] in wanted]
+    if not clips:
+        raise ValueError(f"none of the clips {sorted(wanted)} is in the feature store {store_dir}")
+    dataset = WindowDataset(clips, model.config, language, "finetune")
+    runs = [predict_clip_actions(model, dataset, c) for c in range(len(clips))]
+    fig, axes = plt.subplots(len(ACTION_DIMS), len(runs), figsize=(3.2 * len(runs), 1.3 * len(ACTION_DIMS)), dpi=110,
+                             squeeze=False, sharex="col")
+    scores = {}
+    for col, run in enumerate(runs):
+        scores[run["clip_id"]] = r2 = r2_per_dim(run["predicted"], run["expert"])
+        for row, name in enumerate(ACTION_DIMS):
+            ax = axes[row, col]
+            ax.plot(run["expert"][:, row], color="black", lw=1.2, label="expert")
+            ax.plot(run["predicted"][:, row], color="tab:red", lw=1.0, label="predicted")
+            ax.set_ylabel(f"{name}\nR2 {r2[name]:.2f}", fontsize=6)
+            ax.tick_params(labelsize=5)
+        axes[0, col].set_title(f"{run['clip_id']}\n{run['instruction']!r}", fontsize=6)
+        axes[-1, col].set_xlabel("step", fontsize=6)
+    axes[0, 0].legend(fontsize=5, loc="upper right")
+    fig.suptitle("first action of the chunk at every step (held-out clips; gripper as P(open))", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return scores
+
+
 def training_curves(train_dirs: dict[str, Path], path: str | os.PathLike) -> None:
     """Loss vs step from each training folder's metrics.jsonl (stage 1 left, stage 2 right) -> PNG."""
     import matplotlib

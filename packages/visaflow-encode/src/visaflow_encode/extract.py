@@ -1,7 +1,8 @@
 """Clips -> ViSA-Flow feature store (visaflow_core.featurestore), locally or over Ray workers.
 
 Each stored clip holds `z` (T, n_tokens, D) in `z_dtype` (float16 by default; `FeatureStore.load`
-returns float32), `points` float32 (T, N, 2), `visible` bool (T, N), and the clip's extras (robot
+returns float32), with the pipeline's `gripper` also `z_gripper` (T, n_tokens, D) of the unmodulated gripper
+camera, `points` float32 (T, N, 2), `visible` bool (T, N), and the clip's extras (robot
 data: actions (T, 7), rel_actions (T, 7), robot_obs (T, 15), scene_obs (T, 24); images such as
 rgb_gripper only when asked for by name). The info
 holds instruction, instructions (the task's paraphrases from clip.meta["instructions"], else
@@ -28,7 +29,7 @@ from visaflow_core import Clip
 
 from visaflow_encode.pipeline import FlowPipeline
 
-RESERVED = ("z", "points", "visible")
+RESERVED = ("z", "z_gripper", "points", "visible")
 Z_DTYPES = ("float16", "float32")
 
 
@@ -65,7 +66,9 @@ def clip_record(pipeline: FlowPipeline, clip: Clip, z_dtype: str = "float16",
     extras: names of clip.extras to store; None stores every extra that is not an image.
     """
     arrays, info = pipeline(clip)
-    arrays["z"] = arrays["z"].astype(z_dtype)
+    for key in ("z", "z_gripper"):
+        if key in arrays:
+            arrays[key] = arrays[key].astype(z_dtype)
     if extras is None:  # every extra except images (uint8 (T, H, W, C), e.g. rgb_gripper)
         keys = [k for k, v in clip.extras.items() if not (np.asarray(v).dtype == np.uint8 and np.ndim(v) == 4)]
     else:
@@ -167,7 +170,8 @@ def _write(clips, out, config, compute, remote, spec, z_dtype, meta, clips_per_s
 
     store_meta = {"pipeline": config, "spec": _spec_meta(spec or {}), "z_dtype": z_dtype,
                   "n_tokens": config.get("n_tokens"), "D": config.get("dim"),
-                  "radius": config["radius"], "alpha": config["alpha"], **(meta or {})}
+                  "radius": config["radius"], "alpha": config["alpha"], "gripper": bool(config.get("gripper", False)),
+                  **(meta or {})}
     if total is None and hasattr(clips, "__len__"):
         total = len(clips)
     summary = {"written": 0, "skipped": 0, "warnings": 0, "engine": engine}

@@ -94,7 +94,7 @@ class FlowPipeline:
     def __init__(self, grounder: Any, segmenter: Any, tracker: Any, encoder: Any, *,
                  radius: float = DEFAULT_RADIUS, alpha: float = DEFAULT_ALPHA, num_points: int = DEFAULT_NUM_POINTS,
                  use_segmentation: bool = True, manipulator: bool = True, entities: EntitiesFn | None = None,
-                 min_score: float = 0.0):
+                 min_score: float = 0.0, gripper: bool = False):
         if num_points < 1:
             raise ValueError(f"num_points must be >= 1, got {num_points}")
         if radius < 0 or alpha < 0:
@@ -105,6 +105,7 @@ class FlowPipeline:
         self.radius, self.alpha, self.num_points = float(radius), float(alpha), int(num_points)
         self.use_segmentation, self.manipulator = bool(use_segmentation), bool(manipulator)
         self.entities_fn, self.min_score = entities, float(min_score)
+        self.gripper = bool(gripper)
 
     @classmethod
     def from_registry(cls, grounder: str = "sim", segmenter: str = "sim", tracker: str = "lk", encoder: str = "mae",
@@ -206,13 +207,21 @@ class FlowPipeline:
             parts.append(self.encoder.encode(modulate(frames[sl], m, self.alpha)))
         return np.concatenate(parts)
 
+    def gripper_features(self, frames: np.ndarray, chunk: int = 32) -> np.ndarray:
+        """phi on the gripper camera, unmodulated: frames uint8 (T, h, w, 3) -> z_gripper float32 (T, n_tokens, D)."""
+        frames = check_video(frames, "rgb_gripper")
+        return np.concatenate([self.encoder.encode(frames[i:i + chunk]) for i in range(0, len(frames), chunk)])
+
     def __call__(self, clip: Clip) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """One clip -> (arrays, info). arrays: z float32 (T, n_tokens, D), points float32 (T, N, 2), visible bool (T, N)."""
+        """One clip -> (arrays, info). arrays: z float32 (T, n_tokens, D), points float32 (T, N, 2), visible bool
+        (T, N) and, with `gripper` on a clip that has extras["rgb_gripper"], z_gripper float32 (T, n_tokens, D)."""
         tracks, info = self.track(clip.frames, clip.instruction, clip.domain, clip.segmentation,
                                   clip.meta.get("placeholders"))
-        z = self.features(clip.frames, tracks)
+        arrays = {"z": self.features(clip.frames, tracks), "points": tracks.points, "visible": tracks.visible}
+        if self.gripper and "rgb_gripper" in clip.extras:
+            arrays["z_gripper"] = self.gripper_features(np.asarray(clip.extras["rgb_gripper"]))
         info["visible_fraction"] = float(tracks.visible.mean()) if tracks.visible.size else 0.0
-        return {"z": z, "points": tracks.points, "visible": tracks.visible}, info
+        return arrays, info
 
     def timings(self, clip: Clip, repeats: int = 3) -> dict[str, float]:
         """Seconds per stage on `clip` (best of `repeats`) and the overhead of the full pipeline over
@@ -234,7 +243,7 @@ class FlowPipeline:
     def config(self) -> dict[str, Any]:
         """The settings that change z (stored as feature-store meta)."""
         return {"radius": self.radius, "alpha": self.alpha, "num_points": self.num_points,
-                "use_segmentation": self.use_segmentation, "manipulator": self.manipulator,
+                "use_segmentation": self.use_segmentation, "manipulator": self.manipulator, "gripper": self.gripper,
                 "n_tokens": getattr(self.encoder, "n_tokens", None), "dim": getattr(self.encoder, "dim", None)}
 
 
@@ -269,6 +278,10 @@ class StreamingFlow:
         self._session = self.pipeline.tracker.start(frame, queries)
         self.instruction, self._size = instruction, frame.shape[:2]
         return self._encode(frame, queries[:, 1:], np.ones(len(queries), dtype=bool))
+
+    def encode_gripper(self, frame: np.ndarray) -> np.ndarray:
+        """Gripper-camera frame uint8 (h, w, 3) -> z_gripper float32 (n_tokens, D), as `FlowPipeline.gripper_features`."""
+        return self.pipeline.gripper_features(check_image(frame, "rgb_gripper")[None])[0]
 
     def step(self, frame: np.ndarray, **context: Any) -> np.ndarray:
         """Next frame uint8 (H, W, 3) -> z_t (n_tokens, D); context instruction=... re-grounds when it changed."""

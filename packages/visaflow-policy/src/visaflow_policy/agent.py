@@ -4,7 +4,8 @@ Each `step(obs, instruction)`: a new instruction re-grounds (`featurizer.reset`)
 otherwise the featurizer streams (`featurizer.step`). The rolling history of z (n_tokens, D) and state
 (robot_obs tcp pose + gripper) is left-padded to the model's history exactly as training windows are;
 the first action of the predicted chunk (CVAE prior mean) is converted from the end-effector frame to
-CALVIN's world-frame relative action with the current robot_obs and returned.
+CALVIN's world-frame relative action with the current robot_obs and returned. A model with the gripper
+stream also reads obs["rgb_gripper"], encoded by `featurizer.encode_gripper` (visaflow-encode's StreamingFlow).
 """
 
 from __future__ import annotations
@@ -45,6 +46,10 @@ class VisaFlowAgent:
         self.entity_names = entity_names
         self._z: deque[np.ndarray] = deque(maxlen=cfg.history)
         self._state: deque[np.ndarray] = deque(maxlen=cfg.history)
+        self._gripper: deque[np.ndarray] = deque(maxlen=cfg.history)
+        if cfg.gripper_stream and not hasattr(featurizer, "encode_gripper"):
+            raise TypeError(f"the policy in {self.run_dir} uses the gripper camera; its featurizer needs "
+                            f"encode_gripper(frame) (visaflow-encode's StreamingFlow has it)")
         self._instruction: str | None = None
         self._lang: torch.Tensor | None = None
 
@@ -58,6 +63,7 @@ class VisaFlowAgent:
         """Forget the history; the next step re-grounds whatever its instruction is."""
         self._z.clear()
         self._state.clear()
+        self._gripper.clear()
         self._instruction = None
 
     def _context(self, obs: dict[str, Any]) -> dict[str, Any]:
@@ -70,10 +76,10 @@ class VisaFlowAgent:
 
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         """obs with rgb_static uint8 (H, W, 3) and robot_obs (15,) -> CALVIN relative action float32 (7,)."""
-        for key in ("rgb_static", "robot_obs"):
+        cfg = self.model.config
+        for key in ("rgb_static", "robot_obs") + (("rgb_gripper",) if cfg.gripper_stream else ()):
             if key not in obs:
                 raise KeyError(f"VisaFlowAgent.step needs obs[{key!r}]; got keys {sorted(obs)}")
-        cfg = self.model.config
         frame, robot_obs = np.asarray(obs["rgb_static"]), np.asarray(obs["robot_obs"], np.float64)
         if instruction != self._instruction:
             self.reset()
@@ -93,9 +99,16 @@ class VisaFlowAgent:
         states = np.zeros((h, cfg.state_dim), np.float32)
         zs[h - n:], states[h - n:] = np.stack(self._z), np.stack(self._state)
         valid = torch.arange(h, device=self.device) >= h - n
+        z_gripper = None
+        if cfg.gripper_stream:
+            self._gripper.append(np.asarray(self.featurizer.encode_gripper(np.asarray(obs["rgb_gripper"])), np.float32))
+            zg = np.zeros_like(zs)
+            zg[h - n:] = np.stack(self._gripper)
+            z_gripper = torch.from_numpy(zg)[None].to(self.device)
         with torch.no_grad():
             out = self.model(torch.from_numpy(zs)[None].to(self.device), self._lang,
-                             state=torch.from_numpy(states)[None].to(self.device), valid=valid[None])
+                             state=torch.from_numpy(states)[None].to(self.device), valid=valid[None],
+                             z_gripper=z_gripper)
         arm = out["arm"][0, -1, 0].float().cpu().numpy()
         gripper_open = bool(out["gripper_logit"][0, -1, 0] > 0)
         return ee_to_world_action(robot_obs, arm, gripper_open)

@@ -55,6 +55,8 @@ class VisaFlowConfig:
     cvae_heads: int = 4
     arm_dim: int = 6
     state_dim: int = STATE_DIM
+    # second z stream: the gripper camera (z_gripper, same encoder), its own CLS + resampled latents per step
+    gripper_stream: bool = False
 
     def __post_init__(self) -> None:
         for name in ("z_tokens", "z_dim", "lang_dim", "state_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",
@@ -79,9 +81,14 @@ class VisaFlowConfig:
         return 1 + min(self.obs_grid**2, self.n_patches)
 
     @property
+    def gripper_tokens(self) -> int:
+        """Gripper-camera tokens per step: its CLS + resampled latents (0 without the stream)."""
+        return 1 + self.resampler_latents if self.gripper_stream else 0
+
+    @property
     def tokens_per_step(self) -> int:
-        """lang, state, CLS, resampled latents, [ACT], [OBS] x fwd_n, [PROG]."""
-        return 3 + self.resampler_latents + 1 + self.fwd_n + 1
+        """lang, state, CLS, resampled latents, [gripper CLS, gripper latents], [ACT], [OBS] x fwd_n, [PROG]."""
+        return 3 + self.resampler_latents + self.gripper_tokens + 1 + self.fwd_n + 1
 
     def replace(self, **changes: Any) -> VisaFlowConfig:
         return dataclasses.replace(self, **changes)

@@ -6,6 +6,7 @@ before the clip starts, as the closed-loop agent sees it); every valid step of t
 - z (h, z_tokens, z_dim) inputs, obs_target (h, fwd_n, obs_targets, z_dim) = pooled z_{p+1..p+n} with
   obs_mask (h, fwd_n) false past the clip's end, obs_current (h, obs_targets, z_dim) = pooled z_p (the
   copy-current-z baseline of [OBS]);
+- stage 2 with config.gripper_stream: z_gripper (h, z_tokens, z_dim) of the gripper camera;
 - stage 2 only: state (h, 10) = `geometry.state_features` (tcp xyz, sin/cos euler, gripper action);
   actions (h, chunk, 7) = a_{p..p+k-1} in the end-effector frame (GR-MG; see geometry.py) with action_mask (h, chunk);
   progress (h,) = p / (T - 1), GR-MG's (t - start) / (end - start) over the annotated clip.
@@ -60,8 +61,10 @@ def z_shape(stores) -> tuple[int, int]:
     return next(iter(shapes.values()))
 
 
-def collect_clips(stores, stage: str, per_task: int | None = None, domain: str | None = None) -> list[tuple[Any, str, dict]]:
-    """(store, clip id, info) of every usable clip: `domain` filter, the first `per_task` clips of each task."""
+def collect_clips(stores, stage: str, per_task: int | None = None, domain: str | None = None,
+                  gripper: bool = False) -> list[tuple[Any, str, dict]]:
+    """(store, clip id, info) of every usable clip: `domain` filter, the first `per_task` clips of each task;
+    gripper: stage-2 clips must hold z_gripper."""
     if stage not in STAGES:
         raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
     clips: list[tuple[Any, str, dict]] = []
@@ -85,6 +88,9 @@ def collect_clips(stores, stage: str, per_task: int | None = None, domain: str |
                         f"clip {cid!r} in {store.root} has no robot_obs and actions/rel_actions (keys: "
                         f"{sorted(keys)}); stage 2 needs robot features; use stage 1 for videos"
                     )
+                if gripper and "z_gripper" not in keys:
+                    raise ValueError(f"clip {cid!r} in {store.root} has no z_gripper; extract the robot clips with "
+                                     f"the gripper stream on (flow.gripper=true) or train without it")
             counts[task] = counts.get(task, 0) + 1
             clips.append((store, cid, info))
     if not clips:
@@ -169,13 +175,16 @@ class WindowDataset(torch.utils.data.Dataset):
             self._cache.move_to_end(c)
             return self._cache[c]
         store, cid, info = self.clips[c]
-        keys = ["z"] + (self._robot_keys(info) if self.stage == "finetune" else [])
+        gripper = self.stage == "finetune" and self.config.gripper_stream
+        keys = ["z"] + (self._robot_keys(info) if self.stage == "finetune" else []) + (["z_gripper"] if gripper else [])
         arrays = store.load(cid, keys=keys)
         z = torch.from_numpy(np.ascontiguousarray(arrays["z"], dtype=np.float32))
         cfg = self.config
         if z.shape[1:] != (cfg.z_tokens, cfg.z_dim):
             raise ValueError(f"clip {cid!r}: z is {tuple(z.shape)}, the model expects (T, {cfg.z_tokens}, {cfg.z_dim})")
         data = {"z": z, "target": pool_obs_targets(z, cfg)}
+        if gripper:
+            data["z_gripper"] = torch.from_numpy(np.ascontiguousarray(arrays["z_gripper"], dtype=np.float32))
         if self.stage == "finetune":
             robot_obs, data["actions"] = self._ee_actions(arrays)
             data["state"] = torch.from_numpy(state_features(robot_obs))
@@ -209,6 +218,8 @@ class WindowDataset(torch.utils.data.Dataset):
         if self.stage == "finetune":
             steps = p[:, None] + torch.arange(cfg.chunk)[None]
             item["state"] = data["state"][p] * valid[:, None]
+            if "z_gripper" in data:
+                item["z_gripper"] = data["z_gripper"][p] * valid[:, None, None]
             item["actions"] = data["actions"][steps.clamp_max(length - 1)]
             item["action_mask"] = valid[:, None] & (steps < length)
             item["progress"] = p.float() / (length - 1)

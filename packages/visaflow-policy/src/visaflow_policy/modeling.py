@@ -1,8 +1,9 @@
 """`VisaFlowPolicy`: the GR-1-style transformer g_psi over language, state and ViSA-Flow tokens.
 
 Per timestep the sequence holds, in order: language (frozen embedding -> linear), state (arm 6 + one-hot
-gripper, GR-1 style), z CLS token, `resampler_latents` Perceiver-resampled patch tokens, then the query
-tokens [ACT], [OBS] x fwd_n, [PROG]. A learned timestep embedding is added to every token of a step.
+gripper, GR-1 style), z CLS token, `resampler_latents` Perceiver-resampled patch tokens, with
+`gripper_stream` the same two for the gripper camera's z_gripper (own projections and resampler, as GR-1
+treats rgb_gripper), then the query tokens [ACT], [OBS] x fwd_n, [PROG]. A learned timestep embedding is added to every token of a step.
 Attention is causal over time; non-query tokens never attend to query tokens and a query token sees only
 the non-query tokens of its own and earlier steps (and itself). Heads:
 
@@ -144,6 +145,11 @@ class VisaFlowPolicy(nn.Module):
         self.resampler = PerceiverResampler(d, config.resampler_depth, config.resampler_heads,
                                             config.resampler_dim_head, config.resampler_latents)
         self.latent_proj = nn.Linear(d, h)
+        if config.gripper_stream:
+            self.gripper_cls_proj = nn.Linear(d, h)
+            self.gripper_resampler = PerceiverResampler(d, config.resampler_depth, config.resampler_heads,
+                                                        config.resampler_dim_head, config.resampler_latents)
+            self.gripper_latent_proj = nn.Linear(d, h)
         self.act_query = nn.Parameter(torch.randn(h) * 0.02)
         self.obs_queries = nn.Parameter(torch.randn(config.fwd_n, h) * 0.02)
         self.prog_query = nn.Parameter(torch.randn(h) * 0.02)
@@ -157,22 +163,29 @@ class VisaFlowPolicy(nn.Module):
 
     # ----- sequence layout --------------------------------------------------------------------------------
     def _token_layout(self, steps: int) -> dict[str, torch.Tensor]:
-        """Per token of a `steps`-step sequence: time index, query flag, state flag."""
+        """Per token of a `steps`-step sequence: time index, query flag, state flag, gripper-stream flag."""
         c = self.config
-        kinds = ["lang", "state", "cls"] + ["lat"] * c.resampler_latents + ["act"] + ["obs"] * c.fwd_n + ["prog"]
+        kinds = (["lang", "state", "cls"] + ["lat"] * c.resampler_latents + ["grip"] * c.gripper_tokens
+                 + ["act"] + ["obs"] * c.fwd_n + ["prog"])
         per_step = len(kinds)
         time = torch.arange(steps).repeat_interleave(per_step)
         query = torch.tensor([k in ("act", "obs", "prog") for k in kinds]).repeat(steps)
         state = torch.tensor([k == "state" for k in kinds]).repeat(steps)
-        return {"time": time, "query": query, "state": state}
+        grip = torch.tensor([k == "grip" for k in kinds]).repeat(steps)
+        return {"time": time, "query": query, "state": state, "grip": grip}
 
-    def attention_mask(self, valid: torch.Tensor, state_valid: torch.Tensor) -> torch.Tensor:
-        """valid bool (B, h) steps present, state_valid bool (B,) -> mask bool (B, 1, L, L), True = attend."""
+    def attention_mask(self, valid: torch.Tensor, state_valid: torch.Tensor,
+                       gripper_valid: torch.Tensor | None = None) -> torch.Tensor:
+        """valid bool (B, h) steps present, state_valid / gripper_valid bool (B,) (None: all) -> mask bool
+        (B, 1, L, L), True = attend."""
         steps = valid.shape[1]
         n = steps * self.config.tokens_per_step
-        time, query, state = (v[:n].to(valid.device) for v in self._layout.values())
+        time, query, state, grip = (v[:n].to(valid.device) for v in self._layout.values())
+        if gripper_valid is None:
+            gripper_valid = torch.ones(valid.shape[0], dtype=torch.bool, device=valid.device)
         allowed = (~query)[None, :] & (time[None, :] <= time[:, None])
-        key_ok = valid[:, time] & (~state[None, :] | state_valid[:, None])
+        key_ok = (valid[:, time] & (~state[None, :] | state_valid[:, None])
+                  & (~grip[None, :] | gripper_valid[:, None]))
         eye = torch.eye(n, dtype=torch.bool, device=valid.device)
         return ((allowed[None] & key_ok[:, None, :]) | eye)[:, None]
 
@@ -191,6 +204,7 @@ class VisaFlowPolicy(nn.Module):
         actions: torch.Tensor | None = None,
         action_mask: torch.Tensor | None = None,
         with_actions: bool = True,
+        z_gripper: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Run g_psi over a history window.
 
@@ -198,6 +212,7 @@ class VisaFlowPolicy(nn.Module):
         masked out, as for human videos); valid bool (B, h) (False = left padding); actions (B, h, k, 7)
         and action_mask bool (B, h, k) feed the CVAE posterior (sampled in training, its mean in eval;
         None: the prior mean, latent 0). With config.cvae False the head is a plain decoder: latent 0 always.
+        z_gripper (B, h, z_tokens, z_dim) with config.gripper_stream (None: its tokens masked out, as for videos).
         Returns obs (B, h, fwd_n, obs_targets, z_dim), progress (B, h) and, with `with_actions`,
         arm (B, h, k, 6), gripper_logit (B, h, k), plus mu / logvar (B, h, latent) when actions are given.
         """
@@ -226,17 +241,18 @@ class VisaFlowPolicy(nn.Module):
             tok_state = self.embed_state(state)[:, :, None]
             state_valid = torch.ones(b, dtype=torch.bool, device=z.device)
         queries = torch.cat([self.act_query[None], self.obs_queries, self.prog_query[None]])
+        gripper_tokens, gripper_valid = self._gripper_tokens(z_gripper, b, steps, latents.dtype)
         tokens = torch.cat([
-            tok_lang, tok_state.to(latents.dtype), self.cls_proj(cls)[:, :, None], latents,
+            tok_lang, tok_state.to(latents.dtype), self.cls_proj(cls)[:, :, None], latents, *gripper_tokens,
             queries[None, None].expand(b, steps, -1, -1),
         ], 2)
         tokens = tokens + self.time_emb.weight[:steps][None, :, None]
         x = tokens.reshape(b, steps * c.tokens_per_step, c.hidden)
-        mask = self.attention_mask(valid, state_valid)
+        mask = self.attention_mask(valid, state_valid, gripper_valid)
         for block in self.blocks:
             x = block(x, mask)
         x = self.norm(x).view(b, steps, c.tokens_per_step, c.hidden)
-        i_act = 3 + c.resampler_latents
+        i_act = 3 + c.resampler_latents + c.gripper_tokens
         out: dict[str, torch.Tensor] = {
             "obs": self.obs_head(x[:, :, i_act + 1:i_act + 1 + c.fwd_n]).view(
                 b, steps, c.fwd_n, c.obs_targets, c.z_dim),
@@ -256,6 +272,26 @@ class VisaFlowPolicy(nn.Module):
             arm, grip = self.action_head.decode(cond, latent)
             out["arm"], out["gripper_logit"] = arm.view(b, steps, c.chunk, -1), grip.view(b, steps, c.chunk)
         return out
+
+    def _gripper_tokens(self, z_gripper: torch.Tensor | None, b: int, steps: int,
+                        dtype: torch.dtype) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+        """z_gripper (B, h, z_tokens, z_dim) or None -> ([tokens (B, h, gripper_tokens, hidden)], gripper_valid (B,))."""
+        c = self.config
+        if not c.gripper_stream:
+            if z_gripper is not None:
+                raise ValueError("z_gripper given to a model without gripper_stream; retrain with the gripper stream on")
+            return [], None
+        device = self.gripper_cls_proj.weight.device
+        if z_gripper is None:
+            return [torch.zeros(b, steps, c.gripper_tokens, c.hidden, device=device, dtype=dtype)], \
+                torch.zeros(b, dtype=torch.bool, device=device)
+        if z_gripper.shape != (b, steps, c.z_tokens, c.z_dim):
+            raise ValueError(f"z_gripper must be ({b}, {steps}, {c.z_tokens}, {c.z_dim}), got {tuple(z_gripper.shape)}")
+        zn = self.z_norm(z_gripper)
+        cls, patches = (zn[:, :, 0], zn[:, :, 1:]) if c.z_has_cls else (zn.mean(2), zn)
+        latents = self.gripper_resampler(patches.reshape(b * steps, c.n_patches, c.z_dim))
+        latents = self.gripper_latent_proj(latents).view(b, steps, c.resampler_latents, c.hidden)
+        return [self.gripper_cls_proj(cls)[:, :, None], latents], torch.ones(b, dtype=torch.bool, device=device)
 
     # ----- persistence ------------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | os.PathLike) -> Path:

@@ -194,7 +194,8 @@ def _forward(model, batch: dict[str, torch.Tensor], stage: str, weights: LossWei
         out = model(batch["z"], batch["lang"], valid=batch["valid"], with_actions=False)
         return pretrain_loss(out, batch)
     out = model(batch["z"], batch["lang"], state=batch["state"], valid=batch["valid"],
-                actions=batch["actions"] if posterior else None, action_mask=batch["action_mask"])
+                actions=batch["actions"] if posterior else None, action_mask=batch["action_mask"],
+                z_gripper=batch.get("z_gripper"))
     return finetune_loss(out, batch, weights)
 
 
@@ -398,7 +399,7 @@ def run_training(
     model.to(d.device)
     torch.manual_seed(train.seed + 7919 * (d.rank + 1))  # per-rank dropout / CVAE noise streams
 
-    clips = collect_clips(stores, stage, per_task=per_task, domain=domain)
+    clips = collect_clips(stores, stage, per_task=per_task, domain=domain, gripper=cfg.gripper_stream)
     train_clips, held_out = split_holdout(clips, train.holdout, train.holdout_min_clips)
     dataset = WindowDataset(train_clips, cfg, language, stage, window_stride=window_stride, sample_language=True)
     eval_set = WindowDataset(held_out or train_clips, cfg, language, stage)

@@ -27,9 +27,11 @@ def data() -> None:
 @click.option("--tasks", default=None, help="Only these tasks (comma-separated; default all 34).")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--noise", default=0.05, show_default=True, help="Std of the expert's arm action noise (CALVIN units).")
+@click.option("--start-noise", "start_noise", default=0.0, show_default=True, type=click.FloatRange(min=0),
+              help="Start each demonstration with the tcp moved by up to this many cm in a seeded direction.")
 @click.option("--language", default="minilm", show_default=True, help="Language encoder for ['language']['emb'] ('none': zeros).")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path))
-def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, noise, language, out) -> None:
+def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, noise, start_noise, language, out) -> None:
     """Record expert demonstrations into OUT/training (train scenes) and OUT/validation; resumable."""
     from visaflow_envs.calvin.recording import record_split
 
@@ -39,7 +41,7 @@ def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, 
         splits.append(("validation", _csv(val_scenes), val_per_task))
     for split, split_scenes, k in splits:
         summary = record_split(out, split=split, scenes=split_scenes, per_task=k, tasks=_csv(tasks), seed=seed,
-                               noise=noise, language=language, env_name=env_name)
+                               noise=noise, language=language, env_name=env_name, start_noise_cm=start_noise)
         click.echo(f"{split}: {summary['episodes']} episodes, {summary['frames']} frames, "
                    f"{summary['failed_attempts']} failed attempts re-drawn -> {summary['path']}")
 

@@ -3,7 +3,8 @@
 One episode per (scene, task, repetition): a CALVIN initial state is drawn (seeded) among those from which
 the task needs the fewest preparatory tasks (`sequences.plan_to`; e.g. place_in_drawer first runs
 open_drawer / lift_*), the env is reset to a random layout of it, and the noisy expert runs the
-preparatory tasks and then the task, each checked by the task oracle. The whole episode is stored
+preparatory tasks and then the task, each checked by the task oracle; with `start_noise_cm` the tcp first
+moves by a seeded offset, so demonstrations start from varied robot poses. The whole episode is stored
 (frames 0..T, the last one showing the result with a hold action); only the task's own part is
 language-annotated, so each split holds exactly len(scenes) x 34 x per_task annotated windows.
 
@@ -40,6 +41,8 @@ from visaflow_envs.calvin.sequences import TASK_NAMES, initial_states, plan_to
 MANIFEST = "recording.json"
 MAX_SUBTASK_STEPS = 360
 FORMAT_VERSION = 1
+MOVE_STEPS = 30  # most controller steps to reach a start offset
+MOVE_TOL = 1e-3  # m
 
 
 class RecordingError(RuntimeError):
@@ -98,8 +101,36 @@ def _frame(obs: dict, rel: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
-def record_episode(env, task: str, seed: int, noise: float) -> tuple[list[dict], int] | None:
-    """One demonstration of `task` -> (frames, first frame of the task's own part), or None if it failed."""
+def move_tcp(env, obs: dict, offset: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Drive the tcp by `offset` (3,) m with the env's own relative controller (gripper and orientation held)
+    -> (obs, achieved offset (3,)). Works on any CALVIN-action env and keeps a grasped block in hand."""
+    from visaflow_envs.playtable.env import MAX_REL_POS
+
+    start = np.asarray(obs["robot_obs"][:3], dtype=np.float64)
+    goal = start + offset
+    for _ in range(MOVE_STEPS):
+        delta = goal - np.asarray(obs["robot_obs"][:3])
+        if np.linalg.norm(delta) < MOVE_TOL:
+            break
+        action = np.zeros(7)
+        action[:3] = np.clip(delta / MAX_REL_POS, -1.0, 1.0)
+        action[6] = 1.0 if obs["robot_obs"][14] >= 0 else -1.0
+        obs, *_ = env.step(action)
+    return obs, np.asarray(obs["robot_obs"][:3]) - start
+
+
+def start_offset(rng: np.random.Generator, radius_cm: float) -> np.ndarray:
+    """A tcp start offset (3,) m: uniform direction, length uniform in [0, radius_cm] cm."""
+    direction = rng.normal(size=3)
+    return direction / np.linalg.norm(direction) * rng.uniform(0.0, radius_cm) / 100
+
+
+def record_episode(env, task: str, seed: int, noise: float, start_noise_cm: float = 0.0) -> tuple[list[dict], int] | None:
+    """One demonstration of `task` -> (frames, first frame of the task's own part), or None if it failed.
+
+    start_noise_cm > 0: before the first frame the tcp is driven by `start_offset` (not recorded), so the
+    demonstrations start from varied robot poses as chained CALVIN subtasks do.
+    """
     from visaflow_envs.calvin.evaluate import protocol_for
     from visaflow_envs.experts import ExpertPolicy
 
@@ -107,6 +138,8 @@ def record_episode(env, task: str, seed: int, noise: float) -> tuple[list[dict],
     state, prefix = _start_state(task, rng)
     proto = protocol_for(env)
     obs, _ = proto.reset(state, seed)
+    if start_noise_cm > 0:
+        obs, _ = move_tcp(env, obs, start_offset(rng, start_noise_cm))
     expert = ExpertPolicy(env=env, noise=noise, seed=seed)
     frames: list[dict] = []
     task_start = 0
@@ -206,8 +239,11 @@ def record_split(
     env_name: str = "playtable",
     max_attempts: int = 6,
     progress: bool = True,
+    start_noise_cm: float = 0.0,
 ) -> dict:
     """Record `per_task` demonstrations of each task in each scene into `out/<split>/` (resumable).
+
+    start_noise_cm: each demonstration starts with the tcp moved by up to this many cm (`record_episode`).
 
     Returns {"split", "episodes", "frames", "failed_attempts", "path"}.
     """
@@ -220,10 +256,16 @@ def record_split(
         raise ValueError(f"unknown tasks {unknown}; tasks: {', '.join(TASK_NAMES)}")
     if per_task < 1:
         raise ValueError(f"per_task must be >= 1, got {per_task}")
+    if start_noise_cm < 0:
+        raise ValueError(f"start_noise_cm must be >= 0, got {start_noise_cm}")
     split_dir = Path(out) / split
     split_dir.mkdir(parents=True, exist_ok=True)
     manifest_path = split_dir / MANIFEST
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {"version": FORMAT_VERSION, "episodes": []}
+    recorded_noise = manifest.setdefault("start_noise_cm", float(start_noise_cm) if not manifest["episodes"] else 0.0)
+    if recorded_noise != float(start_noise_cm):
+        raise RecordingError(f"{split_dir} was recorded with start noise {recorded_noise:g} cm; resuming it with "
+                             f"{start_noise_cm:g} cm would mix two distributions (use another --out)")
     done = {(e["scene"], e["task"], e["rep"]) for e in manifest["episodes"]}
     next_frame = max((e["end"] + 1 for e in manifest["episodes"]), default=0)
     todo = [(sc, t, k) for sc in scenes for t in tasks for k in range(per_task) if (sc, t, k) not in done]
@@ -239,7 +281,7 @@ def record_split(
                 env, env_scene = registry.create("env", env_name, scene=scene, render=True), scene
             for attempt in range(max_attempts):
                 ep_seed = _episode_seed(seed, split, scene, task, rep, attempt)
-                result = record_episode(env, task, ep_seed, noise)
+                result = record_episode(env, task, ep_seed, noise, start_noise_cm)
                 if result is not None:
                     break
                 failed += 1

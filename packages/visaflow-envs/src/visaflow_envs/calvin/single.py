@@ -26,12 +26,11 @@ import numpy as np
 
 from visaflow_envs.calvin import metrics
 from visaflow_envs.calvin.evaluate import EP_LEN, EnvFactory, PolicyFactory, _json_default, protocol_for
+from visaflow_envs.calvin.recording import move_tcp
 from visaflow_envs.calvin.sequences import TASK_NAMES
 
 PREP_ATTEMPTS = 5  # layouts tried per episode before the expert's preparation counts as broken
 PREP_STEPS = 360  # steps per preparatory task (CALVIN's EP_LEN)
-MOVE_STEPS = 30  # most controller steps to reach the start-noise offset
-MOVE_TOL = 1e-3  # m
 _LAYOUT, _START, _ACTION = 0, 1, 2  # seed streams of an episode
 
 
@@ -79,24 +78,6 @@ def _prepare(env, proto, task: str, ep_seed: int) -> tuple[dict, list[str], dict
                        f"(episode seed {ep_seed})")
 
 
-def _move_tcp(env, obs: dict, offset: np.ndarray) -> tuple[dict, np.ndarray]:
-    """Drive the tcp by `offset` (3,) m with the env's own relative controller (gripper and orientation held)
-    -> (obs, achieved offset (3,)). Works on any CALVIN-action env and keeps a grasped block in hand."""
-    from visaflow_envs.playtable.env import MAX_REL_POS
-
-    start = np.asarray(obs["robot_obs"][:3], dtype=np.float64)
-    goal = start + offset
-    for _ in range(MOVE_STEPS):
-        delta = goal - np.asarray(obs["robot_obs"][:3])
-        if np.linalg.norm(delta) < MOVE_TOL:
-            break
-        action = np.zeros(7)
-        action[:3] = np.clip(delta / MAX_REL_POS, -1.0, 1.0)
-        action[6] = 1.0 if obs["robot_obs"][14] >= 0 else -1.0
-        obs, *_ = env.step(action)
-    return obs, np.asarray(obs["robot_obs"][:3]) - start
-
-
 def _last_frame(env, obs: dict) -> np.ndarray | None:
     """rgb_static of the last obs, or rendered now on a non-rendering playtable (LED and lightbulb in default colours)."""
     if "rgb_static" in obs:
@@ -125,7 +106,7 @@ def _run_episode(env, policy_factory: PolicyFactory, task: str, e: int, seed: in
     if start_noise_cm > 0:
         direction = np.random.default_rng(_stream(ep_seed, _START)).normal(size=3)
         offset = direction / np.linalg.norm(direction) * start_noise_cm / 100
-        obs, achieved = _move_tcp(env, obs, offset)
+        obs, achieved = move_tcp(env, obs, offset)
         record["start_noise"] = {"offset_m": offset.tolist(), "achieved_m": achieved.tolist(),
                                  "achieved_cm": float(100 * np.linalg.norm(achieved))}
     noise_rng = np.random.default_rng(_stream(ep_seed, _ACTION))
