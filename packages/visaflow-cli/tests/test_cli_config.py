@@ -75,6 +75,17 @@ def test_flow_variants_are_switches_on_one_spec():
     assert {a["variant"] for a in ARMS.values()} <= set(VARIANTS)
 
 
+def test_gripper_flag_reaches_the_pipeline_and_the_policy(tmp_path):
+    from visaflow_cli.compose import build_pipeline
+
+    config = resolve(overrides=["flow.gripper=true", "flow.encoder_options.weights=embedded"])
+    spec = flow_spec(config, "full")
+    assert spec["gripper"] is True and flow_spec(DEFAULTS, "full")["gripper"] is False
+    assert build_pipeline(spec).gripper is True and build_pipeline(flow_spec(DEFAULTS, "full")).gripper is False
+    experiment = Experiment(Run(tmp_path / "run", config), config, {}, echo=lambda _: None)
+    assert experiment._model_config().gripper_stream is True
+
+
 def test_slugs_and_scale_arms():
     assert slug("w/o Seg") == "wo-seg" and slug("ViSA-Flow") == "visa-flow"
     assert slug("no-flow (GR-1-style)") == "no-flow-gr-1-style"

@@ -92,6 +92,21 @@ def test_gripper_stream_feeds_the_action_and_is_masked_when_absent():
         VisaFlowPolicy(cfg.replace(gripper_stream=False))(**x, z_gripper=zg)
 
 
+def test_state_is_normalised_by_the_config_statistics():
+    torch.manual_seed(0)
+    n = VisaFlowConfig().state_dim - 1
+    mean, std = torch.linspace(-1, 1, n), torch.linspace(0.05, 0.5, n)
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, state_mean=mean.tolist(), state_std=std.tolist())
+    normed, raw = VisaFlowPolicy(cfg).eval(), VisaFlowPolicy(cfg.replace(state_mean=None, state_std=None)).eval()
+    raw.load_state_dict(normed.state_dict())  # the statistics are config, not weights
+    state = torch.randn(2, 3, n + 1)
+    shifted = state.clone()
+    shifted[..., :-1] = state[..., :-1] * std + mean
+    assert torch.allclose(normed.embed_state(shifted), raw.embed_state(state), atol=1e-5)
+    with pytest.raises(ValueError, match="state_dim - 1"):
+        VisaFlowConfig(state_mean=[0.0])
+
+
 def test_obs_targets_pool_cls_and_grid():
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=8, obs_grid=2, obs_target_norm=False)
     z = torch.randn(3, 17, 8)

@@ -34,6 +34,8 @@ def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store
     assert info2["init"]["loaded"] > 0 and info2["init"]["new"] == [] and info2["init"]["mismatched"] == []
     assert {"action_head", "state_proj"} <= set(info2["init"]["not_trained_by_init"])
     assert info2["eval_end"]["act"] < info2["eval_start"]["act"]
+    saved = json.loads((run2 / "config.json").read_text())  # state statistics of the training clips, for the agent
+    assert len(saved["state_mean"]) == len(saved["state_std"]) == saved["state_dim"] - 1 and min(saved["state_std"]) >= 0.0099
     assert info2["eval_end"]["loss"] < info2["eval_start"]["loss"]
     assert json.loads((run2 / "train_config.json").read_text())["init"] == str(run1)
 

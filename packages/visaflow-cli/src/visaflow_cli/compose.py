@@ -134,7 +134,8 @@ def build_pipeline(spec: dict[str, Any], plugins: dict[str, Any] | None = None):
 
     return FlowPipeline(get("grounder"), get("segmenter"), get("tracker"), get("encoder"),
                         radius=spec["radius"], alpha=spec["alpha"], num_points=spec["num_points"],
-                        use_segmentation=spec["use_segmentation"], manipulator=spec["manipulator"], entities=entities)
+                        use_segmentation=spec["use_segmentation"], manipulator=spec["manipulator"], entities=entities,
+                        gripper=bool(spec.get("gripper", False)))
 
 
 def robot_roots(config: dict[str, Any]) -> list[Path]:

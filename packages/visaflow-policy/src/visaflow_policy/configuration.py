@@ -55,6 +55,10 @@ class VisaFlowConfig:
     cvae_heads: int = 4
     arm_dim: int = 6
     state_dim: int = STATE_DIM
+    # per-dimension mean / std of the state's first state_dim - 1 values (the gripper is one-hot), filled by
+    # the stage-2 trainer from its training clips (LeRobot-style input normalisation); None: raw values
+    state_mean: list[float] | None = None
+    state_std: list[float] | None = None
     # second z stream: the gripper camera (z_gripper, same encoder), its own CLS + resampled latents per step
     gripper_stream: bool = False
 
@@ -67,6 +71,12 @@ class VisaFlowConfig:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
         if self.cvae_dim % self.cvae_heads:
             raise ValueError(f"cvae_dim ({self.cvae_dim}) must be divisible by cvae_heads ({self.cvae_heads})")
+        for name in ("state_mean", "state_std"):
+            value = getattr(self, name)
+            if value is not None and len(value) != self.state_dim - 1:
+                raise ValueError(f"VisaFlowConfig.{name} needs state_dim - 1 = {self.state_dim - 1} values, got {len(value)}")
+        if self.state_std is not None and min(self.state_std) <= 0:
+            raise ValueError("VisaFlowConfig.state_std must be positive")
         if self.z_has_cls and self.z_tokens < 2:
             raise ValueError("z_has_cls needs at least one patch token besides the CLS token (z_tokens >= 2)")
 

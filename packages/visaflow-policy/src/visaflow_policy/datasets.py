@@ -170,6 +170,11 @@ class WindowDataset(torch.utils.data.Dataset):
         store, cid, info = self.clips[c]
         return self._ee_actions(store.load(cid, keys=self._robot_keys(info)))[1]
 
+    def clip_states(self, c: int) -> np.ndarray:
+        """`geometry.state_features` (T, state_dim) of clip c, read without its z."""
+        store, cid, info = self.clips[c]
+        return state_features(np.asarray(store.load(cid, keys=["robot_obs"])["robot_obs"], np.float64))
+
     def _clip(self, c: int) -> dict[str, torch.Tensor]:
         if c in self._cache:
             self._cache.move_to_end(c)

@@ -139,6 +139,9 @@ class VisaFlowPolicy(nn.Module):
         self.z_norm = nn.LayerNorm(d)
         self.lang_proj = nn.Linear(config.lang_dim, h)
         self.arm_proj = nn.Linear(config.state_dim - 1, h)
+        n_arm = config.state_dim - 1  # normalisation statistics live in the config (non-persistent buffers)
+        self.register_buffer("state_mean", torch.tensor(config.state_mean or [0.0] * n_arm), persistent=False)
+        self.register_buffer("state_std", torch.tensor(config.state_std or [1.0] * n_arm), persistent=False)
         self.gripper_proj = nn.Linear(2, h)
         self.state_proj = nn.Linear(2 * h, h)
         self.cls_proj = nn.Linear(d, h)
@@ -191,9 +194,11 @@ class VisaFlowPolicy(nn.Module):
 
     # ----- forward ----------------------------------------------------------------------------------------
     def embed_state(self, state: torch.Tensor) -> torch.Tensor:
-        """state (..., state_dim): arm (geometry.state_features) + gripper (+1 open / -1 closed) -> (..., hidden)."""
+        """state (..., state_dim): arm (geometry.state_features, normalised by the config's statistics) + gripper
+        (+1 open / -1 closed, one-hot) -> (..., hidden)."""
         gripper = F.one_hot((state[..., -1] > 0).long(), 2).to(state.dtype)
-        return self.state_proj(torch.cat([self.arm_proj(state[..., :-1]), self.gripper_proj(gripper)], -1))
+        arm = (state[..., :-1] - self.state_mean.to(state.dtype)) / self.state_std.to(state.dtype)
+        return self.state_proj(torch.cat([self.arm_proj(arm), self.gripper_proj(gripper)], -1))
 
     def forward(
         self,

@@ -211,6 +211,13 @@ def task_mean_actions(dataset: WindowDataset) -> dict[str, torch.Tensor]:
     return {t: (sums[t] / counts[t]).float() for t in sums}
 
 
+def state_statistics(dataset: WindowDataset, min_std: float = 1e-2) -> dict[str, list[float]]:
+    """{"state_mean", "state_std"}: per-dimension statistics of the state's first state_dim - 1 values over every
+    frame of the dataset's clips (std floored at `min_std`, so a constant dimension is centred, not blown up)."""
+    states = np.concatenate([dataset.clip_states(c)[:, :-1] for c in range(len(dataset.clips))])
+    return {"state_mean": states.mean(0).tolist(), "state_std": np.maximum(states.std(0), min_std).tolist()}
+
+
 def _baselines(batch: dict[str, torch.Tensor], stage: str, action_means: torch.Tensor | None) -> dict[str, torch.Tensor]:
     """Trivial predictors scored like the model: copy-current z for [OBS]; task-mean action (B, 7) for [ACT]."""
     import torch.nn.functional as F
@@ -385,6 +392,12 @@ def run_training(
         )
     cfg = cfg.replace(z_tokens=n_tokens, z_dim=z_dim, lang_dim=lang_dim)
 
+    clips = collect_clips(stores, stage, per_task=per_task, domain=domain, gripper=cfg.gripper_stream)
+    train_clips, held_out = split_holdout(clips, train.holdout, train.holdout_min_clips)
+    dataset = WindowDataset(train_clips, cfg, language, stage, window_stride=window_stride, sample_language=True)
+    eval_set = WindowDataset(held_out or train_clips, cfg, language, stage)
+    if stage == "finetune" and cfg.state_mean is None:
+        cfg = cfg.replace(**state_statistics(dataset))
     model = VisaFlowPolicy(cfg)
     init_report = None
     if init_dir is not None:
@@ -399,10 +412,6 @@ def run_training(
     model.to(d.device)
     torch.manual_seed(train.seed + 7919 * (d.rank + 1))  # per-rank dropout / CVAE noise streams
 
-    clips = collect_clips(stores, stage, per_task=per_task, domain=domain, gripper=cfg.gripper_stream)
-    train_clips, held_out = split_holdout(clips, train.holdout, train.holdout_min_clips)
-    dataset = WindowDataset(train_clips, cfg, language, stage, window_stride=window_stride, sample_language=True)
-    eval_set = WindowDataset(held_out or train_clips, cfg, language, stage)
     action_means = task_mean_actions(dataset) if stage == "finetune" else None
     steps_per_epoch = len(_epoch_batches(len(dataset), train.batch_size, d.world, d.rank, train.seed, 0))
     total = max(1, math.ceil(train.epochs * steps_per_epoch))
