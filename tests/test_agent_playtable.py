@@ -115,8 +115,9 @@ def test_agent_runs_in_playtable_after_two_stages(tmp_path, models):
         env.close()
 
 
-def test_gripper_camera_stream_from_recording_to_agent(tmp_path, models):
-    """z_gripper (the unmodulated gripper camera) is stored beside z, trained on, and streamed by the agent."""
+def test_gripper_camera_and_flow_tokens_from_recording_to_agent(tmp_path, models):
+    """z_gripper (the unmodulated gripper camera) and the tracked points are stored beside z, trained on, and
+    streamed by the agent."""
     from visaflow_core.featurestore import FeatureStoreWriter
     from visaflow_policy import TrainConfig, VisaFlowConfig, finetune
 
@@ -129,19 +130,25 @@ def test_gripper_camera_stream_from_recording_to_agent(tmp_path, models):
             for i in range(2):
                 obs, _ = env.reset(seed=i)
                 expert.reset()
-                z, zg, robot_obs, actions = [], [], [], []
+                z, zg, robot_obs, actions, points, visible = [], [], [], [], [], []
                 for t in range(8):
                     seg = EntitySegmentation(obs["seg_static"], env.entity_names)
                     z.append(flow.reset(obs["rgb_static"], text, segmentation=seg) if t == 0
                              else flow.step(obs["rgb_static"], segmentation=seg))
                     zg.append(flow.encode_gripper(obs["rgb_gripper"]))
+                    points.append(flow.last_points)
+                    visible.append(flow.last_visible)
                     robot_obs.append(obs["robot_obs"])
                     actions.append(expert.step(obs, text))
                     obs, *_ = env.step(actions[-1])
                 robot.add(f"ep{i}", {"z": np.stack(z), "z_gripper": np.stack(zg), "robot_obs": np.stack(robot_obs),
-                                     "rel_actions": np.stack(actions)},
-                          {"instruction": text, "task": "open_drawer", "domain": "robot"})
-        config = VisaFlowConfig.preset("tiny", gripper_stream=True, language_options={"weights": str(models / "lm")})
+                                     "rel_actions": np.stack(actions), "points": np.stack(points),
+                                     "visible": np.stack(visible)},
+                          {"instruction": text, "task": "open_drawer", "domain": "robot",
+                           "points_per_entity": flow.info["points_per_entity"], "frame_size": flow.info["frame_size"]})
+        assert flow.info["points_per_entity"] and flow.info["frame_size"] == [200, 200]
+        config = VisaFlowConfig.preset("tiny", gripper_stream=True, flow_tokens=True,
+                                       language_options={"weights": str(models / "lm")})
         quick = {"batch_size": 4, "max_steps": 3, "progress_bar": False, "eval_windows": 8}
         finetune(tmp_path / "robot", tmp_path / "run", config=config, train=TrainConfig.for_stage("finetune", **quick))
 
@@ -152,7 +159,7 @@ def test_gripper_camera_stream_from_recording_to_agent(tmp_path, models):
             action = agent.step(obs, text)
             assert action.shape == (7,) and np.isfinite(action).all()
             obs, *_ = env.step(action)
-        assert len(agent._gripper) == 3
+        assert len(agent._gripper) == len(agent._flow) == 3 and agent._flow[-1][0, 0] > 0  # the gripper's points seen
         with pytest.raises(KeyError, match="rgb_gripper"):
             agent.step({k: v for k, v in obs.items() if k != "rgb_gripper"}, text)
     finally:

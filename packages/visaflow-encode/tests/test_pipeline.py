@@ -124,8 +124,9 @@ def test_gripper_stream_encodes_the_unmodulated_gripper_camera(sim, plugin, enco
     plain = make_clip()
     clip = dataclasses.replace(plain, extras={**plain.extras, "rgb_gripper": gripper})
     pipe = FlowPipeline(*sim, plugin("tracker", "static"), encoder, num_points=24, gripper=True)
-    arrays = pipe(clip)[0]
+    arrays, info = pipe(clip)
     assert arrays["z_gripper"].shape == arrays["z"].shape
+    assert info["frame_size"] == list(clip.frames.shape[1:3]) and sum(info["points_per_entity"]) == 24
     assert np.allclose(arrays["z_gripper"], encoder.encode(gripper), atol=1e-5)  # phi(o^gripper), no Eq. 2
     assert pipe.config()["gripper"] is True
     assert np.allclose(StreamingFlow(pipe).encode_gripper(gripper[3]), arrays["z_gripper"][3], atol=1e-5)

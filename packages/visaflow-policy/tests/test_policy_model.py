@@ -92,6 +92,31 @@ def test_gripper_stream_feeds_the_action_and_is_masked_when_absent():
         VisaFlowPolicy(cfg.replace(gripper_stream=False))(**x, z_gripper=zg)
 
 
+def test_flow_geometry_and_flow_tokens():
+    from visaflow_policy.geometry import flow_geometry
+
+    points = np.array([[[0, 0], [100, 0], [50, 100], [150, 150]]], np.float32)  # (T=1, N=4, 2) px, 200 x 100 frame
+    visible = np.array([[True, True, True, False]])
+    g = flow_geometry(points, visible, [2, 2], (100, 200), slots=3)
+    assert g.shape == (1, 3, 5)
+    np.testing.assert_allclose(g[0, 0], [1.0, -0.5, -1.0, 0.5, 0.0], atol=1e-6)  # entity 0: both visible
+    np.testing.assert_allclose(g[0, 1], [0.5, -0.5, 1.0, 0.0, 0.0], atol=1e-6)  # entity 1: one of two visible
+    assert not g[0, 2].any()  # no third entity
+    with pytest.raises(ValueError, match="summing to N"):
+        flow_geometry(points, visible, [3, 2], (100, 200), slots=3)
+
+    torch.manual_seed(0)
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, flow_tokens=True)
+    model = VisaFlowPolicy(cfg).eval()
+    x = _inputs(cfg, b=1)
+    flow = torch.randn(1, cfg.history, cfg.flow_slots, 5)
+    a, b = model(**x, flow=flow), model(**x, flow=flow + 1.0)
+    assert not torch.allclose(a["arm"], b["arm"], atol=1e-4)  # where the entities are reaches [ACT]
+    assert torch.isfinite(model(**x)["arm"]).all()  # absent: masked out
+    with pytest.raises(ValueError, match="without flow_tokens"):
+        VisaFlowPolicy(cfg.replace(flow_tokens=False))(**x, flow=flow)
+
+
 def test_state_is_normalised_by_the_config_statistics():
     torch.manual_seed(0)
     n = VisaFlowConfig().state_dim - 1

@@ -467,7 +467,6 @@ class Experiment:
             info = finetune([store], out, init=init, config=self._model_config(), train=train, language=self.language,
                             per_task=per_task)
             self._write_flow(out, variant)
-            self._plot_actions(out, store, info)
             end = info["eval_end"]
             self.echo(f"stage 2 ({arm}): {info['steps']} steps ({info['epochs']:.0f} epochs) on {info['clips']} clips "
                       f"/ {info['windows']} windows" + (f", from {init}" if init else ", from scratch"))
@@ -475,6 +474,7 @@ class Experiment:
                       f"{end['baseline_arm_task_mean']:.4f}), gripper BCE {end['gripper']:.4f} (task mean "
                       f"{end['baseline_gripper_task_mean']:.4f}), [OBS] MSE {end['obs']:.4f} (copy-current z "
                       f"{end['baseline_obs_copy_current_z']:.4f})")
+            self._plot_actions(out, store, info)
             return {"path": str(out), "steps": info["steps"], "clips": info["clips"], "eval_end": info["eval_end"],
                     "init": str(init) if init else None, "wall_s": info.get("wall_s")}
 

@@ -141,12 +141,13 @@ class FlowPipeline:
                 placeholders: Sequence[str] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Ground, segment and sample on frame uint8 (H, W, 3) -> queries float32 (N, 3) (t=0, x, y), info.
 
-        info: phrases asked, entities found, points per entity, warnings.
+        info: phrases asked, entities found, points per entity (in query order), frame size (H, W), warnings.
         """
         frame = check_image(frame, "frame")
         h, w = frame.shape[:2]
         seg0 = segmentation.frame(0) if segmentation is not None else None
-        info: dict[str, Any] = {"phrases": [], "entities": [], "points_per_entity": [], "warnings": []}
+        info: dict[str, Any] = {"phrases": [], "entities": [], "points_per_entity": [], "frame_size": [h, w],
+                                "warnings": []}
         masks: list[np.ndarray] = []
         if self.use_segmentation:
             phrases = self.phrases(instruction, domain, seg0, placeholders)

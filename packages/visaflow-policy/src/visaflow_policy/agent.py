@@ -5,7 +5,8 @@ otherwise the featurizer streams (`featurizer.step`). The rolling history of z (
 (robot_obs tcp pose + gripper) is left-padded to the model's history exactly as training windows are;
 the first action of the predicted chunk (CVAE prior mean) is converted from the end-effector frame to
 CALVIN's world-frame relative action with the current robot_obs and returned. A model with the gripper
-stream also reads obs["rgb_gripper"], encoded by `featurizer.encode_gripper` (visaflow-encode's StreamingFlow).
+stream also reads obs["rgb_gripper"], encoded by `featurizer.encode_gripper` (visaflow-encode's StreamingFlow);
+one with flow tokens reads the featurizer's last tracked points (`last_points`, `last_visible`, `info`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from visaflow_policy.geometry import ee_to_world_action, state_features
+from visaflow_policy.geometry import ee_to_world_action, flow_geometry, state_features
 from visaflow_policy.language import create_language_encoder
 from visaflow_policy.modeling import VisaFlowPolicy
 
@@ -47,6 +48,10 @@ class VisaFlowAgent:
         self._z: deque[np.ndarray] = deque(maxlen=cfg.history)
         self._state: deque[np.ndarray] = deque(maxlen=cfg.history)
         self._gripper: deque[np.ndarray] = deque(maxlen=cfg.history)
+        self._flow: deque[np.ndarray] = deque(maxlen=cfg.history)
+        if cfg.flow_tokens and not all(hasattr(featurizer, a) for a in ("last_points", "last_visible", "info")):
+            raise TypeError(f"the policy in {self.run_dir} uses flow tokens; its featurizer needs last_points, "
+                            f"last_visible and info (visaflow-encode's StreamingFlow has them)")
         if cfg.gripper_stream and not hasattr(featurizer, "encode_gripper"):
             raise TypeError(f"the policy in {self.run_dir} uses the gripper camera; its featurizer needs "
                             f"encode_gripper(frame) (visaflow-encode's StreamingFlow has it)")
@@ -64,6 +69,7 @@ class VisaFlowAgent:
         self._z.clear()
         self._state.clear()
         self._gripper.clear()
+        self._flow.clear()
         self._instruction = None
 
     def _context(self, obs: dict[str, Any]) -> dict[str, Any]:
@@ -105,10 +111,18 @@ class VisaFlowAgent:
             zg = np.zeros_like(zs)
             zg[h - n:] = np.stack(self._gripper)
             z_gripper = torch.from_numpy(zg)[None].to(self.device)
+        flow = None
+        if cfg.flow_tokens:
+            f = self.featurizer
+            self._flow.append(flow_geometry(f.last_points[None], f.last_visible[None], f.info["points_per_entity"],
+                                            frame.shape[:2], cfg.flow_slots)[0])
+            fl = np.zeros((h, cfg.flow_slots, self._flow[0].shape[-1]), np.float32)
+            fl[h - n:] = np.stack(self._flow)
+            flow = torch.from_numpy(fl)[None].to(self.device)
         with torch.no_grad():
             out = self.model(torch.from_numpy(zs)[None].to(self.device), self._lang,
                              state=torch.from_numpy(states)[None].to(self.device), valid=valid[None],
-                             z_gripper=z_gripper)
+                             z_gripper=z_gripper, flow=flow)
         arm = out["arm"][0, -1, 0].float().cpu().numpy()
         gripper_open = bool(out["gripper_logit"][0, -1, 0] > 0)
         return ee_to_world_action(robot_obs, arm, gripper_open)

@@ -61,10 +61,13 @@ class VisaFlowConfig:
     state_std: list[float] | None = None
     # second z stream: the gripper camera (z_gripper, same encoder), its own CLS + resampled latents per step
     gripper_stream: bool = False
+    # one token per step from where each grounded entity's tracked points are (geometry.flow_geometry)
+    flow_tokens: bool = False
+    flow_slots: int = 3
 
     def __post_init__(self) -> None:
         for name in ("z_tokens", "z_dim", "lang_dim", "state_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",
-                     "resampler_latents", "resampler_depth", "cvae_latent", "cvae_dim", "cvae_layers", "obs_grid"):
+                     "resampler_latents", "resampler_depth", "cvae_latent", "cvae_dim", "cvae_layers", "obs_grid", "flow_slots"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"VisaFlowConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.hidden % self.heads:
@@ -97,8 +100,8 @@ class VisaFlowConfig:
 
     @property
     def tokens_per_step(self) -> int:
-        """lang, state, CLS, resampled latents, [gripper CLS, gripper latents], [ACT], [OBS] x fwd_n, [PROG]."""
-        return 3 + self.resampler_latents + self.gripper_tokens + 1 + self.fwd_n + 1
+        """lang, state, CLS, resampled latents, [gripper CLS, gripper latents], [flow], [ACT], [OBS] x fwd_n, [PROG]."""
+        return 3 + self.resampler_latents + self.gripper_tokens + int(self.flow_tokens) + 1 + self.fwd_n + 1
 
     def replace(self, **changes: Any) -> VisaFlowConfig:
         return dataclasses.replace(self, **changes)

@@ -6,6 +6,7 @@ before the clip starts, as the closed-loop agent sees it); every valid step of t
 - z (h, z_tokens, z_dim) inputs, obs_target (h, fwd_n, obs_targets, z_dim) = pooled z_{p+1..p+n} with
   obs_mask (h, fwd_n) false past the clip's end, obs_current (h, obs_targets, z_dim) = pooled z_p (the
   copy-current-z baseline of [OBS]);
+- with config.flow_tokens: flow (h, flow_slots, 5) = `geometry.flow_geometry` of the stored tracks;
 - stage 2 with config.gripper_stream: z_gripper (h, z_tokens, z_dim) of the gripper camera;
 - stage 2 only: state (h, 10) = `geometry.state_features` (tcp xyz, sin/cos euler, gripper action);
   actions (h, chunk, 7) = a_{p..p+k-1} in the end-effector frame (GR-MG; see geometry.py) with action_mask (h, chunk);
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 
 from visaflow_policy.configuration import VisaFlowConfig
-from visaflow_policy.geometry import state_features, world_relative_to_absolute, world_to_ee_actions
+from visaflow_policy.geometry import flow_geometry, state_features, world_relative_to_absolute, world_to_ee_actions
 from visaflow_policy.modeling import pool_obs_targets
 
 STAGES = ("pretrain", "finetune")
@@ -181,7 +182,8 @@ class WindowDataset(torch.utils.data.Dataset):
             return self._cache[c]
         store, cid, info = self.clips[c]
         gripper = self.stage == "finetune" and self.config.gripper_stream
-        keys = ["z"] + (self._robot_keys(info) if self.stage == "finetune" else []) + (["z_gripper"] if gripper else [])
+        keys = (["z"] + (self._robot_keys(info) if self.stage == "finetune" else []) + (["z_gripper"] if gripper else [])
+                + (["points", "visible"] if self.config.flow_tokens else []))
         arrays = store.load(cid, keys=keys)
         z = torch.from_numpy(np.ascontiguousarray(arrays["z"], dtype=np.float32))
         cfg = self.config
@@ -190,6 +192,12 @@ class WindowDataset(torch.utils.data.Dataset):
         data = {"z": z, "target": pool_obs_targets(z, cfg)}
         if gripper:
             data["z_gripper"] = torch.from_numpy(np.ascontiguousarray(arrays["z_gripper"], dtype=np.float32))
+        if cfg.flow_tokens:
+            if "frame_size" not in info:
+                raise ValueError(f"clip {cid!r} in {store.root} has no frame_size in its info; re-extract it with this "
+                                 f"version of visaflow-encode to train with flow_tokens")
+            data["flow"] = torch.from_numpy(flow_geometry(arrays["points"], arrays["visible"], info["points_per_entity"],
+                                                          info["frame_size"], cfg.flow_slots))
         if self.stage == "finetune":
             robot_obs, data["actions"] = self._ee_actions(arrays)
             data["state"] = torch.from_numpy(state_features(robot_obs))
@@ -220,6 +228,8 @@ class WindowDataset(torch.utils.data.Dataset):
             "obs_target": data["target"][future.clamp_max(length - 1)],
             "obs_mask": valid[:, None] & (future < length),
         }
+        if "flow" in data:
+            item["flow"] = data["flow"][p] * valid[:, None, None]
         if self.stage == "finetune":
             steps = p[:, None] + torch.arange(cfg.chunk)[None]
             item["state"] = data["state"][p] * valid[:, None]

@@ -84,3 +84,40 @@ def state_features(robot_obs: np.ndarray) -> np.ndarray:
     robot_obs = np.asarray(robot_obs, np.float64)
     euler = robot_obs[..., 3:6]
     return np.concatenate([robot_obs[..., :3], np.sin(euler), np.cos(euler), robot_obs[..., 14:15]], -1).astype(np.float32)
+
+
+FLOW_FEATURES = 5  # per entity slot: visible fraction, mean x, mean y, std x, std y
+
+
+def flow_geometry(points: np.ndarray, visible: np.ndarray, points_per_entity: list[int],
+                  frame_size: tuple[int, int], slots: int) -> np.ndarray:
+    """Where each grounded entity's tracked points are: (T, N, 2) px, visible (T, N) -> (T, slots, 5) float32.
+
+    The points of entity k are the k-th run of `points_per_entity` (the pipeline's sampling order: the
+    manipulator first, then the instruction's objects). Per slot: visible fraction, then mean and std of
+    the visible points' x, y scaled to [-1, 1] by `frame_size` (H, W); slots past the entities, and
+    entities with no visible point, are all zeros.
+    """
+    points, visible = np.asarray(points, np.float64), np.asarray(visible, bool)
+    if points.ndim != 3 or visible.shape != points.shape[:2] or sum(points_per_entity) != points.shape[1]:
+        raise ValueError(f"flow_geometry needs points (T, N, 2), visible (T, N) and points_per_entity summing to N; "
+                         f"got {points.shape}, {visible.shape}, {points_per_entity}")
+    h, w = frame_size
+    scaled = points / np.array([w, h]) * 2.0 - 1.0
+    out = np.zeros((len(points), slots, FLOW_FEATURES), np.float32)
+    start = 0
+    for k, n in enumerate(points_per_entity):
+        sl = slice(start, start + n)
+        start += n
+        if k >= slots or n == 0:
+            continue
+        vis = visible[:, sl]
+        count = vis.sum(1)
+        seen = count > 0
+        weights = vis / np.maximum(count, 1)[:, None]
+        mean = np.einsum("tn,tnc->tc", weights, scaled[:, sl])
+        var = np.einsum("tn,tnc->tc", weights, (scaled[:, sl] - mean[:, None]) ** 2)
+        out[:, k, 0] = count / n
+        out[seen, k, 1:3] = mean[seen]
+        out[seen, k, 3:5] = np.sqrt(var[seen])
+    return out

@@ -3,7 +3,8 @@
 Per timestep the sequence holds, in order: language (frozen embedding -> linear), state (arm 6 + one-hot
 gripper, GR-1 style), z CLS token, `resampler_latents` Perceiver-resampled patch tokens, with
 `gripper_stream` the same two for the gripper camera's z_gripper (own projections and resampler, as GR-1
-treats rgb_gripper), then the query tokens [ACT], [OBS] x fwd_n, [PROG]. A learned timestep embedding is added to every token of a step.
+treats rgb_gripper), with `flow_tokens` one token from where the tracked points of each grounded entity
+are (geometry.flow_geometry, flow_slots x 5 -> linear), then the query tokens [ACT], [OBS] x fwd_n, [PROG]. A learned timestep embedding is added to every token of a step.
 Attention is causal over time; non-query tokens never attend to query tokens and a query token sees only
 the non-query tokens of its own and earlier steps (and itself). Heads:
 
@@ -153,6 +154,10 @@ class VisaFlowPolicy(nn.Module):
             self.gripper_resampler = PerceiverResampler(d, config.resampler_depth, config.resampler_heads,
                                                         config.resampler_dim_head, config.resampler_latents)
             self.gripper_latent_proj = nn.Linear(d, h)
+        if config.flow_tokens:
+            from visaflow_policy.geometry import FLOW_FEATURES
+
+            self.flow_proj = nn.Linear(config.flow_slots * FLOW_FEATURES, h)
         self.act_query = nn.Parameter(torch.randn(h) * 0.02)
         self.obs_queries = nn.Parameter(torch.randn(config.fwd_n, h) * 0.02)
         self.prog_query = nn.Parameter(torch.randn(h) * 0.02)
@@ -169,26 +174,28 @@ class VisaFlowPolicy(nn.Module):
         """Per token of a `steps`-step sequence: time index, query flag, state flag, gripper-stream flag."""
         c = self.config
         kinds = (["lang", "state", "cls"] + ["lat"] * c.resampler_latents + ["grip"] * c.gripper_tokens
-                 + ["act"] + ["obs"] * c.fwd_n + ["prog"])
+                 + ["flow"] * int(c.flow_tokens) + ["act"] + ["obs"] * c.fwd_n + ["prog"])
         per_step = len(kinds)
         time = torch.arange(steps).repeat_interleave(per_step)
         query = torch.tensor([k in ("act", "obs", "prog") for k in kinds]).repeat(steps)
         state = torch.tensor([k == "state" for k in kinds]).repeat(steps)
         grip = torch.tensor([k == "grip" for k in kinds]).repeat(steps)
-        return {"time": time, "query": query, "state": state, "grip": grip}
+        flow = torch.tensor([k == "flow" for k in kinds]).repeat(steps)
+        return {"time": time, "query": query, "state": state, "grip": grip, "flow": flow}
 
     def attention_mask(self, valid: torch.Tensor, state_valid: torch.Tensor,
-                       gripper_valid: torch.Tensor | None = None) -> torch.Tensor:
-        """valid bool (B, h) steps present, state_valid / gripper_valid bool (B,) (None: all) -> mask bool
-        (B, 1, L, L), True = attend."""
+                       gripper_valid: torch.Tensor | None = None, flow_valid: torch.Tensor | None = None) -> torch.Tensor:
+        """valid bool (B, h) steps present, state_valid / gripper_valid / flow_valid bool (B,) (None: all) -> mask
+        bool (B, 1, L, L), True = attend."""
         steps = valid.shape[1]
         n = steps * self.config.tokens_per_step
-        time, query, state, grip = (v[:n].to(valid.device) for v in self._layout.values())
-        if gripper_valid is None:
-            gripper_valid = torch.ones(valid.shape[0], dtype=torch.bool, device=valid.device)
+        time, query, state, grip, flow = (v[:n].to(valid.device) for v in self._layout.values())
+        every = torch.ones(valid.shape[0], dtype=torch.bool, device=valid.device)
+        gripper_valid = every if gripper_valid is None else gripper_valid
+        flow_valid = every if flow_valid is None else flow_valid
         allowed = (~query)[None, :] & (time[None, :] <= time[:, None])
         key_ok = (valid[:, time] & (~state[None, :] | state_valid[:, None])
-                  & (~grip[None, :] | gripper_valid[:, None]))
+                  & (~grip[None, :] | gripper_valid[:, None]) & (~flow[None, :] | flow_valid[:, None]))
         eye = torch.eye(n, dtype=torch.bool, device=valid.device)
         return ((allowed[None] & key_ok[:, None, :]) | eye)[:, None]
 
@@ -210,6 +217,7 @@ class VisaFlowPolicy(nn.Module):
         action_mask: torch.Tensor | None = None,
         with_actions: bool = True,
         z_gripper: torch.Tensor | None = None,
+        flow: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Run g_psi over a history window.
 
@@ -217,7 +225,8 @@ class VisaFlowPolicy(nn.Module):
         masked out, as for human videos); valid bool (B, h) (False = left padding); actions (B, h, k, 7)
         and action_mask bool (B, h, k) feed the CVAE posterior (sampled in training, its mean in eval;
         None: the prior mean, latent 0). With config.cvae False the head is a plain decoder: latent 0 always.
-        z_gripper (B, h, z_tokens, z_dim) with config.gripper_stream (None: its tokens masked out, as for videos).
+        z_gripper (B, h, z_tokens, z_dim) with config.gripper_stream (None: its tokens masked out, as for videos);
+        flow (B, h, flow_slots, 5) with config.flow_tokens (None: masked out).
         Returns obs (B, h, fwd_n, obs_targets, z_dim), progress (B, h) and, with `with_actions`,
         arm (B, h, k, 6), gripper_logit (B, h, k), plus mu / logvar (B, h, latent) when actions are given.
         """
@@ -247,17 +256,18 @@ class VisaFlowPolicy(nn.Module):
             state_valid = torch.ones(b, dtype=torch.bool, device=z.device)
         queries = torch.cat([self.act_query[None], self.obs_queries, self.prog_query[None]])
         gripper_tokens, gripper_valid = self._gripper_tokens(z_gripper, b, steps, latents.dtype)
+        flow_tokens, flow_valid = self._flow_tokens(flow, b, steps, latents.dtype)
         tokens = torch.cat([
             tok_lang, tok_state.to(latents.dtype), self.cls_proj(cls)[:, :, None], latents, *gripper_tokens,
-            queries[None, None].expand(b, steps, -1, -1),
+            *flow_tokens, queries[None, None].expand(b, steps, -1, -1),
         ], 2)
         tokens = tokens + self.time_emb.weight[:steps][None, :, None]
         x = tokens.reshape(b, steps * c.tokens_per_step, c.hidden)
-        mask = self.attention_mask(valid, state_valid, gripper_valid)
+        mask = self.attention_mask(valid, state_valid, gripper_valid, flow_valid)
         for block in self.blocks:
             x = block(x, mask)
         x = self.norm(x).view(b, steps, c.tokens_per_step, c.hidden)
-        i_act = 3 + c.resampler_latents + c.gripper_tokens
+        i_act = 3 + c.resampler_latents + c.gripper_tokens + int(c.flow_tokens)
         out: dict[str, torch.Tensor] = {
             "obs": self.obs_head(x[:, :, i_act + 1:i_act + 1 + c.fwd_n]).view(
                 b, steps, c.fwd_n, c.obs_targets, c.z_dim),
@@ -297,6 +307,22 @@ class VisaFlowPolicy(nn.Module):
         latents = self.gripper_resampler(patches.reshape(b * steps, c.n_patches, c.z_dim))
         latents = self.gripper_latent_proj(latents).view(b, steps, c.resampler_latents, c.hidden)
         return [self.gripper_cls_proj(cls)[:, :, None], latents], torch.ones(b, dtype=torch.bool, device=device)
+
+    def _flow_tokens(self, flow: torch.Tensor | None, b: int, steps: int,
+                     dtype: torch.dtype) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+        """flow (B, h, flow_slots, 5) or None -> ([token (B, h, 1, hidden)], flow_valid (B,))."""
+        c = self.config
+        if not c.flow_tokens:
+            if flow is not None:
+                raise ValueError("flow given to a model without flow_tokens; retrain with flow_tokens on")
+            return [], None
+        device = self.flow_proj.weight.device
+        if flow is None:
+            return [torch.zeros(b, steps, 1, c.hidden, device=device, dtype=dtype)], \
+                torch.zeros(b, dtype=torch.bool, device=device)
+        if flow.shape[:3] != (b, steps, c.flow_slots):
+            raise ValueError(f"flow must be ({b}, {steps}, {c.flow_slots}, 5), got {tuple(flow.shape)}")
+        return [self.flow_proj(flow.flatten(2).to(dtype))[:, :, None]], torch.ones(b, dtype=torch.bool, device=device)
 
     # ----- persistence ------------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
