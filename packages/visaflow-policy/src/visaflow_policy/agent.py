@@ -80,6 +80,13 @@ class VisaFlowAgent:
 
         return {"segmentation": EntitySegmentation(obs["seg_static"], names)}
 
+    def _padded(self, history: deque[np.ndarray]) -> torch.Tensor:
+        """The last `history` items (each (...)), left-padded with zeros to the model's history -> (1, h, ...)."""
+        h = self.model.config.history
+        out = np.zeros((h, *history[0].shape), np.float32)
+        out[h - len(history):] = np.stack(history)
+        return torch.from_numpy(out)[None].to(self.device)
+
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         """obs with rgb_static uint8 (H, W, 3) and robot_obs (15,) -> CALVIN relative action float32 (7,)."""
         cfg = self.model.config
@@ -100,29 +107,18 @@ class VisaFlowAgent:
                              f"({cfg.z_tokens}, {cfg.z_dim}): use the encoder the features were extracted with")
         self._z.append(z)
         self._state.append(state_features(robot_obs))
-        n, h = len(self._z), cfg.history
-        zs = np.zeros((h, cfg.z_tokens, cfg.z_dim), np.float32)
-        states = np.zeros((h, cfg.state_dim), np.float32)
-        zs[h - n:], states[h - n:] = np.stack(self._z), np.stack(self._state)
-        valid = torch.arange(h, device=self.device) >= h - n
-        z_gripper = None
         if cfg.gripper_stream:
             self._gripper.append(np.asarray(self.featurizer.encode_gripper(np.asarray(obs["rgb_gripper"])), np.float32))
-            zg = np.zeros_like(zs)
-            zg[h - n:] = np.stack(self._gripper)
-            z_gripper = torch.from_numpy(zg)[None].to(self.device)
-        flow = None
         if cfg.flow_tokens:
             f = self.featurizer
             self._flow.append(flow_geometry(f.last_points[None], f.last_visible[None], f.info["points_per_entity"],
                                             frame.shape[:2], cfg.flow_slots)[0])
-            fl = np.zeros((h, cfg.flow_slots, self._flow[0].shape[-1]), np.float32)
-            fl[h - n:] = np.stack(self._flow)
-            flow = torch.from_numpy(fl)[None].to(self.device)
+        n, h = len(self._z), cfg.history
+        valid = torch.arange(h, device=self.device) >= h - n
         with torch.no_grad():
-            out = self.model(torch.from_numpy(zs)[None].to(self.device), self._lang,
-                             state=torch.from_numpy(states)[None].to(self.device), valid=valid[None],
-                             z_gripper=z_gripper, flow=flow)
+            out = self.model(self._padded(self._z), self._lang, state=self._padded(self._state), valid=valid[None],
+                             z_gripper=self._padded(self._gripper) if cfg.gripper_stream else None,
+                             flow=self._padded(self._flow) if cfg.flow_tokens else None)
         arm = out["arm"][0, -1, 0].float().cpu().numpy()
         gripper_open = bool(out["gripper_logit"][0, -1, 0] > 0)
         return ee_to_world_action(robot_obs, arm, gripper_open)
