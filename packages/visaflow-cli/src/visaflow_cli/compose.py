@@ -19,6 +19,7 @@ import dataclasses
 import functools
 import json
 import logging
+import math
 import os
 import re
 import shutil
@@ -493,13 +494,14 @@ class Experiment:
 
         held = info.get("held_out_clips") or []
         clips = held[:3] if held else [cid for _, cid in zip(range(3), FeatureStore(store).clip_ids)]
-        scores = action_predictions(model_dir, store, clips, self.language, model_dir / "action_predictions.png")
+        kind = "held-out" if held else "training"
+        scores = action_predictions(model_dir, store, clips, self.language, model_dir / "action_predictions.png",
+                                    label=f"{kind} clips")
         (model_dir / "action_predictions.json").write_text(json.dumps(
             {"clips": "held out" if held else "training (none held out)", "r2": scores}, indent=2))
         dims = next(iter(scores.values()))
-        means = {d: [r[d] for r in scores.values() if r[d] == r[d]] for d in dims}  # r == r: not nan
-        self.echo(f"  predicted vs expert actions, mean R^2 over {len(scores)} {'held-out' if held else 'training'} "
-                  "clips: " + ", ".join(f"{d} {sum(v) / len(v):.2f}" if v else f"{d} -" for d, v in means.items())
+        means = {d: [r[d] for r in scores.values() if not math.isnan(r[d])] for d in dims}
+        self.echo(f"  predicted vs expert actions, mean R^2 over {len(scores)} {kind} clips: " + ", ".join(f"{d} {sum(v) / len(v):.2f}" if v else f"{d} -" for d, v in means.items())
                   + f" -> {model_dir / 'action_predictions.png'}")
 
     def agent_factory(self, arm: str, overlay: bool = False) -> AgentFactory:

@@ -143,9 +143,9 @@ def fig5(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clips: Sequ
 
 
 def action_predictions(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clip_ids: Sequence[str],
-                       language: Any, path: str | os.PathLike) -> dict[str, dict[str, float]]:
+                       language: Any, path: str | os.PathLike, label: str = "held-out clips") -> dict[str, dict[str, float]]:
     """action_predictions.png: predicted (CVAE prior, as executed) vs expert actions over whole clips, one column
-    per clip, one row per action dimension (EE frame); returns {clip_id: R^2 per dimension}."""
+    per clip, one row per action dimension (EE frame), titled with `label`; returns {clip_id: R^2 per dimension}."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -176,7 +176,7 @@ def action_predictions(model_dir: str | os.PathLike, store_dir: str | os.PathLik
         axes[0, col].set_title(f"{run['clip_id']}\n{run['instruction']!r}", fontsize=6)
         axes[-1, col].set_xlabel("step", fontsize=6)
     axes[0, 0].legend(fontsize=5, loc="upper right")
-    fig.suptitle("first action of the chunk at every step (held-out clips; gripper as P(open))", fontsize=7)
+    fig.suptitle(f"first action of the chunk at every step ({label}; gripper as P(open))", fontsize=7)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -26,7 +26,12 @@ import numpy as np
 import torch
 
 from visaflow_policy.configuration import VisaFlowConfig
-from visaflow_policy.geometry import flow_geometry, state_features, world_relative_to_absolute, world_to_ee_actions
+from visaflow_policy.geometry import (
+    flow_geometry,
+    state_features,
+    world_relative_to_absolute,
+    world_to_ee_actions,
+)
 from visaflow_policy.modeling import pool_obs_targets
 
 STAGES = ("pretrain", "finetune")
@@ -173,7 +178,7 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def clip_states(self, c: int) -> np.ndarray:
         """`geometry.state_features` (T, state_dim) of clip c, read without its z."""
-        store, cid, info = self.clips[c]
+        store, cid, _ = self.clips[c]
         return state_features(np.asarray(store.load(cid, keys=["robot_obs"])["robot_obs"], np.float64))
 
     def _clip(self, c: int) -> dict[str, torch.Tensor]:

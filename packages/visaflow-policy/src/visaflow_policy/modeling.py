@@ -4,7 +4,8 @@ Per timestep the sequence holds, in order: language (frozen embedding -> linear)
 gripper, GR-1 style), z CLS token, `resampler_latents` Perceiver-resampled patch tokens, with
 `gripper_stream` the same two for the gripper camera's z_gripper (own projections and resampler, as GR-1
 treats rgb_gripper), with `flow_tokens` one token from where the tracked points of each grounded entity
-are (geometry.flow_geometry, flow_slots x 5 -> linear), then the query tokens [ACT], [OBS] x fwd_n, [PROG]. A learned timestep embedding is added to every token of a step.
+are (geometry.flow_geometry, flow_slots x 5 -> linear), then the query tokens [ACT], [OBS] x fwd_n,
+[PROG]. A learned timestep embedding is added to every token of a step.
 Attention is causal over time; non-query tokens never attend to query tokens and a query token sees only
 the non-query tokens of its own and earlier steps (and itself). Heads:
 
@@ -26,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from visaflow_policy.configuration import VisaFlowConfig
+from visaflow_policy.geometry import FLOW_FEATURES
 from visaflow_policy.perceiver import PerceiverResampler
 
 WEIGHTS_NAME = "model.safetensors"
@@ -155,8 +157,6 @@ class VisaFlowPolicy(nn.Module):
                                                         config.resampler_dim_head, config.resampler_latents)
             self.gripper_latent_proj = nn.Linear(d, h)
         if config.flow_tokens:
-            from visaflow_policy.geometry import FLOW_FEATURES
-
             self.flow_proj = nn.Linear(config.flow_slots * FLOW_FEATURES, h)
         self.act_query = nn.Parameter(torch.randn(h) * 0.02)
         self.obs_queries = nn.Parameter(torch.randn(config.fwd_n, h) * 0.02)
@@ -288,41 +288,47 @@ class VisaFlowPolicy(nn.Module):
             out["arm"], out["gripper_logit"] = arm.view(b, steps, c.chunk, -1), grip.view(b, steps, c.chunk)
         return out
 
+    def _optional_input(self, x: torch.Tensor | None, name: str, switch: str, shape: tuple[int, ...],
+                        n_tokens: int, dtype: torch.dtype) -> tuple[list[torch.Tensor], torch.Tensor | None] | None:
+        """The cases every optional stream shares -> ([tokens], valid (B,)), or None when `x` is to be embedded.
+
+        Off (config.<switch> False): no tokens, and `x` must be None. On and `x` None: `n_tokens` zero tokens
+        per step, masked out as keys (valid False). On and `x` given: it must have `shape`.
+        """
+        if not getattr(self.config, switch):
+            if x is not None:
+                raise ValueError(f"{name} given to a model without {switch}; retrain with {switch} on")
+            return [], None
+        if x is None:
+            b, steps = shape[:2]
+            return ([torch.zeros(b, steps, n_tokens, self.config.hidden, device=self.act_query.device, dtype=dtype)],
+                    torch.zeros(b, dtype=torch.bool, device=self.act_query.device))
+        if tuple(x.shape) != shape:
+            raise ValueError(f"{name} must be {shape}, got {tuple(x.shape)}")
+        return None
+
     def _gripper_tokens(self, z_gripper: torch.Tensor | None, b: int, steps: int,
                         dtype: torch.dtype) -> tuple[list[torch.Tensor], torch.Tensor | None]:
         """z_gripper (B, h, z_tokens, z_dim) or None -> ([tokens (B, h, gripper_tokens, hidden)], gripper_valid (B,))."""
         c = self.config
-        if not c.gripper_stream:
-            if z_gripper is not None:
-                raise ValueError("z_gripper given to a model without gripper_stream; retrain with the gripper stream on")
-            return [], None
-        device = self.gripper_cls_proj.weight.device
-        if z_gripper is None:
-            return [torch.zeros(b, steps, c.gripper_tokens, c.hidden, device=device, dtype=dtype)], \
-                torch.zeros(b, dtype=torch.bool, device=device)
-        if z_gripper.shape != (b, steps, c.z_tokens, c.z_dim):
-            raise ValueError(f"z_gripper must be ({b}, {steps}, {c.z_tokens}, {c.z_dim}), got {tuple(z_gripper.shape)}")
+        shared = self._optional_input(z_gripper, "z_gripper", "gripper_stream", (b, steps, c.z_tokens, c.z_dim),
+                                      c.gripper_tokens, dtype)
+        if shared is not None:
+            return shared
         zn = self.z_norm(z_gripper)
         cls, patches = (zn[:, :, 0], zn[:, :, 1:]) if c.z_has_cls else (zn.mean(2), zn)
         latents = self.gripper_resampler(patches.reshape(b * steps, c.n_patches, c.z_dim))
         latents = self.gripper_latent_proj(latents).view(b, steps, c.resampler_latents, c.hidden)
-        return [self.gripper_cls_proj(cls)[:, :, None], latents], torch.ones(b, dtype=torch.bool, device=device)
+        return [self.gripper_cls_proj(cls)[:, :, None], latents], torch.ones(b, dtype=torch.bool, device=zn.device)
 
     def _flow_tokens(self, flow: torch.Tensor | None, b: int, steps: int,
                      dtype: torch.dtype) -> tuple[list[torch.Tensor], torch.Tensor | None]:
-        """flow (B, h, flow_slots, 5) or None -> ([token (B, h, 1, hidden)], flow_valid (B,))."""
-        c = self.config
-        if not c.flow_tokens:
-            if flow is not None:
-                raise ValueError("flow given to a model without flow_tokens; retrain with flow_tokens on")
-            return [], None
-        device = self.flow_proj.weight.device
-        if flow is None:
-            return [torch.zeros(b, steps, 1, c.hidden, device=device, dtype=dtype)], \
-                torch.zeros(b, dtype=torch.bool, device=device)
-        if flow.shape[:3] != (b, steps, c.flow_slots):
-            raise ValueError(f"flow must be ({b}, {steps}, {c.flow_slots}, 5), got {tuple(flow.shape)}")
-        return [self.flow_proj(flow.flatten(2).to(dtype))[:, :, None]], torch.ones(b, dtype=torch.bool, device=device)
+        """flow (B, h, flow_slots, FLOW_FEATURES) or None -> ([token (B, h, 1, hidden)], flow_valid (B,))."""
+        shared = self._optional_input(flow, "flow", "flow_tokens", (b, steps, self.config.flow_slots, FLOW_FEATURES),
+                                      1, dtype)
+        if shared is not None:
+            return shared
+        return [self.flow_proj(flow.flatten(2).to(dtype))[:, :, None]], torch.ones(b, dtype=torch.bool, device=flow.device)
 
     # ----- persistence ------------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
