@@ -60,6 +60,10 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     assert json.loads((out / "results.json").read_text())["arms"] == results["arms"]
     log = (out / "run.log").read_text()
     assert "stage finetune-visa-flow already finished" in log and "stage eval-wo-pre already finished" in log
+    before = (out / "results.json").read_bytes()
+    other = _visaflow("demo", "--quick", "--out", str(out), "--set", "finetune.steps=31")  # other inputs: refused
+    assert other.returncode != 0 and "finetune.steps: 30 -> 31" in other.stderr and "--force" in other.stderr
+    assert "Traceback" not in other.stderr and (out / "results.json").read_bytes() == before
 
     # the trained agent is also evaluated by `visaflow eval`, which takes the flow settings from the model's
     # flow.json (the demo's own MAE, 32 points); a flag that agrees is accepted, one that disagrees is refused

@@ -116,3 +116,76 @@ def test_run_folder_and_resumable_stages(tmp_path):
     (folder / "stale.txt").write_text("old inputs")
     assert exp._stage("x", folder, {"a": 2}, work) == {"n": 2}  # other inputs: folder cleared, redone
     assert not (folder / "stale.txt").exists() and (folder / "data.txt").read_text() == "2"
+
+
+def test_unknown_keys_and_wrong_types_are_named():
+    with pytest.raises(click.UsageError, match="unknown configuration key 'finetun': did you mean finetune"):
+        build_config(None, overrides=("finetun.steps=5",))
+    with pytest.raises(click.UsageError, match="'flow.pints': did you mean flow.points"):
+        build_config(None, overrides=("flow.pints=5",))
+    with pytest.raises(click.UsageError, match="flow.points must be an integer, got 'abc'"):
+        build_config(None, overrides=("flow.points=abc",))
+    with pytest.raises(click.UsageError, match="flow.gripper must be true or false, got 1"):
+        build_config(None, overrides=("flow.gripper=1",))
+    with pytest.raises(click.UsageError, match="flow is a section"):
+        build_config(None, overrides=("flow=3",))
+    # plugin options and policy overrides are free; an int where a float is expected is fine
+    config = build_config(None, overrides=("flow.encoder_options.anything=1", "policy.overrides.flow_tokens=true",
+                                           "finetune.lr=1", "flow.radius=2.5", "data.robot=['a', 'b']"))
+    assert config["flow"]["encoder_options"]["anything"] == 1 and config["finetune"]["lr"] == 1
+    assert build_config(deep_merge(DEFAULTS, DEMO), overrides=("demo.mae.epochs=2",))["demo"]["mae"]["epochs"] == 2
+
+
+def _random_value(rng, depth=0):
+    kind = rng.integers(0, 7 if depth < 2 else 5)
+    if kind == 0:
+        return bool(rng.integers(0, 2))
+    if kind == 1:
+        return int(rng.integers(-10**6, 10**6))
+    if kind == 2:
+        return float(rng.normal() * 10.0 ** int(rng.integers(-5, 6)))
+    if kind == 3:
+        return "".join(rng.choice(list("ab c.=[]\"'\\é\n#"), size=rng.integers(0, 8)))
+    if kind == 4:
+        return [int(v) for v in rng.integers(0, 9, size=rng.integers(0, 4))]
+    if kind == 5:
+        return [{"k": _random_value(rng, depth + 1)} for _ in range(rng.integers(1, 3))]
+    return {_random_key(rng): _random_value(rng, depth + 1) for _ in range(rng.integers(1, 4))}
+
+
+def _random_key(rng):
+    return "".join(rng.choice(list("ab_ .-é"), size=rng.integers(1, 6)))
+
+
+def test_config_toml_round_trips_by_property(tmp_path):
+    """resolve -> write (the run folder's config.toml) -> read gives the same config, for random free-form
+    plugin options (dotted keys, keys with spaces, lists of tables, nested tables, odd strings) and values."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for i in range(150):
+        config = resolve(overrides=[f"seed={int(rng.integers(0, 100))}", f"finetune.lr={float(rng.uniform(0, 1))}"])
+        for section in ("grounder_options", "tracker_options", "encoder_options"):
+            config["flow"][section] = {_random_key(rng): _random_value(rng) for _ in range(rng.integers(0, 4))}
+        config["policy"]["overrides"] = {_random_key(rng): _random_value(rng) for _ in range(rng.integers(0, 3))}
+        run = Run(tmp_path / f"r{i}", config)
+        back = resolve(run.path("config.toml"))
+        assert back == json.loads(json.dumps(config)), (config, run.path("config.toml").read_text())
+
+
+def test_rerun_with_other_inputs_refuses_and_force_moves_aside(tmp_path):
+    from visaflow_cli.runs import RunConflictError
+
+    first = resolve(overrides=["seed=1"])
+    run = Run(tmp_path / "r", first)
+    (run.root / "results.json").write_text("{}")
+    Run(tmp_path / "r", resolve(overrides=["seed=1"]))  # the same inputs: resumes
+    with pytest.raises(RunConflictError, match=r"seed: 1 -> 2[\s\S]*--force"):
+        Run(tmp_path / "r", resolve(overrides=["seed=2"]))
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["seed"] == 1
+    Run(tmp_path / "r", resolve(overrides=["seed=2"]), force=True)
+    moved = [p for p in tmp_path.iterdir() if p.name.startswith("r.previous-")]
+    assert len(moved) == 1 and (moved[0] / "results.json").is_file()
+    assert json.loads((moved[0] / "config.json").read_text())["seed"] == 1
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["seed"] == 2
+    assert not (tmp_path / "r" / "results.json").exists()

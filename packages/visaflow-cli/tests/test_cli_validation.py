@@ -49,3 +49,35 @@ def test_run_with_real_models_fails_early_listing_every_missing_weight(tmp_path,
 def test_scale_rejects_bad_fractions():
     result = CliRunner().invoke(cli, ["scale", "--fractions", "0,10"])
     assert result.exit_code == 2 and "(0, 100]" in result.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["eval", "--policy", "nosuch", "--sequences", "1"], "Unknown policy 'nosuch'. Available policies: expert"),
+    (["eval", "--policy", "expert", "--env", "nosuchenv", "--sequences", "1"], "Unknown env 'nosuchenv'. Available envs: calvin"),
+    (["demo", "--quick", "--set", "finetun.steps=5"], "unknown configuration key 'finetun': did you mean finetune?"),
+    (["demo", "--quick", "--set", "flow.points=abc"], "flow.points must be an integer, got 'abc'"),
+])
+def test_expected_failures_are_one_clean_message_and_leave_nothing(tmp_path, args, message):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(cli, [*args, "--out", str(out)])
+    assert result.exit_code != 0 and message in result.output, result.output
+    assert "Traceback" not in result.output and not isinstance(result.exception, (KeyError, ValueError))
+    assert not out.exists()
+    debug = CliRunner().invoke(cli, ["--debug", *args, "--out", str(out)])
+    assert debug.exit_code != 0 and not out.exists()
+    if args[0] == "eval":  # --debug lets the error itself through (its traceback)
+        assert type(debug.exception).__name__ == "UnknownPluginError"
+
+
+def test_optional_engines_are_checked_before_any_work(monkeypatch):
+    import importlib.util
+
+    from visaflow_cli.compose import check_engines
+
+    config = resolve(overrides=["eval.workers=2", "extract.engine='ray'"])
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    problems = check_engines(config)
+    assert len(problems) == 2 and "pip install 'visaflow-envs[ray]'" in problems[1] and "eval.workers=1" in problems[1]
+    assert "visaflow-encode[ray]" in problems[0] and check_engines(config, evaluate=False) == problems[:1]
+    assert check_engines(resolve()) == []

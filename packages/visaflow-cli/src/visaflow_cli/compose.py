@@ -242,9 +242,25 @@ def validate(config: dict[str, Any], variants: Iterable[str], *, source: bool = 
         elif env == "franka":
             problems.append("env 'franka' runs its own protocol: evaluate there with `visaflow eval --env franka`")
     problems += check_data(config, source, robot)
+    problems += check_engines(config, evaluate)
     if problems:
         raise SetupError(problems)
     return plugins
+
+
+def check_engines(config: dict[str, Any], evaluate: bool = True) -> list[str]:
+    """Optional engines the configuration chooses (Ray for extract.engine=ray or eval.workers > 1) must import;
+    each problem names the extra that installs it and the setting that avoids it."""
+    import importlib.util
+
+    wants = []
+    if config.get("extract", {}).get("engine", "local") == "ray":
+        wants.append(("extract.engine=ray", "visaflow-encode[ray]", "--set extract.engine=local"))
+    if evaluate and int(config["eval"].get("workers", 1)) > 1:
+        wants.append((f"eval.workers={config['eval']['workers']}", "visaflow-envs[ray]", "--set eval.workers=1"))
+    if not wants or importlib.util.find_spec("ray") is not None:
+        return []
+    return [f"{setting} needs Ray, which is not installed: pip install '{extra}' (or {avoid})" for setting, extra, avoid in wants]
 
 
 class AgentFactory:
@@ -382,7 +398,6 @@ class Experiment:
             clips, total = self._clips(domain)
             engine = ex.get("engine", "local")
             if engine == "ray":
-                os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
                 from visaflow_ground import entities
 
                 summary = extract(clips, out, {**spec, "entities": entities}, engine="ray",
@@ -518,7 +533,6 @@ class Experiment:
         out = self.run.path("eval", slug(arm))
 
         def fn():
-            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
             # out_dir=None: the per-arm files are written here (plot_success_rates of visaflow-envs fails on a
             # Wilson bound of 2.8e-17 > 0 for zero successes; report.write_results guards against that)
             results = evaluate_multistep(functools.partial(make_env, ev["env"], ev["scene"]), self.agent_factory(arm),
@@ -539,11 +553,11 @@ class Experiment:
         workers = int(self.config["eval"]["workers"])
         started = False
         if workers > 1 and any(self.run.done(f"eval-{slug(arm)}") is None for arm in self.arms):
-            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
             import ray
+            from visaflow_envs.calvin.evaluate import start_local_ray
 
             if not ray.is_initialized():
-                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+                start_local_ray(ray, workers)
                 started = True
         try:
             return {arm: self.evaluate(arm) for arm in self.arms}

@@ -7,7 +7,7 @@ config.json), so a run can be repeated from its folder alone.
 from __future__ import annotations
 
 import copy
-import json
+import difflib
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -93,6 +93,55 @@ class ConfigError(ValueError):
     """A configuration file or override is malformed."""
 
 
+#: Sections whose keys are free (plugin options, policy config overrides, the demo MAE's ViTMAEConfig).
+FREE_SECTIONS = ("grounder_options", "segmenter_options", "tracker_options", "encoder_options", "options",
+                 "overrides", "config")
+
+#: Types of the keys whose default is None (anything else takes the type of its default).
+OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
+    "threads": (int,), "flow.radius": (int, float), "flow.alpha": (int, float), "flow.points": (int,),
+    "data.source": (str,), "data.robot": (str, list), "data.source_max_frames": (int,), "data.source_size": (int,),
+    "data.per_task": (int,), "pretrain.steps": (int,), "finetune.steps": (int,), "demo.tasks": (list,),
+}
+
+_TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
+               dict: "a section"}
+
+
+def _accepts(types: tuple[type, ...], value: Any) -> bool:
+    if isinstance(value, bool):
+        return bool in types
+    if isinstance(value, int) and float in types:
+        return True
+    return isinstance(value, types)
+
+
+def check(config: dict[str, Any], schema: dict[str, Any], prefix: str = "") -> None:
+    """Every key of `config` must exist in `schema` (the defaults it was resolved from) with a value of the
+    default's type (OPTIONAL_TYPES where the default is None); FREE_SECTIONS take any keys. A ConfigError
+    names the first offending key, with the nearest known key or the expected type."""
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if key not in schema:
+            known = [f"{prefix}{k}" for k in schema]
+            near = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+            hint = f"did you mean {near[0]}?" if near else f"known keys here: {', '.join(known)}"
+            raise ConfigError(f"unknown configuration key {name!r}: {hint}")
+        default = schema[key]
+        if isinstance(default, dict):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{name} is a section ({', '.join(default) or 'free keys'}); got {value!r}")
+            if key not in FREE_SECTIONS:
+                check(value, default, f"{name}.")
+            continue
+        if value is None:
+            continue
+        types = OPTIONAL_TYPES.get(name, (object,)) if default is None else (type(default),)
+        if not _accepts(types, value):
+            want = " or ".join(_TYPE_NAMES.get(t, t.__name__) for t in types)
+            raise ConfigError(f"{name} must be {want}, got {value!r}")
+
+
 def deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     """A copy of `base` with `update` merged in recursively (dicts merge, everything else replaces)."""
     out = copy.deepcopy(base)
@@ -145,28 +194,17 @@ def resolve(config_file: str | Path | None = None, overrides: list[str] | tuple[
     return config
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
+def _drop_none(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _drop_none(v) for k, v in value.items() if v is not None}
     if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return json.dumps(str(value))
+        return [_drop_none(v) for v in value]
+    return value
 
 
-def to_toml(config: dict[str, Any], prefix: str = "") -> str:
-    """Serialise a nested dict to TOML (None values are written as comments)."""
-    lines, tables = [], []
-    for key, value in config.items():
-        if isinstance(value, dict):
-            tables.append((key, value))
-        elif value is None:
-            lines.append(f"# {key} = (unset)")
-        else:
-            lines.append(f"{key} = {_toml_value(value)}")
-    out = "\n".join(lines)
-    for key, value in tables:
-        name = f"{prefix}{key}"
-        out += f"\n\n[{name}]\n" + to_toml(value, prefix=f"{name}.")
-    return out.strip() + "\n" if not prefix else out.strip()
+def to_toml(config: dict[str, Any]) -> str:
+    """The configuration as TOML (tomli-w). TOML has no null: keys whose value is None are left out, so reading
+    the file back over the defaults it was resolved from (`resolve(file, base=...)`) gives the same config."""
+    import tomli_w
+
+    return tomli_w.dumps(_drop_none(config))

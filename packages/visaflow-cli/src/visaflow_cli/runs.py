@@ -49,17 +49,49 @@ def versions() -> dict[str, Any]:
     return {"python": sys.version.split()[0], "packages": found, "git": git_revision()}
 
 
-class Run:
-    """A run folder; `stage(name, fn)` runs `fn()` once and records its JSON-able result."""
+class RunConflictError(RuntimeError):
+    """A run folder holds a run of another configuration."""
 
-    def __init__(self, root: str | Path, config: dict[str, Any]):
+
+def config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """'key: old -> new' for every leaf where two JSON-like configs differ."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [d for k in {**old, **new} for d in config_differences(old.get(k, "<unset>"), new.get(k, "<unset>"),
+                                                                        f"{prefix}{k}.")]
+    return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} -> {new!r}"]
+
+
+def move_aside(root: Path) -> Path:
+    """Rename the folder `root` to a free sibling ROOT.previous-YYYYmmdd-HHMMSS[-k] and return that path."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    target, k = root.with_name(f"{root.name}.previous-{stamp}"), 1
+    while target.exists():
+        target, k = root.with_name(f"{root.name}.previous-{stamp}-{k}"), k + 1
+    root.rename(target)
+    return target
+
+
+class Run:
+    """A run folder; `stage(name, fn)` runs `fn()` once and records its JSON-able result.
+
+    Rerunning with the same configuration resumes; with another one, RunConflictError names the keys that
+    differ, unless `force`, which moves the old folder aside (ROOT.previous-<time>) and starts afresh."""
+
+    def __init__(self, root: str | Path, config: dict[str, Any], force: bool = False):
         self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
         self.config = config
         previous = self.root / "config.json"
-        if previous.exists() and json.loads(previous.read_text()) != json.loads(json.dumps(config)):
-            log.warning("run folder %s was started with another configuration; finished stages are kept only "
-                        "where their inputs match (delete the folder for a clean start)", self.root)
+        if previous.exists():
+            diff = config_differences(json.loads(previous.read_text()), json.loads(json.dumps(config)))
+            if diff and not force:
+                shown = "\n".join(f"  - {d}" for d in diff[:8]) + (f"\n  - ... {len(diff) - 8} more" if len(diff) > 8 else "")
+                raise RunConflictError(
+                    f"run folder {self.root} holds a run of another configuration:\n{shown}\n"
+                    "Rerun with its settings to resume it, give a new --out, or pass --force to move it aside "
+                    f"({self.root.name}.previous-<time>) and start afresh.")
+            if diff:
+                log.warning("moved the earlier run of %s to %s", self.root, move_aside(self.root))
+        self.root.mkdir(parents=True, exist_ok=True)
         (self.root / "config.json").write_text(json.dumps(config, indent=2))
         (self.root / "config.toml").write_text(to_toml(config))
         (self.root / "versions.json").write_text(json.dumps(versions(), indent=2))

@@ -40,8 +40,9 @@ class UnknownPluginError(KeyError):
     def __init__(self, kind: str, name: str, available: list[str]):
         self.kind, self.name, self.available = kind, name, available
         listing = ", ".join(available) if available else "none installed"
+        plural = kind[:-1] + "ies" if kind.endswith("y") else kind + "s"
         super().__init__(
-            f"Unknown {kind} {name!r}. Available {kind}s: {listing}. "
+            f"Unknown {kind} {name!r}. Available {plural}: {listing}. "
             f"Run `visaflow plugins list` to see every plugin and the package that provides it."
         )
 

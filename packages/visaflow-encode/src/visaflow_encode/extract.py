@@ -16,8 +16,6 @@ engines, so a run killed at any moment and restarted ends with the same store as
 from __future__ import annotations
 
 import json
-import os
-import sys
 import time
 from collections import deque
 from collections.abc import Iterable
@@ -26,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from visaflow_core import Clip
+from visaflow_core.engines import prepare_local_ray
 
 from visaflow_encode.pipeline import FlowPipeline
 
@@ -129,16 +128,8 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     if address is None:
-        # Ray >= 2.45 would re-run every worker through `uv run` with the working tree uploaded when the
-        # driver runs under uv; local workers share this interpreter and environment, so skip that.
-        os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+        prepare_local_ray()
     import ray
-
-    constants = sys.modules.get("ray._private.ray_constants")
-    if address is None and hasattr(constants, "RAY_ENABLE_UV_RUN_RUNTIME_ENV"):
-        # Ray reads that flag once, on its first import: when Ray was imported before this call (by the
-        # caller, pytest.importorskip("ray"), ...) the line above came too late, so apply it now.
-        constants.RAY_ENABLE_UV_RUN_RUNTIME_ENV = os.environ["RAY_ENABLE_UV_RUN_RUNTIME_ENV"].lower() in ("1", "true")
 
     started_ray = not ray.is_initialized()
     if started_ray:

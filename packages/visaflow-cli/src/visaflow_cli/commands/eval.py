@@ -205,7 +205,8 @@ def parse_tasks(text: str) -> list[str]:
 
 
 @click.command("eval")
-@click.option("--env", "env_name", type=click.Choice(["playtable", "calvin", "franka"]), default="playtable", show_default=True)
+@click.option("--env", "env_name", default="playtable", show_default=True,
+              help="Registered env (`visaflow plugins list`): playtable, calvin, franka or a plugin's.")
 @click.option("--scene", default="D", show_default=True, help="Evaluation scene (CALVIN ABC->D evaluates on D).")
 @click.option("--policy", "policy_name", required=True, help="Registered policy name (`visaflow plugins list`), e.g. expert.")
 @click.option("--option", "-o", "policy_options", multiple=True, metavar="KEY=VALUE", help="Policy option (JSON value), repeatable.")
@@ -244,8 +245,11 @@ def eval_command(env_name, scene, policy_name, policy_options, sequences, task_l
       visaflow eval --policy visaflow -o run_dir=runs/demo/train/finetune-visa-flow --sequences 20
       visaflow eval --policy visaflow -o run_dir=... --tasks open_drawer,turn_on_led --episodes 30
     """
+    from visaflow_core import registry
     from visaflow_envs.calvin.metrics import markdown_table
 
+    registry.get("env", env_name)  # an unknown name fails here, listing the registered ones, before any output
+    registry.get("policy", policy_name)
     tasks = None
     if task_list is not None:
         if env_name == "franka":

@@ -22,7 +22,7 @@ STAGES = ("grounder", "segmenter", "tracker", "encoder", "language")
 
 def common_options(fn):
     """--grounder --segmenter --tracker --encoder --language --env --scene -o --source --robot --config --set
-    --device --seed --out."""
+    --device --seed --out --force."""
     options = [
         click.option("--grounder", default=None, help="Grounder plugin [sim]."),
         click.option("--segmenter", default=None, help="Segmenter plugin [sim]."),
@@ -44,6 +44,8 @@ def common_options(fn):
         click.option("--seed", type=int, default=None, help="Seed of training and evaluation [0]."),
         click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
                      help="Run folder (resumable) [runs/<command>]."),
+        click.option("--force", is_flag=True,
+                     help="--out holds a run of another configuration: move it aside (OUT.previous-<time>), start afresh."),
     ]
     for option in reversed(options):
         fn = option(fn)
@@ -54,7 +56,7 @@ def build_config(base: dict[str, Any] | None, *, config_file=None, overrides=(),
                  encoder=None, language=None, env_name=None, scene=None, stage_options=(), source=None, robot=(),
                  device=None, seed=None, **_: Any) -> dict[str, Any]:
     """Defaults (or `base`) -> TOML file -> flags -> --set overrides."""
-    from visaflow_cli.config import ConfigError, parse_override, resolve, set_path
+    from visaflow_cli.config import DEFAULTS, ConfigError, check, parse_override, resolve, set_path
 
     try:
         config = resolve(config_file, (), base=base)
@@ -83,6 +85,7 @@ def build_config(base: dict[str, Any] | None, *, config_file=None, overrides=(),
             config["seed"] = seed
         for text in overrides:
             set_path(config, *parse_override(text))
+        check(config, base if base is not None else DEFAULTS)
     except ConfigError as exc:
         raise click.UsageError(str(exc)) from exc
     return config
@@ -152,7 +155,7 @@ def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=N
     config = build_config(base, **kwargs)
     plugins = validate(config, [a["variant"] for a in arms.values()],
                        source=any(a.get("pretrain") and not a.get("init") for a in arms.values()))
-    run = Run(kwargs["out"] or Path("runs") / name, config)
+    run = Run(kwargs["out"] or Path("runs") / name, config, force=kwargs["force"])
     exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
     rows = exp.run_all()
     finish(exp, name, rows, started, notes)
@@ -170,7 +173,7 @@ def pretrain_cmd(variant: str, **kwargs) -> None:
 
     config = build_config(None, **kwargs)
     plugins = validate(config, [variant], source=True, robot=False, evaluate=False)
-    run = Run(kwargs["out"] or Path("runs") / "pretrain", config)
+    run = Run(kwargs["out"] or Path("runs") / "pretrain", config, force=kwargs["force"])
     exp = Experiment(run, config, {}, echo=click.echo, plugins=plugins)
     out = exp.pretrain(variant)
     click.echo(f"stage-1 model: {out} (next: visaflow finetune --init {out} --robot DIR)")
@@ -192,7 +195,7 @@ def finetune_cmd(init: Path | None, variant: str, evaluate: bool, **kwargs) -> N
     started = time.time()
     config = build_config(None, **kwargs)
     plugins = validate(config, [variant], source=False, robot=True, evaluate=evaluate)
-    run = Run(kwargs["out"] or Path("runs") / "finetune", config)
+    run = Run(kwargs["out"] or Path("runs") / "finetune", config, force=kwargs["force"])
     arms = {"ViSA-Flow" if init else "w/o pre": {"variant": variant, "pretrain": False,
                                                  "init": str(init.resolve()) if init else None}}
     exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
@@ -286,7 +289,7 @@ def demo_cmd(quick: bool, **kwargs) -> None:
     own_mae = config["flow"]["encoder"] == "mae" and config["flow"]["encoder_options"].get("weights") == str(out / "mae")
     arms = {a: ARMS[a] for a in EXPERIMENTS["demo"]}
     plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False, defer_encoder=own_mae)
-    run = Run(out, config)
+    run = Run(out, config, force=kwargs["force"])
     apply_threads(config)
     seed = int(config["seed"])
 

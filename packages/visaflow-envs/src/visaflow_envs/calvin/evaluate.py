@@ -170,10 +170,11 @@ def _run_local(runner_args, jobs, bar) -> list[dict]:
     return results
 
 
-def _start_ray(ray, workers: int, attempts: int = 2) -> None:
+def start_local_ray(ray, workers: int, attempts: int = 2) -> None:
     """ray.init for a local cluster of `workers` CPUs; Ray waits 30 s for its raylet, so a loaded machine gets a retry."""
-    # Ray would otherwise start every worker through `uv run` (re-resolving the project) when the driver was.
-    os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+    from visaflow_core.engines import prepare_local_ray
+
+    prepare_local_ray()
     for attempt in range(attempts):
         try:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
@@ -191,7 +192,7 @@ def _run_ray(runner_args, jobs, workers: int, bar) -> list[dict]:
         raise RuntimeError("--workers > 1 needs Ray: pip install 'visaflow-envs[ray]' (or use --workers 1)") from exc
     started = not ray.is_initialized()
     if started:
-        _start_ray(ray, workers)
+        start_local_ray(ray, workers)
     try:
         remote = ray.remote(num_cpus=1)(SequenceRunner)
         actors = [remote.remote(*runner_args) for _ in range(workers)]
