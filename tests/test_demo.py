@@ -69,10 +69,10 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     # flow.json (the demo's own MAE, 32 points); a flag that agrees is accepted, one that disagrees is refused
     model = out / "train" / "finetune-visa-flow"
     assert json.loads((model / "flow.json").read_text())["spec"]["num_points"] == 32
-    wrong = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "--flow-option", "tracker.win_size=15",
+    wrong = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "-o", "tracker.win_size=15",
                       "--sequences", "1", "--ep-len", "3", "--videos", "0")
     assert wrong.returncode != 0 and "tracker_options.win_size" in wrong.stderr
-    ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "--flow-option", f"encoder.weights={out / 'mae'}",
+    ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "-o", f"encoder.weights={out / 'mae'}",
                    "--sequences", "1", "--ep-len", "3", "--videos", "0", "--json", str(tmp_path / "eval.json"))
     assert ev.returncode == 0, ev.stderr[-3000:]
     assert len(json.loads((tmp_path / "eval.json").read_text())["success_rates"]) == 5

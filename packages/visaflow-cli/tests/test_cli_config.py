@@ -189,3 +189,18 @@ def test_rerun_with_other_inputs_refuses_and_force_moves_aside(tmp_path):
     assert json.loads((moved[0] / "config.json").read_text())["seed"] == 1
     assert json.loads((tmp_path / "r" / "config.json").read_text())["seed"] == 2
     assert not (tmp_path / "r" / "results.json").exists()
+
+
+def test_one_spelling_for_plugin_options_on_every_command():
+    from click.testing import CliRunner
+    from visaflow_cli.main import cli
+    from visaflow_cli.options import split_options
+
+    got = split_options(("tracker.win_size=15", "run_dir=runs/x", "encoder.a.b=true", "policy.k=[1, 2]"),
+                        ("tracker", "encoder", "policy"), default="policy")
+    assert got == {"tracker": {"win_size": 15}, "encoder": {"a": {"b": True}}, "policy": {"run_dir": "runs/x", "k": [1, 2]}}
+    with pytest.raises(click.BadParameter, match="STAGE.KEY=VALUE with STAGE one of grounder, segmenter"):
+        split_options(("win_size=3",), ("grounder", "segmenter"))
+    for command in (["ground"], ["track"], ["extract"], ["eval"], ["encode", "probe"], ["run"], ["finetune"], ["demo"]):
+        help_text = CliRunner().invoke(cli, [*command, "--help"]).output
+        assert "-o, --option" in help_text and "-option " not in help_text.replace("-o, --option", ""), command

@@ -55,7 +55,7 @@ def test_flow_flags_disagreeing_with_flow_json_fail_before_the_model_loads(model
     monkeypatch.setattr("visaflow_cli.compose.validate", no_validation)
     result = CliRunner().invoke(cli, [
         "eval", "--policy", "visaflow", "-o", f"run_dir={model_dir}", "--tasks", "open_drawer", "--episodes", "1",
-        "--encoder", "dino", "--variant", "full", "--flow-option", "encoder.weights=other/mae", "--tracker", "static",
+        "--encoder", "dino", "--variant", "full", "-o", "encoder.weights=other/mae", "--tracker", "static",
     ])
     assert result.exit_code == 1, result.output
     text = result.output

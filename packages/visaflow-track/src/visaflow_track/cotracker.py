@@ -33,7 +33,7 @@ INSTALL = (
     "`pip install 'visaflow-track[cotracker]' git+https://github.com/facebookresearch/co-tracker`, or use a "
     "torch.hub checkout: run `torch.hub.load('facebookresearch/co-tracker', 'cotracker3_offline')` once on a "
     "machine with internet (it caches the code under torch.hub.get_dir()) or `git clone` the repository, and "
-    "pass repo=PATH (CLI: --option repo=PATH)."
+    "pass repo=PATH (CLI: -o repo=PATH)."
 )
 
 

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import click
 
+from visaflow_cli.options import option_flag, split_options
+
 
 @click.group("encode")
 def encode() -> None:
@@ -71,8 +73,7 @@ def pretrain_mae_cmd(frames_dirs: tuple[Path, ...], eval_dir: Path | None, out: 
 
 @encode.command("probe")
 @click.option("--encoder", "encoder_name", default="mae", show_default=True, help="Encoder plugin (visaflow plugins list).")
-@click.option("-o", "--option", "options", multiple=True, metavar="encoder.KEY=VALUE",
-              help="Encoder option, e.g. -o encoder.weights=DIR (TOML values; the 'encoder.' prefix is optional).")
+@option_flag("Encoder option, e.g. -o weights=DIR or -o encoder.weights=DIR (TOML values), repeatable.")
 @click.option("--robot", "roots", multiple=True, required=True, type=click.Path(path_type=Path),
               help="CALVIN-layout folder (DIR or DIR/training), repeatable.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -84,23 +85,12 @@ def pretrain_mae_cmd(frames_dirs: tuple[Path, ...], eval_dir: Path | None, out: 
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--pixels", type=int, default=32, show_default=True, help="Raw-pixel baseline: downsample to N x N.")
 @click.option("--threads", type=int, default=None, help="torch intra-op threads [torch's default].")
-def probe_cmd(encoder_name: str, options: tuple[str, ...], roots: tuple[Path, ...], json_out: Path | None,
+def probe_cmd(encoder_name: str, plugin_options: tuple[str, ...], roots: tuple[Path, ...], json_out: Path | None,
               probe_kind: str, stride: int, max_frames: int, test_fraction: float, seed: int, pixels: int,
               threads: int | None) -> None:
     """R^2 on held-out episodes of a probe reading robot_obs / scene_obs / block xyz from frozen-encoder
     tokens, next to the same probe on raw downsampled pixels."""
-    from visaflow_cli.config import ConfigError, parse_override
-
-    encoder_options = {}
-    for text in options:
-        try:
-            path, value = parse_override(text)
-        except ConfigError as exc:
-            raise click.BadParameter(str(exc), param_hint="-o") from exc
-        path = path[1:] if path[0] == "encoder" and len(path) > 1 else path
-        if len(path) != 1:
-            raise click.BadParameter(f"{text!r}: expected encoder.KEY=VALUE", param_hint="-o")
-        encoder_options[path[0]] = value
+    encoder_options = split_options(plugin_options, ("encoder",), default="encoder")["encoder"]
     if threads is not None:
         import torch
 

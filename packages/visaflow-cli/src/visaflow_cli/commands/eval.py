@@ -10,19 +10,7 @@ from typing import Any
 
 import click
 
-
-def parse_options(pairs: tuple[str, ...]) -> dict[str, Any]:
-    """("key=value", ...) -> {key: value}; values are parsed as JSON when they parse, else kept as strings."""
-    options: dict[str, Any] = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise click.BadParameter(f"expected KEY=VALUE, got {pair!r}", param_hint="--option")
-        key, value = pair.split("=", 1)
-        try:
-            options[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key.strip()] = value
-    return options
+from visaflow_cli.options import STAGES, option_flag, split_options
 
 
 def registry_policy_factory(name: str, options: dict[str, Any]) -> Callable[[Any, int], Any]:
@@ -64,20 +52,14 @@ def check_flow_flags(model: dict[str, Any], source: Path, variant: str | None, l
     """
     import copy
 
-    from visaflow_cli.commands.run import STAGES
-    from visaflow_cli.config import ConfigError, parse_override
+    from visaflow_cli.config import parse_override
 
     spec = copy.deepcopy(model["spec"])
     lang = model["language"]
     given: list[tuple[str, Any, Any]] = [(k, spec.get(k), flags.get(k)) for k in FLOW_FLAGS]
     given += [("language", lang["name"], language), ("variant", model.get("variant"), variant)]
-    for text in stage_options:
-        try:
-            path, value = parse_override(text)
-        except ConfigError as exc:
-            raise click.UsageError(str(exc)) from exc
-        if len(path) < 2 or path[0] not in STAGES:
-            raise click.UsageError(f"--flow-option {text!r}: expected STAGE.KEY=VALUE with STAGE one of {', '.join(STAGES)}")
+    for text in stage_options:  # STAGE.KEY=VALUE, checked by eval_command's split_options
+        path, value = parse_override(text)
         options = lang.setdefault("options", {}) if path[0] == "language" else spec[f"{path[0]}_options"]
         if path[1:] == ["device"]:
             options["device"] = value
@@ -137,7 +119,7 @@ def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str
     try:
         validate(config, ["full"] if saved.is_file() else [variant or "full"], source=False, robot=False, evaluate=False)
     except SetupError as exc:
-        raise click.ClickException(str(exc).replace("`-o ", "`--flow-option ")) from exc
+        raise click.ClickException(str(exc)) from exc
     return AgentFactory(str(run_dir), spec, language, str(options.get("device", "cpu")))
 
 
@@ -209,7 +191,8 @@ def parse_tasks(text: str) -> list[str]:
               help="Registered env (`visaflow plugins list`): playtable, calvin, franka or a plugin's.")
 @click.option("--scene", default="D", show_default=True, help="Evaluation scene (CALVIN ABC->D evaluates on D).")
 @click.option("--policy", "policy_name", required=True, help="Registered policy name (`visaflow plugins list`), e.g. expert.")
-@click.option("--option", "-o", "policy_options", multiple=True, metavar="KEY=VALUE", help="Policy option (JSON value), repeatable.")
+@option_flag("A policy option (KEY=VALUE, e.g. -o run_dir=MODEL_DIR) or, for --policy visaflow, an option of its flow's "
+             "plugins (STAGE.KEY=VALUE, e.g. -o encoder.weights=runs/demo/mae); repeatable, values parse as TOML.")
 @click.option("--sequences", default=1000, show_default=True, help="Number of 5-task sequences (CALVIN: 1000).")
 @click.option("--tasks", "task_list", default=None, metavar="T1,T2",
               help="Single-task evaluation of these tasks (then --sequences is ignored).")
@@ -230,13 +213,11 @@ def parse_tasks(text: str) -> list[str]:
 @click.option("--tracker", default=None, help="--policy visaflow: tracker [lk].")
 @click.option("--encoder", default=None, help="--policy visaflow: frozen encoder the features were extracted with [mae].")
 @click.option("--language", default=None, help="--policy visaflow: language encoder [minilm].")
-@click.option("--flow-option", "flow_options", multiple=True, metavar="STAGE.KEY=VALUE",
-              help="--policy visaflow: plugin option, e.g. --flow-option encoder.weights=runs/demo/mae.")
 @click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default=None,
               help="--policy visaflow: flow variant (the one it was trained on) [full].")
-def eval_command(env_name, scene, policy_name, policy_options, sequences, task_list, episodes, start_noise, action_noise,
+def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_list, episodes, start_noise, action_noise,
                  seed, workers, videos, ep_len, render, json_out, out_dir, grounder, segmenter, tracker, encoder, language,
-                 flow_options, variant) -> None:
+                 variant) -> None:
     """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs;
     with --tasks, N one-subtask episodes per task: success rate per task with Wilson 95% CIs.
 
@@ -258,7 +239,11 @@ def eval_command(env_name, scene, policy_name, policy_options, sequences, task_l
         if workers != 1:
             raise click.UsageError("--tasks runs in process: drop --workers")
         tasks = parse_tasks(task_list)
-    options = parse_options(policy_options)
+    options = split_options(plugin_options, (*STAGES, "policy"), default="policy")["policy"]  # checks every -o
+    flow_options = tuple(t for t in plugin_options if t.split("=", 1)[0].split(".", 1)[0].strip() in STAGES
+                         and "." in t.split("=", 1)[0])
+    if flow_options and policy_name != "visaflow":
+        raise click.UsageError(f"{', '.join(flow_options)}: flow-plugin options apply to --policy visaflow only")
     if policy_name == "visaflow":
         factory = visaflow_policy_factory(env_name, options, variant, grounder=grounder, segmenter=segmenter,
                                           tracker=tracker, encoder=encoder, language=language,

@@ -2,25 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Any
 
 import click
 
-
-def parse_options(pairs: tuple[str, ...], flag: str) -> dict[str, Any]:
-    """("key=value", ...) -> {key: value}; values are parsed as JSON when they can be ("4" -> 4), else kept as strings."""
-    out: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise click.BadParameter(f"expected KEY=VALUE, got {pair!r}", param_hint=flag)
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+from visaflow_cli.options import FLOW_STAGES, option_flag, split_options
 
 
 def iter_dataset(dataset: Path, fmt: str, split: str, percent: float | None, stride: int = 1,
@@ -50,10 +36,7 @@ def iter_dataset(dataset: Path, fmt: str, split: str, percent: float | None, str
 @click.option("--tracker", default="lk", show_default=True, help="'static' is the w/o Trace ablation.")
 @click.option("--encoder", default="mae", show_default=True)
 @click.option("--encoder-weights", default=None, help="Encoder weights: a local folder/file or a hub id.")
-@click.option("--grounder-option", multiple=True, metavar="KEY=VALUE")
-@click.option("--segmenter-option", multiple=True, metavar="KEY=VALUE")
-@click.option("--tracker-option", multiple=True, metavar="KEY=VALUE")
-@click.option("--encoder-option", multiple=True, metavar="KEY=VALUE")
+@option_flag("A plugin option, e.g. -o tracker.win_size=21 -o encoder.bf16=false (repeatable).")
 @click.option("--radius", type=float, default=None, help="Mask radius r in pixels [encode default: 4].")
 @click.option("--alpha", type=float, default=None, help="Amplification alpha [encode default: 1].")
 @click.option("--points", type=int, default=None, help="Query points per clip [encode default: 256].")
@@ -72,7 +55,7 @@ def iter_dataset(dataset: Path, fmt: str, split: str, percent: float | None, str
 @click.option("--extras", default=None, help="Comma-separated clip extras to store [every non-image extra].")
 @click.option("--threads", type=int, default=None, help="torch threads for the local engine.")
 def extract_cmd(dataset: Path, fmt: str, split: str | None, grounder: str, segmenter: str, tracker: str, encoder: str,
-                encoder_weights: str | None, grounder_option, segmenter_option, tracker_option, encoder_option,
+                encoder_weights: str | None, plugin_options: tuple[str, ...],
                 radius: float | None, alpha: float | None, points: int | None, no_segmentation: bool,
                 no_manipulator: bool, out: Path, engine: str, workers: int, address: str | None,
                 percent: float | None, stride: int, max_frames: int | None, size: int | None, clips_per_shard: int, z_dtype: str, extras: str | None,
@@ -93,15 +76,12 @@ def extract_cmd(dataset: Path, fmt: str, split: str | None, grounder: str, segme
         import torch
 
         torch.set_num_threads(threads)
-    encoder_options = parse_options(encoder_option, "--encoder-option")
+    options = split_options(plugin_options, FLOW_STAGES)
     if encoder_weights is not None:
-        encoder_options["weights"] = encoder_weights
+        options["encoder"]["weights"] = encoder_weights
     spec = {
         "grounder": grounder, "segmenter": segmenter, "tracker": tracker, "encoder": encoder,
-        "grounder_options": parse_options(grounder_option, "--grounder-option"),
-        "segmenter_options": parse_options(segmenter_option, "--segmenter-option"),
-        "tracker_options": parse_options(tracker_option, "--tracker-option"),
-        "encoder_options": encoder_options,
+        **{f"{stage}_options": options[stage] for stage in FLOW_STAGES},
         "radius": DEFAULT_RADIUS if radius is None else radius,
         "alpha": DEFAULT_ALPHA if alpha is None else alpha,
         "num_points": DEFAULT_NUM_POINTS if points is None else points,

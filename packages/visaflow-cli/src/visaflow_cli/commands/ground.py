@@ -7,19 +7,7 @@ from pathlib import Path
 
 import click
 
-
-def _parse_options(pairs: tuple[str, ...], flag: str) -> dict:
-    """KEY=VALUE pairs -> options; values are JSON when they parse (0.3, null, true), else strings."""
-    options = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise click.BadParameter(f"expected KEY=VALUE, got {pair!r}", param_hint=flag)
-        try:
-            options[key.replace("-", "_")] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key.replace("-", "_")] = value
-    return options
+from visaflow_cli.options import option_flag, split_options
 
 
 def _load_segmentation(path: Path):
@@ -41,19 +29,17 @@ def _load_segmentation(path: Path):
 @click.option("--manipulator", help='Manipulator phrase (default: "gripper" for robot, "hand" for human; or "robot arm").')
 @click.option("--grounder", "-g", "grounder_name", default="gdino", show_default=True, help="Grounder plugin name.")
 @click.option("--segmenter", "-s", "segmenter_name", default="sam", show_default=True, help="Segmenter plugin name.")
-@click.option("--grounder-option", "-G", multiple=True, metavar="KEY=VALUE",
-              help="Grounder option (repeatable), e.g. -G weights=PATH, -G checkpoint=PATH, -G text_encoder=DIR.")
-@click.option("--segmenter-option", "-S", multiple=True, metavar="KEY=VALUE",
-              help="Segmenter option (repeatable), e.g. -S checkpoint=sam_vit_b_01ec64.pth, -S weights=DIR.")
+@option_flag("A plugin option (repeatable), e.g. -o grounder.weights=PATH, -o grounder.checkpoint=PATH, "
+             "-o grounder.text_encoder=DIR, -o segmenter.checkpoint=sam_vit_b_01ec64.pth, -o segmenter.weights=DIR.")
 @click.option("--box-threshold", type=float, help="gdino / hf-gdino box threshold (default 0.35).")
 @click.option("--text-threshold", type=float, help="gdino / hf-gdino text threshold (default 0.25).")
 @click.option("--segmentation", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="For the sim plugins: .npz with 'ids' (H, W) and 'names' (JSON {id: name}).")
-@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), default=Path("masks.png"), show_default=True,
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("masks.png"), show_default=True,
               help="Overlay image with boxes and masks.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write detections and warnings here.")
 def ground(image: Path, instruction: str, domain: str, phrases: str | None, manipulator: str | None, grounder_name: str,
-           segmenter_name: str, grounder_option: tuple[str, ...], segmenter_option: tuple[str, ...],
+           segmenter_name: str, plugin_options: tuple[str, ...],
            box_threshold: float | None, text_threshold: float | None, segmentation: Path | None, out: Path,
            json_out: Path | None) -> None:
     """Ground the instruction's entities on IMAGE, segment them and draw boxes and masks."""
@@ -69,7 +55,8 @@ def ground(image: Path, instruction: str, domain: str, phrases: str | None, mani
         wanted = [p.strip() for p in phrases.split(",") if p.strip()]
     else:
         wanted = entities(instruction, domain, manipulator=manipulator)
-    g_opts = _parse_options(grounder_option, "--grounder-option")
+    options = split_options(plugin_options, ("grounder", "segmenter"))
+    g_opts = options["grounder"]
     if box_threshold is not None:
         g_opts["box_threshold"] = box_threshold
     if text_threshold is not None:
@@ -79,7 +66,7 @@ def ground(image: Path, instruction: str, domain: str, phrases: str | None, mani
         context["segmentation"] = _load_segmentation(segmentation)
     try:
         grounder = registry.create("grounder", grounder_name, **g_opts)
-        segmenter = registry.create("segmenter", segmenter_name, **_parse_options(segmenter_option, "--segmenter-option"))
+        segmenter = registry.create("segmenter", segmenter_name, **options["segmenter"])
         result = ground_and_segment(frame, wanted, grounder, segmenter, **context)
     except (UnknownPluginError, WeightsNotFoundError, ValueError, TypeError, ImportError) as exc:
         raise click.ClickException(str(exc)) from exc

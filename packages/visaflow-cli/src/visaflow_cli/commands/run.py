@@ -17,7 +17,6 @@ from typing import Any
 import click
 
 COMMON_HELP = "Plugins by name (`visaflow plugins list`); options per stage with -o STAGE.KEY=VALUE."
-STAGES = ("grounder", "segmenter", "tracker", "encoder", "language")
 
 
 def common_options(fn):
@@ -57,6 +56,7 @@ def build_config(base: dict[str, Any] | None, *, config_file=None, overrides=(),
                  device=None, seed=None, **_: Any) -> dict[str, Any]:
     """Defaults (or `base`) -> TOML file -> flags -> --set overrides."""
     from visaflow_cli.config import DEFAULTS, ConfigError, check, parse_override, resolve, set_path
+    from visaflow_cli.options import split_options
 
     try:
         config = resolve(config_file, (), base=base)
@@ -69,12 +69,10 @@ def build_config(base: dict[str, Any] | None, *, config_file=None, overrides=(),
         for key, value in (("env", env_name), ("scene", scene)):
             if value is not None:
                 config["eval"][key] = value
-        for text in stage_options:
-            path, value = parse_override(text)
-            if len(path) < 2 or path[0] not in STAGES:
-                raise ConfigError(f"-o {text!r}: expected STAGE.KEY=VALUE with STAGE one of {', '.join(STAGES)}")
-            section = ["language", "options"] if path[0] == "language" else ["flow", f"{path[0]}_options"]
-            set_path(config, section + path[1:], value)
+        for stage, options in split_options(stage_options).items():
+            section = ["language", "options"] if stage == "language" else ["flow", f"{stage}_options"]
+            for key, value in options.items():
+                set_path(config, [*section, key], value)
         if source is not None:
             config["data"]["source"] = source
         if robot:

@@ -8,19 +8,7 @@ from pathlib import Path
 
 import click
 
-
-def _parse_options(pairs: tuple[str, ...]) -> dict:
-    """KEY=VALUE pairs -> dict; VALUE is read as JSON when it parses (numbers, lists, true), else a string."""
-    options = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise click.BadParameter(f"expected KEY=VALUE, got {pair!r}", param_hint="--option")
-        try:
-            options[key] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key] = value
-    return options
+from visaflow_cli.options import option_flag, split_options
 
 
 def _read_masks(path: Path, shape: tuple[int, int]):
@@ -51,15 +39,14 @@ def _read_masks(path: Path, shape: tuple[int, int]):
               help="Mask PNG of frame 0 (each non-zero value an entity); points are sampled inside it.")
 @click.option("--points", "n_points", default=256, show_default=True, help="Points to sample inside --mask.")
 @click.option("--strategy", type=click.Choice(["grid", "random"]), default="grid", show_default=True)
-@click.option("--option", "options", multiple=True, metavar="KEY=VALUE",
-              help="Tracker option, repeatable (e.g. mode=online, weights=ckpt.pth, reseed=true).")
+@option_flag("Tracker option, repeatable (e.g. -o mode=online, -o weights=ckpt.pth, -o tracker.reseed=true).")
 @click.option("--max-frames", type=int, default=None, help="Track only the first N frames.")
 @click.option("--out", "out_path", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="Output .npz with points (T, N, 2), visible (T, N), queries (N, 3), meta (JSON).")
 @click.option("--overlay", "overlay_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write an .mp4/.webm with the tracks drawn (rings: not visible).")
 def track(video: Path, tracker_name: str, queries_path: Path | None, mask_path: Path | None, n_points: int,
-          strategy: str, options: tuple[str, ...], max_frames: int | None, out_path: Path,
+          strategy: str, plugin_options: tuple[str, ...], max_frames: int | None, out_path: Path,
           overlay_path: Path | None) -> None:
     """Track points through VIDEO and save them to --out."""
     import numpy as np
@@ -76,7 +63,8 @@ def track(video: Path, tracker_name: str, queries_path: Path | None, mask_path: 
     else:
         queries = np.load(queries_path).astype(np.float32)
     try:
-        tracker = registry.create("tracker", tracker_name, **_parse_options(options))
+        options = split_options(plugin_options, ("tracker",), default="tracker")["tracker"]
+        tracker = registry.create("tracker", tracker_name, **options)
     except registry.UnknownPluginError as exc:
         raise click.ClickException(str(exc)) from exc
     except TypeError as exc:  # an option the tracker does not take

@@ -1,0 +1,50 @@
+"""One spelling for plugin options on every command: `-o/--option [STAGE.]KEY=VALUE`, repeatable.
+
+STAGE names the plugin the option is for (grounder, segmenter, tracker, encoder, language; `visaflow eval`
+also policy); a bare KEY goes to the command's own plugin where it has one (the tracker of `visaflow track`,
+the encoder of `visaflow encode probe`, the policy of `visaflow eval`). Values parse as TOML (0.3, true,
+[1, 2], "a b"), anything else stays a string.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import click
+
+#: The flow stages whose plugins take options, and with the language encoder.
+FLOW_STAGES = ("grounder", "segmenter", "tracker", "encoder")
+STAGES = (*FLOW_STAGES, "language")
+
+
+def option_flag(help_text: str):
+    """The `-o/--option [STAGE.]KEY=VALUE` click option (into the `plugin_options` parameter)."""
+    return click.option("-o", "--option", "plugin_options", multiple=True, metavar="[STAGE.]KEY=VALUE", help=help_text)
+
+
+def split_options(texts: tuple[str, ...] | list[str], stages: tuple[str, ...] = STAGES,
+                  default: str | None = None) -> dict[str, dict[str, Any]]:
+    """("tracker.win_size=15", "run_dir=x", ...) -> {stage: {key: value}} with every stage of `stages` (and
+    `default`) present; a bare KEY goes to `default` (a click.BadParameter naming the stages when None);
+    STAGE.A.B=V nests ({"A": {"B": V}})."""
+    from visaflow_cli.config import ConfigError, parse_override, set_path
+
+    known = tuple(dict.fromkeys((*stages, *([default] if default else []))))
+    out: dict[str, dict[str, Any]] = {stage: {} for stage in known}
+    for text in texts:
+        try:
+            path, value = parse_override(text)
+        except ConfigError as exc:
+            raise click.BadParameter(str(exc), param_hint="-o") from exc
+        if len(path) > 1 and path[0] in known:
+            stage, path = path[0], path[1:]
+        elif default is not None:
+            stage = default
+        else:
+            raise click.BadParameter(f"{text!r}: expected STAGE.KEY=VALUE with STAGE one of {', '.join(known)}",
+                                     param_hint="-o")
+        try:
+            set_path(out[stage], path, value)
+        except ConfigError as exc:
+            raise click.BadParameter(f"{text!r}: {exc}", param_hint="-o") from exc
+    return out
