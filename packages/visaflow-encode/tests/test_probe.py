@@ -111,3 +111,28 @@ def test_probe_report_and_the_attention_probe_reads_the_square(tmp_path, kind):
     if kind == "attention":  # a soft argmax over tokens finds the square; ridge on 96 frames does not (R^2 < 0)
         assert report["baseline_r2"]["blocks_xyz"] > 0.5, report["baseline_r2_per_dim"]
         assert report["r2"]["blocks_xyz"] > 0.5, report["r2_per_dim"]
+
+
+def test_block_angles_are_folded_to_the_shared_symmetry():
+    scene = np.zeros((3, 24))
+    scene[:, 11] = [0.3, 0.3 + np.pi / 2, 0.3 - np.pi]  # red yaw: a cube looks the same in all three
+    s = P.scene_targets(scene)
+    yaw = [P.SCENE_NAMES.index("red_yaw_x4_sin"), P.SCENE_NAMES.index("red_yaw_x4_cos")]
+    np.testing.assert_allclose(s[1:, yaw], s[[0, 0], :][:, yaw], atol=1e-9)
+    np.testing.assert_allclose(s[0, yaw], [np.sin(1.2), np.cos(1.2)])
+    floor = P.resolution(len(P.ROBOT_NAMES) + len(P.SCENE_NAMES))
+    assert floor[len(P.ROBOT_NAMES) + yaw[0]] == pytest.approx(0.03 * P.BLOCK_ANGLE_FOLD)
+
+
+def test_ridge_chooses_alpha_per_target():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 4, 10)).astype(np.float32)
+    signal = x.reshape(300, -1) @ rng.normal(size=40)
+    y = np.stack([signal, rng.normal(size=300)], axis=1)  # a clean linear target and pure noise
+    y = (y - y.mean(0)) / y.std(0)
+    tr, va, te = slice(0, 200), slice(200, 250), slice(250, 300)
+    pred, info = P.fit_ridge(x[tr], y[tr], x[va], y[va], x[te], np.array([True, True]))
+    lo, hi = info["alpha_range"]
+    assert hi / lo > 100  # the noise target is shrunk hard, the clean one barely
+    r2 = P.r2_per_dim(y[te], pred, np.array([True, True]))
+    assert r2[0] > 0.95 and r2[1] < 0.1

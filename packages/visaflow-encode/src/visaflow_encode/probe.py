@@ -8,7 +8,9 @@ episodes for three target groups:
 
 - robot_obs (18): tcp xyz, tcp euler as sin/cos (6), gripper width, 7 joints, gripper action;
 - scene_obs (33): slider, drawer, button, switch, lightbulb, green led, then per block (red, blue,
-  pink) xyz + euler as sin/cos;
+  pink) xyz + euler as sin/cos of BLOCK_ANGLE_FOLD x the angle (a block's pose is seen only up to its
+  symmetry: the playtable's cube looks the same every 90 degrees of yaw, its cuboids every 180, so the raw
+  angle is not a function of the image; 4 x the angle is, for every shape);
 - blocks_xyz (9): the three blocks' xyz (scene_obs 6:9, 12:15, 18:21).
 
 A group's R^2 is the mean over its varying dimensions (train and test std above a physical resolution:
@@ -34,6 +36,9 @@ import numpy as np
 
 BLOCKS = ("red", "blue", "pink")
 _EULER = ("roll", "pitch", "yaw")
+#: Block angles enter the targets as sin/cos of this multiple of the angle: the largest rotation
+#: symmetry every block shape shares (a cube's 90 degrees), so the target is a function of the image.
+BLOCK_ANGLE_FOLD = 4
 ROBOT_NAMES = (
     ("tcp_x", "tcp_y", "tcp_z")
     + tuple(f"tcp_{a}_{f}" for a in _EULER for f in ("sin", "cos"))
@@ -42,7 +47,7 @@ ROBOT_NAMES = (
 SCENE_NAMES = (
     ("slider", "drawer", "button", "switch", "lightbulb", "green_led")
     + tuple(f"{b}_{k}" for b in BLOCKS
-            for k in ("x", "y", "z") + tuple(f"{a}_{f}" for a in _EULER for f in ("sin", "cos")))
+            for k in ("x", "y", "z") + tuple(f"{a}_x{BLOCK_ANGLE_FOLD}_{f}" for a in _EULER for f in ("sin", "cos")))
 )
 #: Columns of scene_targets() holding the blocks' xyz.
 BLOCK_XYZ_COLUMNS = tuple(6 + 9 * b + k for b in range(3) for k in range(3))
@@ -68,11 +73,12 @@ def robot_targets(robot_obs: np.ndarray) -> np.ndarray:
 
 def scene_targets(scene_obs: np.ndarray) -> np.ndarray:
     """CALVIN scene_obs (N, 24) -> targets (N, 33) named SCENE_NAMES: the 6 articulation / light states,
-    then per block (red, blue, pink) xyz and euler as sin/cos."""
+    then per block (red, blue, pink) xyz and sin/cos of BLOCK_ANGLE_FOLD x each euler angle."""
     s = np.asarray(scene_obs, np.float64)
     if s.ndim != 2 or s.shape[1] != 24:
         raise ValueError(f"scene_obs must be (N, 24), got {s.shape}")
-    blocks = [np.concatenate([s[:, i:i + 3], _sincos(s[:, i + 3:i + 6])], axis=1) for i in (6, 12, 18)]
+    blocks = [np.concatenate([s[:, i:i + 3], _sincos(BLOCK_ANGLE_FOLD * s[:, i + 3:i + 6])], axis=1)
+              for i in (6, 12, 18)]
     return np.concatenate([s[:, 0:6], *blocks], axis=1)
 
 
@@ -191,25 +197,34 @@ def _standardise(x_train: np.ndarray, *xs: np.ndarray, axes=(0,)) -> list[np.nda
 def fit_ridge(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
               x_test: np.ndarray, val_dims: np.ndarray, seed: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
     """Ridge on all tokens flattened: tokens (N, T, D), standardised targets (N, K) -> test predictions
-    (N_test, K). Solved in the dual (Gram matrix) for alphas on a log grid; the one with the lowest
-    validation MSE over the `val_dims` (K,) bool columns is refit on train + val."""
+    (N_test, K). Solved in the dual (Gram matrix) for alphas on a log grid; each target takes the alpha
+    with its lowest validation MSE (targets not in `val_dims` (K,) bool take the one best over all of
+    `val_dims`), as sklearn's RidgeCV(alpha_per_target=True) does, and is refit on train + val."""
     flat = [x.reshape(len(x), -1) for x in (x_train, x_val, x_test)]
     x_tr, x_va, x_te = _standardise(*flat)
     alphas = np.logspace(-3, 4, 15) * x_tr.shape[1]
 
-    def solve(x: np.ndarray, y: np.ndarray):
-        gram = (x.astype(np.float64) @ x.T.astype(np.float64))
-        s, u = np.linalg.eigh(gram)
-        uty = u.T @ (y - y.mean(0))
-        return lambda alpha, x_new: (x_new.astype(np.float64) @ x.T.astype(np.float64)) @ (
-            u @ (uty / (np.maximum(s, 0) + alpha)[:, None])) + y.mean(0)
+    def solve(x: np.ndarray, y: np.ndarray, x_new: np.ndarray):
+        """-> predict(alpha) (N_new, K) of the ridge fitted on (x, y); one eigendecomposition serves all."""
+        x64 = x.astype(np.float64)
+        s, u = np.linalg.eigh(x64 @ x64.T)
+        kernel_u = (x_new.astype(np.float64) @ x64.T) @ u
+        uty, mean = u.T @ (y - y.mean(0)), y.mean(0)
+        return lambda alpha: kernel_u @ (uty / (np.maximum(s, 0) + alpha)[:, None]) + mean
 
-    predict = solve(x_tr, y_train)
-    val_mse = [float(((predict(a, x_va) - y_val)[:, val_dims] ** 2).mean()) for a in alphas]
-    best = float(alphas[int(np.argmin(val_mse))])
-    predict = solve(np.concatenate([x_tr, x_va]), np.concatenate([y_train, y_val]))
-    return predict(best, x_te), {"alpha": best, "alpha_per_feature": best / x_tr.shape[1],
-                                 "val_mse": float(min(val_mse))}
+    predict = solve(x_tr, y_train, x_va)
+    val_mse = np.stack([((predict(a) - y_val) ** 2).mean(0) for a in alphas])  # (n_alphas, K)
+    overall = int(np.argmin(val_mse[:, val_dims].mean(1)))
+    choice = np.where(val_dims, val_mse.argmin(0), overall)
+    predict = solve(np.concatenate([x_tr, x_va]), np.concatenate([y_train, y_val]), x_te)
+    pred = np.zeros((len(x_te), y_train.shape[1]))
+    for i in np.unique(choice):
+        pred[:, choice == i] = predict(alphas[i])[:, choice == i]
+    chosen = alphas[choice]
+    return pred, {"alpha_per_target": True, "alpha_median": float(np.median(chosen[val_dims])),
+                  "alpha_range": [float(chosen[val_dims].min()), float(chosen[val_dims].max())],
+                  "alphas_per_feature": [float(a) for a in alphas / x_tr.shape[1]],
+                  "val_mse": float(val_mse[choice, np.arange(len(choice))][val_dims].mean())}
 
 
 def token_coordinates(n_tokens: int) -> np.ndarray:
@@ -301,11 +316,13 @@ def fit_attention(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y
 def resolution(k: int) -> np.ndarray:
     """Per-target std (K,) below which a dimension counts as not varying: 5 mm / 0.005 rad (or 0.005 of a
     joint's or light's range) for positions, joints and articulations, 0.03 (~2 degrees) for the sin/cos of
-    an angle. Targets in ROBOT_NAMES + SCENE_NAMES order; other widths (tests) get 1e-6."""
+    an angle (BLOCK_ANGLE_FOLD x 0.03 for a folded block angle: still ~2 degrees of the block's rotation).
+    Targets in ROBOT_NAMES + SCENE_NAMES order; other widths (tests) get 1e-6."""
     names = ROBOT_NAMES + SCENE_NAMES
     if k != len(names):
         return np.full(k, 1e-6)
-    return np.array([0.03 if n.endswith(("_sin", "_cos")) else 0.005 for n in names])
+    return np.array([0.03 * BLOCK_ANGLE_FOLD if f"_x{BLOCK_ANGLE_FOLD}_" in n else 0.03 if n.endswith(("_sin", "_cos")) else 0.005
+                     for n in names])
 
 
 def run_probe(kind: str, tokens: np.ndarray, targets: np.ndarray, masks: tuple[np.ndarray, np.ndarray, np.ndarray],
