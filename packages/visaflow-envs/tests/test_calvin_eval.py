@@ -87,3 +87,18 @@ def test_eval_cli_writes_json(tmp_path):
     metrics = json.loads(json_out.read_text())
     assert {"success_rates", "avg_len", "ci95", "sequences", "per_task"} <= set(metrics) and metrics["sequences"] == 1
     assert "| expert |" in result.output and (tmp_path / "run" / "results.md").is_file()
+
+
+def test_the_sequence_journal_skips_a_cut_short_line_and_other_settings(tmp_path):
+    from visaflow_envs.calvin.evaluate import Journal
+
+    journal = Journal(tmp_path / "sequences.jsonl", {"seed": 1, "sequences": [({"a": 1}, ("t",))]})
+    journal.start({})
+    journal.append({"index": 0, "completed": 2})
+    journal.append({"index": 1, "completed": 5})
+    with journal.path.open("a") as f:
+        f.write('{"index": 2, "compl')  # killed mid-write
+    assert sorted(journal.load()) == [0, 1]
+    journal.start(journal.load())
+    assert len(journal.path.read_text().splitlines()) == 3  # header + the two whole lines
+    assert Journal(journal.path, {"seed": 2, "sequences": []}).load() == {}

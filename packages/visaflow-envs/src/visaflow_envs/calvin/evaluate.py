@@ -9,6 +9,11 @@ Determinism: sequence i uses seed `seed * 1_000_003 + i` for its scene layout, e
 (a fresh policy per sequence via `policy_factory(env, seed)`), so the numbers do not depend on how
 sequences are spread over workers. Outputs in `out_dir`: results.json, results.md (the paper's table),
 success_rates.png, videos/rollout_XXX.mp4 (rgb_static of the first `videos` sequences).
+
+Resume: with an `out_dir`, every finished sequence is appended to `sequences.jsonl` (one fsync'ed line,
+after a header with the run's settings); a run killed at any point and started again with the same
+settings skips the sequences already there and ends with the same results (a line cut short by the
+kill is ignored). Other settings start the journal afresh.
 """
 
 from __future__ import annotations
@@ -157,12 +162,52 @@ def _progress_bar(total: int, enabled: bool):
     return tqdm(total=total, desc="sequences", unit="seq", disable=None if enabled else True)
 
 
-def _run_local(runner_args, jobs, bar) -> list[dict]:
+class Journal:
+    """`sequences.jsonl`: a header line {"settings": ...}, then one finished sequence result per line."""
+
+    def __init__(self, path: Path, settings: dict):
+        self.path, self.settings = path, json.loads(json.dumps(settings, default=_json_default))
+
+    def load(self) -> dict[int, dict]:
+        """{index: result} of the sequences finished by an earlier run with the same settings, else {}."""
+        if not self.path.is_file():
+            return {}
+        lines = self.path.read_text().splitlines()
+        try:
+            if json.loads(lines[0]).get("settings") != self.settings:
+                return {}
+        except (IndexError, json.JSONDecodeError):
+            return {}
+        done = {}
+        for line in lines[1:]:
+            try:
+                result = json.loads(line)
+            except json.JSONDecodeError:  # the last line of a killed run
+                continue
+            done[int(result["index"])] = result
+        return done
+
+    def start(self, done: dict[int, dict]) -> None:
+        """Rewrite the journal with its header and the `done` results (drops a cut-short line)."""
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text("".join(json.dumps(r, default=_json_default) + "\n"
+                               for r in [{"settings": self.settings}, *done.values()]))
+        os.replace(tmp, self.path)
+
+    def append(self, result: dict) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(result, default=_json_default) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def _run_local(runner_args, jobs, bar, on_result: Callable[[dict], None]) -> list[dict]:
     runner = SequenceRunner(*runner_args)
     results = []
     try:
         for job in jobs:
             results.append(runner.run(*job))
+            on_result(results[-1])
             bar.update(1)
             bar.set_postfix(avg_len=f"{np.mean([r['completed'] for r in results]):.2f}")
     finally:
@@ -185,7 +230,7 @@ def start_local_ray(ray, workers: int, attempts: int = 2) -> None:
                 raise RuntimeError(f"Ray could not start a local cluster ({exc}); retry, or evaluate in process with --workers 1") from exc
 
 
-def _run_ray(runner_args, jobs, workers: int, bar) -> list[dict]:
+def _run_ray(runner_args, jobs, workers: int, bar, on_result: Callable[[dict], None]) -> list[dict]:
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - ray is an optional extra
@@ -202,7 +247,9 @@ def _run_ray(runner_args, jobs, workers: int, bar) -> list[dict]:
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
-                results[pending.pop(ref)] = ray.get(ref)
+                k = pending.pop(ref)
+                results[k] = ray.get(ref)
+                on_result(results[k])
                 bar.update(1)
         ray.get([a.close.remote() for a in actors])
         return results  # type: ignore[return-value]
@@ -246,11 +293,24 @@ def evaluate_multistep(
         out.mkdir(parents=True, exist_ok=True)
     jobs = [(i, state, tasks, seed * SEED_STRIDE + i, i < videos) for i, (state, tasks) in enumerate(pairs)]
     runner_args = (env_factory, policy_factory, ep_len, render, None if out is None else str(out), reuse_env)
+    done: dict[int, dict] = {}
+    on_result: Callable[[dict], None] = lambda _: None
+    if out is not None:
+        journal = Journal(out / "sequences.jsonl", {"sequences": pairs, "seed": seed, "ep_len": ep_len, "videos": videos,
+                                                    "render": render, "label": label, "reuse_env": reuse_env})
+        done = journal.load()
+        journal.start(done)
+        on_result = journal.append
+    todo = [job for job in jobs if job[0] not in done]
     with _progress_bar(len(jobs), progress) as bar:
-        if workers == 1:
-            per_sequence = _run_local(runner_args, jobs, bar)
+        bar.update(len(jobs) - len(todo))
+        if not todo:
+            fresh = []
+        elif workers == 1:
+            fresh = _run_local(runner_args, todo, bar, on_result)
         else:
-            per_sequence = _run_ray(runner_args, jobs, min(workers, len(jobs)), bar)
+            fresh = _run_ray(runner_args, todo, min(workers, len(todo)), bar, on_result)
+    per_sequence = sorted([*done.values(), *fresh], key=lambda r: r["index"])
     per_task: dict[str, dict[str, int]] = {}
     for result in per_sequence:
         for sub in result["subtasks"]:
@@ -258,7 +318,8 @@ def evaluate_multistep(
             counts["attempts"] += 1
             counts["success"] += int(sub["success"])
     results = metrics.summarize([r["completed"] for r in per_sequence], per_task)
-    results.update(seed=seed, ep_len=ep_len, workers=workers, reuse_env=reuse_env, label=label, sequence_results=per_sequence)
+    results.update(seed=seed, ep_len=ep_len, workers=workers, reuse_env=reuse_env, label=label,
+                   resumed_sequences=len(done), sequence_results=per_sequence)
     if out is not None:
         write_outputs(results, out, label)
     return results
