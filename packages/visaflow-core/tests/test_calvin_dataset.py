@@ -175,3 +175,18 @@ def test_scene_info_with_several_ranges_per_scene(tmp_path):
     np.save(tmp_path / "training" / "scene_info.npy", {"calvin_scene_A": [[0, 9], [20, 29]], "calvin_scene_B": [10, 19]},
             allow_pickle=True)
     assert [a.scene for a in CalvinDataset(tmp_path, "training").annotations] == ["A", "B", "A"]
+
+
+def test_a_wrong_shaped_or_corrupt_frame_names_the_file(tmp_path):
+    _write_split(tmp_path / "training", n_frames=30, windows=((0, 9), (10, 19)), seg=False)
+    ds = CalvinDataset(tmp_path, "training")
+    bad = tmp_path / "training" / "episode_0000004.npz"
+    with np.load(bad) as data:
+        frame = {k: data[k] for k in data.files}
+    np.savez_compressed(bad, **{**frame, "rgb_static": frame["rgb_static"][:100]})  # (100, 200, 3)
+    with pytest.raises(CalvinDatasetError, match=r"episode_0000004.npz: rgb_static has shape \(100, 200, 3\)"):
+        ds.clip(ds.annotations[0])
+    bad.write_bytes(bad.read_bytes()[:500])  # truncated by a crash or a copy
+    with pytest.raises(CalvinDatasetError, match="episode_0000004.npz is not a readable npz"):
+        ds.clip(ds.annotations[0])
+    assert ds.clip(ds.annotations[1]).frames.shape == (10, 200, 200, 3)  # the other windows still read

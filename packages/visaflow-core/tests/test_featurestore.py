@@ -72,3 +72,21 @@ def test_kill_then_resume_equals_uninterrupted(tmp_path):
     for name in sorted(p.name for p in (tmp_path / "ref").glob("shard-*")):
         assert (tmp_path / "ref" / name).read_bytes() == (tmp_path / "run" / name).read_bytes()
     assert json.loads((tmp_path / "ref/index.json").read_text()) == json.loads((tmp_path / "run/index.json").read_text())
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux)")
+def test_a_full_disk_keeps_every_clip_written_before_it(tmp_path):
+    """A real ENOSPC from the kernel: the next shard's temp file is a link to /dev/full."""
+    root = tmp_path / "s"
+    writer = FeatureStoreWriter(root, META, clips_per_shard=2)
+    for i in range(4):  # shards 0 and 1
+        writer.add(f"c{i}", clip_arrays(i))
+    (root / ".shard-00002.safetensors.tmp").symlink_to("/dev/full")
+    writer.add("c4", clip_arrays(4))
+    with pytest.raises(FeatureStoreError, match=r"could not write .*shard-00002.safetensors \(No space left on device\)"):
+        writer.add("c5", clip_arrays(5))
+    assert not list(root.glob(".*.tmp"))  # no half-written file
+    assert FeatureStore(root).clip_ids == [f"c{i}" for i in range(4)]  # the index lists only whole shards
+    writer.close()  # space is back: the clips held in memory are written
+    store = FeatureStore(root)
+    assert store.clip_ids == [f"c{i}" for i in range(6)] and np.array_equal(store.load("c5")["actions"], clip_arrays(5)["actions"])

@@ -171,3 +171,33 @@ def test_cli_extract_reports_unknown_plugins(tmp_path, calvin_dir, tiny_mae):
                                       "--encoder-weights", str(tiny_mae), "--out", str(tmp_path / "f")])
     assert result.exit_code != 0 and "Unknown tracker 'nope'" in result.output
     assert "visaflow plugins list" in result.output
+
+
+def test_short_clips_and_non_finite_features_are_rejected_by_name_and_the_rest_stored(tmp_path, clips, tiny_mae, caplog):
+    import dataclasses
+
+    from visaflow_encode.pipeline import FlowPipeline
+
+    short = dataclasses.replace(clips[1], clip_id="one-frame", frames=clips[1].frames[:1],
+                                segmentation=None, extras={k: v[:1] for k, v in clips[1].extras.items()})
+    pipeline = FlowPipeline.from_registry(**spec(tiny_mae))
+
+    class NaNOnSecond:
+        """The pipeline, except that the second clip's z comes out NaN (a broken encoder or frame)."""
+
+        def config(self):
+            return pipeline.config()
+
+        def __call__(self, clip):
+            arrays, info = pipeline(clip)
+            if clip.clip_id == clips[2].clip_id:
+                arrays["z"] = np.full_like(arrays["z"], np.nan)
+            return arrays, info
+
+    summary = extract([clips[0], short, clips[2], clips[3]], tmp_path / "f", spec(tiny_mae), pipeline=NaNOnSecond(),
+                      progress=False)
+    assert summary["written"] == 2 and [r["clip"] for r in summary["rejected"]] == ["one-frame", clips[2].clip_id]
+    assert "1 frame(s); tracking needs at least 2" in summary["rejected"][0]["reason"]
+    assert "non-finite values (NaN / inf) in z" in summary["rejected"][1]["reason"]
+    assert FeatureStore(tmp_path / "f").clip_ids == [clips[0].clip_id, clips[3].clip_id]
+    assert "clip one-frame not stored" in caplog.text

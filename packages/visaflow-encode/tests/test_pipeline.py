@@ -150,3 +150,18 @@ def test_pipeline_rejects_bad_settings(encoder):
         FlowPipeline(None, None, None, encoder)
     with pytest.raises(ValueError, match="num_points"):
         FlowPipeline(None, None, None, encoder, use_segmentation=False, num_points=0)
+
+
+def test_all_points_lost_is_a_warning_and_leaves_the_frame_unamplified(sim, plugin, encoder, make_clip):
+    import numpy as np
+
+    clip = make_clip(t=6)
+    clip.frames[3:] = np.random.default_rng(0).integers(0, 255, clip.frames[3:].shape, dtype=np.uint8)  # scene gone
+    pipe = FlowPipeline(*sim, plugin("tracker", "lk"), encoder, num_points=16)
+    arrays, info = pipe(clip)
+    lost = ~arrays["visible"].any(axis=1)
+    assert lost[3:].any() and not lost[0]
+    assert any(w.startswith(f"all points lost in {int(lost.sum())} of 6 frames") for w in info["warnings"]), info["warnings"]
+    raw = FlowPipeline(*sim, plugin("tracker", "lk"), encoder, num_points=16, alpha=0.0)(clip)[0]["z"]
+    first = int(np.flatnonzero(lost)[0])
+    assert np.allclose(arrays["z"][first], raw[first], atol=1e-5)  # no mask there: z of the raw frame

@@ -138,3 +138,13 @@ def test_bf16_autocast_and_checkpoint_rotation(tmp_path, robot_store, tiny_confi
     names = sorted(p.name for p in (tmp_path / "bf16" / "checkpoints").iterdir())
     assert names == ["0000004", "0000006", "last"]
     assert (tmp_path / "bf16" / "checkpoints" / "last").resolve().name == "0000006"
+
+
+def test_a_checkpoint_of_another_config_is_refused_naming_the_difference(tmp_path, robot_store, tiny_config, tiny_language):
+    from visaflow_policy.trainer import CheckpointMismatchError
+
+    kw = {"max_steps": 4, "checkpoint_every": 2, "eval_windows": 8, "stop_after": 2}
+    finetune(robot_store, tmp_path / "run", config=tiny_config, language=tiny_language, train=_train("finetune", **kw))
+    other = tiny_config.replace(dropout=0.3)
+    with pytest.raises(CheckpointMismatchError, match=r"another model config \(dropout: 0\.\d+ -> 0\.3\)"):
+        finetune(robot_store, tmp_path / "run", config=other, language=tiny_language, train=_train("finetune", **kw))

@@ -408,8 +408,8 @@ class Experiment:
                                   z_dtype=ex.get("z_dtype", "float16"), total=total,
                                   meta={"domain": domain, "variant": variant})
             self.echo(f"features {domain}-{variant}: {summary['stored']} clips, {summary['warnings']} warnings, "
-                      f"{summary['seconds']:.1f} s")
-            return {"path": str(out), **{k: summary[k] for k in ("stored", "written", "warnings", "seconds")}}
+                      f"{len(summary['rejected'])} rejected, {summary['seconds']:.1f} s")
+            return {"path": str(out), **{k: summary[k] for k in ("stored", "written", "warnings", "rejected", "seconds")}}
 
         self._stage(f"extract-{domain}-{variant}", out, {"spec": spec, "source": source, "extract": ex}, fn)
         return out

@@ -27,13 +27,14 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     from visaflow_core.registry import PluginError, UnknownPluginError
     from visaflow_core.video import VideoError
     from visaflow_core.weights import WeightsNotFoundError
+    from visaflow_policy.trainer import CheckpointMismatchError, NonFiniteLossError
 
     from visaflow_cli.compose import SetupError
     from visaflow_cli.config import ConfigError
     from visaflow_cli.runs import RunConflictError
 
     return (UnknownPluginError, PluginError, ConfigError, SetupError, RunConflictError, WeightsNotFoundError,
-            CalvinDatasetError, SthV2Error, FeatureStoreError, VideoError)
+            CalvinDatasetError, SthV2Error, FeatureStoreError, VideoError, CheckpointMismatchError, NonFiniteLossError)
 
 
 def _debug(ctx: click.Context) -> bool:

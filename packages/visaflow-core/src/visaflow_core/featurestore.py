@@ -32,12 +32,19 @@ class FeatureStoreError(RuntimeError):
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to a hidden temp file, fsync, rename over `path`; on a write error (a full disk, ...)
+    remove the temp file and raise FeatureStoreError: `path` is either the old or the new file, never half."""
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise FeatureStoreError(f"could not write {path} ({exc.strerror or exc}); the store keeps every clip "
+                                "written before it: free the space (or fix the folder) and rerun to resume") from exc
 
 
 def _jsonable(value: Any) -> Any:

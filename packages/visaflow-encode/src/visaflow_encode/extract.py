@@ -11,11 +11,16 @@ entity, visible fraction and warnings.
 
 Resumable: clips already in the store are skipped, and results are written in input order on both
 engines, so a run killed at any moment and restarted ends with the same store as an uninterrupted run.
+
+Bad clips do not stop a run: a clip of fewer than MIN_FRAMES frames (tracking needs two) or whose features
+are not finite (NaN / inf in z) is not stored; it is logged as a warning and listed in the summary's
+`rejected` ({"clip", "reason"}).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections import deque
 from collections.abc import Iterable
@@ -27,6 +32,11 @@ from visaflow_core import Clip
 from visaflow_core.engines import prepare_local_ray
 
 from visaflow_encode.pipeline import FlowPipeline
+
+log = logging.getLogger(__name__)
+
+#: Shortest clip that can be tracked.
+MIN_FRAMES = 2
 
 RESERVED = ("z", "z_gripper", "points", "visible")
 Z_DTYPES = ("float16", "float32")
@@ -165,14 +175,23 @@ def _write(clips, out, config, compute, remote, spec, z_dtype, meta, clips_per_s
                   **(meta or {})}
     if total is None and hasattr(clips, "__len__"):
         total = len(clips)
-    summary = {"written": 0, "skipped": 0, "warnings": 0, "engine": engine}
+    summary: dict[str, Any] = {"written": 0, "skipped": 0, "warnings": 0, "rejected": [], "engine": engine}
     bar = tqdm(total=total, unit="clip", desc="extract", disable=None if progress is None else not progress)
     pending: deque = deque()  # (clip_id, record or reference) in input order, so shards match on every engine
+
+    def reject(clip_id: str, reason: str) -> None:
+        log.warning("clip %s not stored: %s", clip_id, reason)
+        summary["rejected"].append({"clip": clip_id, "reason": reason})
+        bar.update(1)
 
     def drain(writer, keep: int) -> None:
         while len(pending) > keep:
             clip_id, record = pending.popleft()
             arrays, info = remote[0](record) if remote else record
+            bad = [k for k in ("z", "z_gripper") if k in arrays and not np.isfinite(arrays[k]).all()]
+            if bad:
+                reject(clip_id, f"non-finite values (NaN / inf) in {', '.join(bad)}")
+                continue
             writer.add(clip_id, arrays, info)
             summary["written"] += 1
             summary["warnings"] += len(info.get("warnings", []))
@@ -183,6 +202,9 @@ def _write(clips, out, config, compute, remote, spec, z_dtype, meta, clips_per_s
             if writer.has(clip.clip_id) or any(c == clip.clip_id for c, _ in pending):
                 summary["skipped"] += 1
                 bar.update(1)
+                continue
+            if len(clip.frames) < MIN_FRAMES:
+                reject(clip.clip_id, f"{len(clip.frames)} frame(s); tracking needs at least {MIN_FRAMES}")
                 continue
             pending.append((clip.clip_id, compute(clip)))
             drain(writer, remote[1] - 1 if remote else 0)

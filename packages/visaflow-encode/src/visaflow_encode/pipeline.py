@@ -12,7 +12,8 @@ Ablations are switches on this one path:
 - `manipulator=False` (w/o Hand): manipulator phrases are removed from the entity list.
 
 Fallbacks: an entity that is not detected (or whose mask is empty) is dropped with a warning and the
-points go to the remaining entities; with none left the whole-image grid is used (warning recorded);
+points go to the remaining entities; with none left the whole-image grid is used (warning recorded); frames
+where every point is lost get no amplification (warning recorded);
 points a tracker loses are marked invisible and do not light the mask.
 """
 
@@ -222,6 +223,10 @@ class FlowPipeline:
         if self.gripper and "rgb_gripper" in clip.extras:
             arrays["z_gripper"] = self.gripper_features(np.asarray(clip.extras["rgb_gripper"]))
         info["visible_fraction"] = float(tracks.visible.mean()) if tracks.visible.size else 0.0
+        lost = np.flatnonzero(~tracks.visible.any(axis=1)) if tracks.visible.size else np.array([], int)
+        if len(lost):
+            info["warnings"].append(f"all points lost in {len(lost)} of {len(clip.frames)} frames (first: frame "
+                                    f"{int(lost[0])}): Eq. 1's mask is empty there, so z encodes the raw frame")
         return arrays, info
 
     def timings(self, clip: Clip, repeats: int = 3) -> dict[str, float]:

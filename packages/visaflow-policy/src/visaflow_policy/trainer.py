@@ -50,6 +50,10 @@ class NonFiniteLossError(FloatingPointError):
     """The training loss became NaN or inf."""
 
 
+class CheckpointMismatchError(ValueError):
+    """The run folder's checkpoint belongs to another model configuration."""
+
+
 @dataclass
 class TrainConfig:
     """Optimisation and bookkeeping; defaults follow GR-MG (see `for_stage`).
@@ -429,8 +433,11 @@ def run_training(
     if last is not None:
         from safetensors.torch import load_file
 
-        if VisaFlowConfig.load(last) != cfg:
-            raise ValueError(f"{last} was trained with another model config; use a new --out folder or resume=False")
+        saved = VisaFlowConfig.load(last)
+        if saved != cfg:
+            diff = [f"{k}: {v!r} -> {cfg.to_dict()[k]!r}" for k, v in saved.to_dict().items() if cfg.to_dict().get(k) != v]
+            raise CheckpointMismatchError(f"{last} was trained with another model config ({'; '.join(diff[:6])}); "
+                                          "use a new --out folder or resume=False")
         state = torch.load(last / STATE_NAME, map_location="cpu", weights_only=False)
         if state["world_size"] != d.world:
             raise ValueError(f"{last} was written by {state['world_size']} processes, this run has {d.world}; "

@@ -101,6 +101,8 @@ def extract_cmd(dataset: Path, fmt: str, split: str | None, grounder: str, segme
         raise click.ClickException(str(exc)) from exc
     click.echo(f"{out}: {summary['stored']} clips ({summary['written']} new, {summary['skipped']} already stored, "
                f"{summary['warnings']} warnings) in {summary['seconds']:.1f} s")
+    for bad in summary["rejected"]:
+        click.echo(f"warning: clip {bad['clip']} not stored: {bad['reason']}", err=True)
 
 
 COMMANDS = [extract_cmd]

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -275,14 +276,25 @@ class CalvinDataset(_CalvinReaderBase):
         path = self.frame_path(frame)
         if not path.is_file():
             raise CalvinDatasetError(f"{path} not found: the annotation refers to a frame the split does not hold")
-        with np.load(path) as data:
-            wanted = data.files if keys is None else [k for k in keys if k in data.files]
-            return {k: data[k] for k in wanted}
+        try:
+            with np.load(path) as data:
+                wanted = data.files if keys is None else [k for k in keys if k in data.files]
+                return {k: data[k] for k in wanted}
+        except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+            raise CalvinDatasetError(f"{path} is not a readable npz ({type(exc).__name__}: {exc}); "
+                                     "re-record it (`visaflow data generate` resumes) or remove its episode") from exc
 
     def load_window(self, annotation: CalvinAnnotation, keys: Sequence[str] | None = DEFAULT_KEYS) -> dict[str, np.ndarray]:
-        """Frames start..end stacked per key: {key: (T, ...)}; keys absent from the npz are skipped."""
-        frames = [self.load_frame(f, keys) for f in range(annotation.start, annotation.end + 1)]
+        """Frames start..end stacked per key: {key: (T, ...)}; keys absent from the npz are skipped. A frame
+        whose array has another shape than the window's first is a CalvinDatasetError naming file and key."""
+        ids = range(annotation.start, annotation.end + 1)
+        frames = [self.load_frame(f, keys) for f in ids]
         common = [k for k in frames[0] if all(k in fr for fr in frames)]
+        for key in common:
+            for f, fr in zip(ids, frames):
+                if fr[key].shape != frames[0][key].shape:
+                    raise CalvinDatasetError(f"{self.frame_path(f)}: {key} has shape {fr[key].shape}, frame "
+                                             f"{annotation.start} of the window {frames[0][key].shape}")
         return {k: np.stack([fr[k] for fr in frames]) for k in common}
 
     def entity_names(self, annotation: CalvinAnnotation) -> dict[int, str] | None:
