@@ -78,6 +78,11 @@ def test_data_generate_killed_then_resumed_equals_uninterrupted(tmp_path):
     stop = int(np.random.default_rng(11).integers(total // 5, total * 4 // 5))  # a seeded random frame
     killed = tmp_path / "killed" / "training"
     _kill_when([*args, str(tmp_path / "killed")], lambda: len(list(killed.glob("episode_*.npz"))) >= stop)
+    if (killed / "lang_annotations" / "auto_lang_ann.npy").exists():  # what a reader sees now: whole episodes only
+        from visaflow_core.datasets.calvin import CalvinDataset
+
+        ds = CalvinDataset(tmp_path / "killed", "training")
+        assert all(len(ds.clip(a).frames) == a.end - a.start + 1 for a in ds.annotations)
     _run([*args, str(tmp_path / "killed")])
     _no_partial_files(killed)
     _assert_same_arrays(clean, killed)
@@ -96,6 +101,7 @@ def test_videos_generate_killed_then_resumed_equals_uninterrupted(tmp_path):
     stop = int(np.random.default_rng(12).integers(2, 7))
     killed = tmp_path / "killed"
     _kill_when([*args, str(killed)], lambda: len(list(killed.rglob(f"*{clips[0].suffix}"))) >= stop)
+    assert all(len(read_video(p)) >= 12 for p in killed.rglob(f"*{clips[0].suffix}"))  # every clip there is whole
     _run([*args, str(killed)])
     _no_partial_files(killed)
     for clip in clips:
@@ -119,6 +125,7 @@ def test_finetune_killed_then_resumed_ends_with_the_same_weights(tmp_path):
     killed = tmp_path / "killed"
     checkpoints = killed / "train" / "finetune-wo-pre" / "checkpoints"
     _kill_when([*args, str(killed)], lambda: (checkpoints / "last").exists())  # after the step-30 checkpoint
+    assert load_file((checkpoints / "last").resolve() / "model.safetensors")  # the checkpoint a resume reads is whole
     _run([*args, str(killed)])
     _no_partial_files(killed)
     weights = [load_file(run / "train" / "finetune-wo-pre" / "model.safetensors") for run in (tmp_path / "clean", killed)]
@@ -139,6 +146,7 @@ def test_eval_killed_then_resumed_equals_uninterrupted(tmp_path):
         return len(journal.read_text().splitlines()) - 1 if journal.is_file() else 0
 
     _kill_when([*args, str(tmp_path / "killed")], lambda: finished() >= stop)
+    assert not (tmp_path / "killed" / "results.json").exists()  # no half result: only the journal
     _run([*args, str(tmp_path / "killed")])
     _no_partial_files(tmp_path / "killed")
     clean, killed = (json.loads((tmp_path / run / "results.json").read_text()) for run in ("clean", "killed"))
