@@ -55,6 +55,8 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
             scores = json.loads((out / "train" / model / "action_predictions.json").read_text())["r2"]
             assert scores and all(set(r) == {"x", "y", "z", "roll", "pitch", "yaw", "gripper"} for r in scores.values())
 
+    journal = (out / "eval" / "visa-flow" / "sequences.jsonl").read_text().splitlines()  # the eval's resume journal
+    assert len(journal) == 1 + results["arms"]["ViSA-Flow"]["sequences"]
     again = _visaflow("demo", "--quick", "--out", str(out))  # resumable: every finished stage is skipped
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads((out / "results.json").read_text())["arms"] == results["arms"]

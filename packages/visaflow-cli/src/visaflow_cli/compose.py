@@ -533,11 +533,11 @@ class Experiment:
         out = self.run.path("eval", slug(arm))
 
         def fn():
-            # out_dir=None: the per-arm files are written here (plot_success_rates of visaflow-envs fails on a
-            # Wilson bound of 2.8e-17 > 0 for zero successes; report.write_results guards against that)
+            # out_dir: the protocol's results.md / success_rates.png, and its sequences.jsonl journal, so a killed
+            # evaluation resumes at its next sequence; results.json is rewritten below without the sequences
             results = evaluate_multistep(functools.partial(make_env, ev["env"], ev["scene"]), self.agent_factory(arm),
                                          sequences=int(ev["sequences"]), seed=int(self.config["seed"]),
-                                         workers=int(ev["workers"]), out_dir=None, videos=0, progress=True,
+                                         workers=int(ev["workers"]), out_dir=out, videos=0, progress=True,
                                          ep_len=int(ev["ep_len"]), render=True, label=arm)
             (out / "sequences.json").write_text(json.dumps(results["sequence_results"], indent=1, default=str))
             compact = {k: v for k, v in results.items() if k != "sequence_results"}

@@ -233,16 +233,8 @@ def write_results(root: str | os.PathLike, experiment: str, rows: dict[str, dict
         lines.append(f"- {arm}: Avg. Len. {m['avg_len']:.2f} (95% CI {lo:.2f}-{hi:.2f})")
     lines += [""] + list(notes)
     (root / "results.md").write_text("\n".join(lines).rstrip() + "\n")
-    plot_success_rates({arm: _inside_ci(m) for arm, m in rows.items()}, root / "success_rates.png")
+    plot_success_rates(rows, root / "success_rates.png")
     return table
-
-
-def _inside_ci(metrics: dict[str, Any]) -> dict[str, Any]:
-    """Metrics whose 95% bounds enclose the rates (a Wilson bound can miss a rate of 0 by 1e-17)."""
-    if "ci95" not in metrics:
-        return metrics
-    bounds = [[min(lo, r), max(hi, r)] for r, (lo, hi) in zip(metrics["success_rates"], metrics["ci95"]["success_rates"])]
-    return {**metrics, "ci95": {**metrics["ci95"], "success_rates": bounds}}
 
 
 def _default(value):
