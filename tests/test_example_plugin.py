@@ -70,3 +70,30 @@ def test_cli_track_mask_and_overlay(tmp_path):
     assert bad.exit_code != 0 and "exactly one of --queries" in bad.output
     bad = CliRunner().invoke(cli, ["track", str(clip), "--mask", str(mask), "--option", "win_size=4", "--out", str(out)])
     assert bad.exit_code != 0 and "win_size must be an odd number" in bad.output
+
+
+def test_a_plugin_adds_a_command_and_a_broken_one_only_warns(tmp_path):
+    import click
+    import pytest
+    from visaflow_cli.main import add_plugin_commands
+    from visaflow_core import hookimpl
+
+    clip, _ = _clip(tmp_path)
+    result = CliRunner().invoke(cli, ["phasecorr-shift", str(clip)])  # registered by the example's register_commands
+    assert result.exit_code == 0, result.output
+    shifts = [float(line.split()[1]) for line in result.output.splitlines()]
+    assert len(shifts) == 7 and np.allclose(shifts, 1.0, atol=0.3)  # 7 px right over 8 frames
+
+    class Broken:
+        @hookimpl
+        def register_commands(self, cli):
+            raise RuntimeError("boom")
+
+    registry.register_plugin(Broken(), name="broken-commands")
+    try:
+        group = click.Group()
+        with pytest.warns(registry.PluginWarning, match="'broken-commands' failed to add its commands"):
+            add_plugin_commands(group)
+        assert "phasecorr-shift" in group.commands  # the others still add theirs
+    finally:
+        registry.unregister_plugin("broken-commands")

@@ -68,4 +68,19 @@ def cli(debug: bool) -> None:
     """visaflow: robots learn manipulation skills from human video via ViSA-Flow."""
 
 
+def add_plugin_commands(group: click.Group) -> None:
+    """Every plugin's `register_commands(cli)` hook; one that raises warns (PluginWarning) and is skipped."""
+    import warnings
+
+    from visaflow_core import registry
+
+    for impl in registry.plugin_manager().hook.register_commands.get_hookimpls():
+        try:
+            impl.function(cli=group)
+        except Exception as exc:  # noqa: BLE001 - a broken plugin must never break the CLI
+            warnings.warn(f"visaflow plugin {impl.plugin_name!r} failed to add its commands and was skipped: {exc!r}",
+                          registry.PluginWarning, stacklevel=2)
+
+
 _add_commands(cli)
+add_plugin_commands(cli)

@@ -52,6 +52,12 @@ def register_envs(register: Register) -> None:
     """Register environments (kind "env")."""
 
 
+@hookspec
+def register_commands(cli) -> None:
+    """Add commands to the `visaflow` command line: `cli` is its click.Group (`cli.add_command(...)` or
+    `@cli.command()`), as in simonw/llm. A plugin whose hook raises is skipped with a warning."""
+
+
 #: registry kind -> hook name
 KIND_HOOKS: dict[str, str] = {
     "grounder": "register_grounders",
