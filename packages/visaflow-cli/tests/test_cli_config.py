@@ -7,9 +7,17 @@ import tomllib
 
 import click
 import pytest
-from visaflow_cli.commands.run import build_config
 from visaflow_cli.compose import ARMS, VARIANTS, Experiment, flow_spec, scale_arms, slug
-from visaflow_cli.config import DEFAULTS, DEMO, ConfigError, deep_merge, parse_override, resolve, to_toml
+from visaflow_cli.config import (
+    DEFAULTS,
+    DEMO,
+    ConfigError,
+    build_config,
+    deep_merge,
+    parse_override,
+    resolve,
+    to_toml,
+)
 from visaflow_cli.runs import Run
 
 

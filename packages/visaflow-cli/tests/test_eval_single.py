@@ -7,8 +7,8 @@ import json
 import pytest
 from click.testing import CliRunner
 from visaflow_cli.commands import eval as eval_cmd
-from visaflow_cli.commands.run import build_config
 from visaflow_cli.compose import flow_spec
+from visaflow_cli.config import build_config
 from visaflow_cli.main import cli
 
 

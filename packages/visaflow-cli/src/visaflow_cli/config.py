@@ -1,4 +1,5 @@
-"""Run configuration: defaults, a TOML file, then `--set section.key=value` overrides, in that order.
+"""Run configuration: defaults, a TOML file, the command's flags, then `--set section.key=value` overrides, in
+that order (`build_config`, which every command uses).
 
 The resolved configuration is a plain nested dict written into every run folder (config.toml and
 config.json), so a run can be repeated from its folder alone.
@@ -11,6 +12,8 @@ import difflib
 import tomllib
 from pathlib import Path
 from typing import Any
+
+import click
 
 #: The embedded default: CPU, offline, no weights to download.
 DEFAULTS: dict[str, Any] = {
@@ -191,6 +194,44 @@ def resolve(config_file: str | Path | None = None, overrides: list[str] | tuple[
             raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
     for text in overrides:
         set_path(config, *parse_override(text))
+    return config
+
+
+def build_config(base: dict[str, Any] | None, *, config_file=None, overrides=(), grounder=None, segmenter=None, tracker=None,
+                 encoder=None, language=None, env_name=None, scene=None, stage_options=(), source=None, robot=(),
+                 device=None, seed=None, **_: Any) -> dict[str, Any]:
+    """Defaults (or `base`) -> TOML file -> flags -> --set overrides, checked (`check`); a click.UsageError names
+    what is wrong."""
+    from visaflow_cli.options import split_options
+
+    try:
+        config = resolve(config_file, (), base=base)
+        flow = config["flow"]
+        for key, value in (("grounder", grounder), ("segmenter", segmenter), ("tracker", tracker), ("encoder", encoder)):
+            if value is not None:
+                flow[key] = value
+        if language is not None:
+            config["language"]["name"] = language
+        for key, value in (("env", env_name), ("scene", scene)):
+            if value is not None:
+                config["eval"][key] = value
+        for stage, options in split_options(stage_options).items():
+            section = ["language", "options"] if stage == "language" else ["flow", f"{stage}_options"]
+            for key, value in options.items():
+                set_path(config, [*section, key], value)
+        if source is not None:
+            config["data"]["source"] = source
+        if robot:
+            config["data"]["robot"] = list(robot)
+        if device is not None:
+            config["device"] = device
+        if seed is not None:
+            config["seed"] = seed
+        for text in overrides:
+            set_path(config, *parse_override(text))
+        check(config, base if base is not None else DEFAULTS)
+    except ConfigError as exc:
+        raise click.UsageError(str(exc)) from exc
     return config
 
 

@@ -79,7 +79,7 @@ def check_flow_flags(model: dict[str, Any], source: Path, variant: str | None, l
 
 def _config_for_spec(spec: dict[str, Any], language: dict[str, Any]) -> dict[str, Any]:
     """A run config whose `flow_spec(config, "full")` is `spec` (so `validate` builds exactly its plugins)."""
-    from visaflow_cli.commands.run import build_config
+    from visaflow_cli.config import build_config
 
     config = build_config(None)
     config["flow"].update({k: spec[k] for k in (*FLOW_FLAGS, *(f"{k}_options" for k in FLOW_FLAGS),
@@ -97,8 +97,8 @@ def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str
     (defaults where not given), with a warning. The plugins are then built once, so unknown plugins or
     missing weights fail before any rollout.
     """
-    from visaflow_cli.commands.run import build_config
     from visaflow_cli.compose import AgentFactory, SetupError, flow_spec, validate
+    from visaflow_cli.config import build_config
 
     if env_name == "franka":
         raise click.UsageError("--policy visaflow is evaluated on playtable or calvin (CALVIN's protocol)")

@@ -16,6 +16,8 @@ from typing import Any
 
 import click
 
+from visaflow_cli.config import build_config
+
 COMMON_HELP = "Plugins by name (`visaflow plugins list`); options per stage with -o STAGE.KEY=VALUE."
 
 
@@ -49,44 +51,6 @@ def common_options(fn):
     for option in reversed(options):
         fn = option(fn)
     return fn
-
-
-def build_config(base: dict[str, Any] | None, *, config_file=None, overrides=(), grounder=None, segmenter=None, tracker=None,
-                 encoder=None, language=None, env_name=None, scene=None, stage_options=(), source=None, robot=(),
-                 device=None, seed=None, **_: Any) -> dict[str, Any]:
-    """Defaults (or `base`) -> TOML file -> flags -> --set overrides."""
-    from visaflow_cli.config import DEFAULTS, ConfigError, check, parse_override, resolve, set_path
-    from visaflow_cli.options import split_options
-
-    try:
-        config = resolve(config_file, (), base=base)
-        flow = config["flow"]
-        for key, value in (("grounder", grounder), ("segmenter", segmenter), ("tracker", tracker), ("encoder", encoder)):
-            if value is not None:
-                flow[key] = value
-        if language is not None:
-            config["language"]["name"] = language
-        for key, value in (("env", env_name), ("scene", scene)):
-            if value is not None:
-                config["eval"][key] = value
-        for stage, options in split_options(stage_options).items():
-            section = ["language", "options"] if stage == "language" else ["flow", f"{stage}_options"]
-            for key, value in options.items():
-                set_path(config, [*section, key], value)
-        if source is not None:
-            config["data"]["source"] = source
-        if robot:
-            config["data"]["robot"] = list(robot)
-        if device is not None:
-            config["device"] = device
-        if seed is not None:
-            config["seed"] = seed
-        for text in overrides:
-            set_path(config, *parse_override(text))
-        check(config, base if base is not None else DEFAULTS)
-    except ConfigError as exc:
-        raise click.UsageError(str(exc)) from exc
-    return config
 
 
 def _setup(fn):
