@@ -78,3 +78,15 @@ def test_resolve_weights_local_and_missing(tmp_path, monkeypatch):
         resolve_weights("facebook/vit-mae-base", what="MAE encoder")
     with pytest.raises(WeightsNotFoundError, match="neither an existing local path"):
         resolve_weights("./no/such/dir", what="MAE encoder")
+
+
+def test_euler_matrix_round_trip_in_pybullets_convention():
+    p = pytest.importorskip("pybullet")
+    from visaflow_core.rotations import euler_to_matrix, matrix_to_euler
+
+    euler = np.random.default_rng(0).uniform([-3, -1.5, -3], [3, 1.5, 3], size=(50, 3))
+    mats = euler_to_matrix(euler)
+    assert mats.shape == (50, 3, 3) and np.allclose(matrix_to_euler(mats), euler)
+    assert np.allclose(matrix_to_euler(mats.reshape(50, 9)), euler)  # MuJoCo's flat xmat
+    reference = np.array(p.getMatrixFromQuaternion(p.getQuaternionFromEuler(euler[0].tolist()))).reshape(3, 3)
+    assert np.allclose(mats[0], reference)

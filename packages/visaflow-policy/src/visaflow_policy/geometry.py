@@ -7,29 +7,12 @@ Scaling: position x 50, rotation x 20, clipped to (-1, 1); gripper +1 open / -1 
 from __future__ import annotations
 
 import numpy as np
+from visaflow_core.rotations import euler_to_matrix, matrix_to_euler
+
+__all__ = ["POS_SCALE", "ROT_SCALE", "ee_to_world_action", "euler_to_matrix", "matrix_to_euler", "world_to_ee_actions"]
 
 POS_SCALE = 50.0
 ROT_SCALE = 20.0
-
-
-def euler_to_matrix(euler: np.ndarray) -> np.ndarray:
-    """euler (..., 3) xyz extrinsic -> rotation matrices (..., 3, 3)."""
-    a, b, c = (np.asarray(euler, dtype=np.float64)[..., i] for i in range(3))
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    return np.stack([
-        np.stack([cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa], -1),
-        np.stack([sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa], -1),
-        np.stack([-sb, cb * sa, cb * ca], -1),
-    ], -2)
-
-
-def matrix_to_euler(matrix: np.ndarray) -> np.ndarray:
-    """rotation matrices (..., 3, 3) -> euler (..., 3) xyz extrinsic."""
-    m = np.asarray(matrix, dtype=np.float64)
-    pitch = np.arcsin(np.clip(-m[..., 2, 0], -1.0, 1.0))
-    roll = np.arctan2(m[..., 2, 1], m[..., 2, 2])
-    yaw = np.arctan2(m[..., 1, 0], m[..., 0, 0])
-    return np.stack([roll, pitch, yaw], -1)
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:

@@ -17,9 +17,10 @@ from __future__ import annotations
 from typing import Any, ClassVar, Self
 
 import numpy as np
+from visaflow_core.rotations import euler_to_matrix, matrix_to_euler
 
 from visaflow_envs.franka import scene, tasks
-from visaflow_envs.franka.kinematics import PandaIK, euler_to_mat, mat_to_euler
+from visaflow_envs.franka.kinematics import PandaIK
 from visaflow_envs.rendering import mujoco_backend
 
 # choose the GL backend when this module is imported, before anyone imports mujoco; with no working
@@ -147,7 +148,7 @@ class FrankaEnv:
 
     def _set_free(self, qadr: int, vadr: int, pos: np.ndarray, euler: np.ndarray) -> None:
         quat = np.zeros(4)
-        self._mj.mju_mat2Quat(quat, euler_to_mat(euler).reshape(-1))
+        self._mj.mju_mat2Quat(quat, euler_to_matrix(euler).reshape(-1))
         self.data.qpos[qadr : qadr + 3] = pos
         self.data.qpos[qadr + 3 : qadr + 7] = quat
         self.data.qvel[vadr : vadr + 6] = 0.0
@@ -155,7 +156,7 @@ class FrankaEnv:
     def _free_pose(self, qadr: int) -> tuple[np.ndarray, np.ndarray]:
         mat = np.zeros(9)
         self._mj.mju_quat2Mat(mat, self.data.qpos[qadr + 3 : qadr + 7])
-        return self.data.qpos[qadr : qadr + 3].copy(), mat_to_euler(mat)
+        return self.data.qpos[qadr : qadr + 3].copy(), matrix_to_euler(mat)
 
     # ------------------------------------------------------------------ API
     def reset(
@@ -245,8 +246,8 @@ class FrankaEnv:
         action = np.clip(action, -1.0, 1.0)
         # CALVIN's relative control: the new TCP goal is the measured pose plus the scaled delta
         pos = np.clip(self.data.site_xpos[self._tcp] + action[:3] * MAX_REL_POS, *WORKSPACE)
-        euler = mat_to_euler(self.data.site_xmat[self._tcp]) + action[3:6] * MAX_REL_ORN
-        self._q_cmd = self.ik.solve(self.data.qpos[:7], pos, euler_to_mat(euler))
+        euler = matrix_to_euler(self.data.site_xmat[self._tcp]) + action[3:6] * MAX_REL_ORN
+        self._q_cmd = self.ik.solve(self.data.qpos[:7], pos, euler_to_matrix(euler))
         self._gripper_action = 1.0 if action[6] >= 0 else -1.0
         self.data.ctrl[:7] = self._q_cmd
         self.data.ctrl[7:9] = GRIPPER_OPEN if self._gripper_action > 0 else 0.0
@@ -264,7 +265,7 @@ class FrankaEnv:
         return np.concatenate(
             [
                 self.data.site_xpos[self._tcp],
-                mat_to_euler(self.data.site_xmat[self._tcp]),
+                matrix_to_euler(self.data.site_xmat[self._tcp]),
                 [self.data.qpos[7] + self.data.qpos[8]],
                 self.data.qpos[:7],
                 [self._gripper_action],

@@ -11,9 +11,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from visaflow_core.rotations import euler_to_matrix
 
 from visaflow_envs.franka.env import MAX_REL_ORN, MAX_REL_POS, SCENE_OBS_LAYOUT
-from visaflow_envs.franka.kinematics import euler_to_mat
 from visaflow_envs.franka.scene import CONTAINER_HALF, CONTAINER_THICK, EGGPLANT_RADIUS
 from visaflow_envs.franka.tasks import task_of_instruction
 
@@ -149,7 +149,7 @@ class FrankaExpert:
         L = SCENE_OBS_LAYOUT
         tcp, width = robot[:3], robot[6]
         e = scene[L["eggplant_pos"]]
-        axis = euler_to_mat(scene[L["eggplant_euler"]])[:, 0]
+        axis = euler_to_matrix(scene[L["eggplant_euler"]])[:, 0]
         grasp_yaw = _half_turn(float(np.arctan2(axis[1], axis[0])), robot[5])
         c, yaw_c = scene[L["container_pos"]], scene[L["container_euler"]][2]
         place_yaw = _half_turn(yaw_c, robot[5])

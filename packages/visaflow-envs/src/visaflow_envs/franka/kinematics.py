@@ -1,28 +1,8 @@
-"""Rotations (pybullet/CALVIN euler convention) and damped least-squares IK for the Panda's TCP site."""
+"""Damped least-squares IK for the Panda's TCP site and the rotation error it minimises (euler <-> matrix: visaflow_core.rotations)."""
 
 from __future__ import annotations
 
 import numpy as np
-
-
-def euler_to_mat(euler: np.ndarray) -> np.ndarray:
-    """(roll, pitch, yaw) -> rotation (3, 3), R = Rz(yaw) Ry(pitch) Rx(roll) (pybullet's convention)."""
-    r, p, y = (float(v) for v in euler)
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def mat_to_euler(mat: np.ndarray) -> np.ndarray:
-    """rotation (3, 3) -> (roll, pitch, yaw) in radians, the inverse of :func:`euler_to_mat`."""
-    m = np.asarray(mat, float).reshape(3, 3)
-    pitch = np.arcsin(np.clip(-m[2, 0], -1.0, 1.0))
-    return np.array([np.arctan2(m[2, 1], m[2, 2]), pitch, np.arctan2(m[1, 0], m[0, 0])])
 
 
 def rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:

@@ -19,8 +19,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from visaflow_core.rotations import euler_to_matrix
 
-from visaflow_envs.franka.kinematics import euler_to_mat
 from visaflow_envs.franka.scene import CONTAINER_HALF, CONTAINER_THICK, CONTAINER_WALL, EGGPLANT_RADIUS
 
 TASKS = ("move_container", "pick_eggplant")
@@ -67,7 +67,7 @@ def container_in_target(info: dict[str, Any]) -> bool:
 
 def eggplant_in_container(info: dict[str, Any]) -> bool:
     """Eggplant centre inside the container's inner walls, below its rim, and not held by the gripper."""
-    rot = euler_to_mat(info["container_euler"])
+    rot = euler_to_matrix(info["container_euler"])
     local = rot.T @ (info["eggplant_pos"] - info["container_pos"])
     hx, hy = CONTAINER_HALF
     inside = (

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from visaflow_core.datasets.sthv2 import debracket
 
 from visaflow_envs.videos import scene
 from visaflow_envs.videos.actions import PLANNERS, TEMPLATES, Plan
@@ -455,7 +456,7 @@ def generate_videos(out: str | os.PathLike, n: int, seed: int = 0, val_fraction:
               "validation": [entries[i] for i in range(n) if i in val]}
     for split, items in splits.items():
         (out / f"{split}.json").write_text(json.dumps(items, indent=1))
-    labels = {t.replace("[", "").replace("]", ""): str(i) for i, t in enumerate(TEMPLATES)}
+    labels = {debracket(t): str(i) for i, t in enumerate(TEMPLATES)}  # the key SthV2Dataset looks labels up by
     (out / "labels.json").write_text(json.dumps(labels, indent=1))
 
     elapsed = time.perf_counter() - start
