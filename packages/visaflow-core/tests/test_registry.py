@@ -125,9 +125,10 @@ def test_duplicate_name_keeps_first_and_warns(fixture_plugin):
 def test_every_hookspec_is_documented_in_readme():
     readme = (Path(__file__).parents[1] / "README.md").read_text()
     specs = [name for name in dir(hookspecs) if name.startswith("register_")]
-    assert sorted(specs) == sorted(hookspecs.KIND_HOOKS.values())
+    assert sorted(specs) == sorted([*hookspecs.KIND_HOOKS.values(), "register_commands"])  # commands: no registry kind
     for name in specs:
-        assert re.search(rf"`{name}\(register\)`", readme), f"{name} is not documented in visaflow-core/README.md"
+        argument = "cli" if name == "register_commands" else "register"
+        assert re.search(rf"`{name}\({argument}\)`", readme), f"{name} is not documented in visaflow-core/README.md"
         assert getattr(hookspecs, name).__doc__, f"{name} has no docstring"
 
 
