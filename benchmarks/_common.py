@@ -85,8 +85,8 @@ def playtable_clip(num_frames: int = 32, seed: int = 0) -> dict[str, Any]:
     key = (num_frames, seed)
     if key in _clips:
         return _clips[key]
-    from visaflow_envs.experts import ExpertPolicy
     from visaflow_envs.playtable import PlaytableEnv
+    from visaflow_envs.playtable.expert import ExpertPolicy
 
     env = PlaytableEnv(scene="D", seed=seed)
     try:

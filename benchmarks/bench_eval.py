@@ -24,7 +24,7 @@ def _env(render: bool):
 
 
 def _expert(env, seed: int):
-    from visaflow_envs.experts import ExpertPolicy
+    from visaflow_envs.playtable.expert import ExpertPolicy
 
     return ExpertPolicy(env=env, seed=seed)
 

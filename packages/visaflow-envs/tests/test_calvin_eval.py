@@ -7,8 +7,8 @@ import json
 import pytest
 from visaflow_core.video import video_info
 from visaflow_envs.calvin.evaluate import evaluate_multistep, protocol_for
-from visaflow_envs.experts import ExpertPolicy
 from visaflow_envs.playtable import PlaytableEnv
+from visaflow_envs.playtable.expert import ExpertPolicy
 
 STATE = {"led": 0, "lightbulb": 0, "slider": "right", "drawer": "closed", "red_block": "table",
          "blue_block": "slider_left", "pink_block": "table", "grasped": 0}

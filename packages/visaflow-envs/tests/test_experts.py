@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from visaflow_core import registry
-from visaflow_envs.experts import ExpertPolicy
 from visaflow_envs.playtable import PlaytableEnv
 from visaflow_envs.playtable.check import expert_check, initial_scene_obs, run_task
+from visaflow_envs.playtable.expert import ExpertPolicy
 from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION
 from visaflow_envs.playtable.tasks import TASK_NAMES, get_task_info_for_set
 

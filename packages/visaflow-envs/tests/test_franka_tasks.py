@@ -143,3 +143,11 @@ def test_evaluation_writes_json_and_chart(tmp_path):
     )
     assert json.loads((tmp_path / "franka_results.json").read_text()) == results
     assert (tmp_path / "franka_results.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_expert_plugin_asks_the_env_for_its_expert(env):
+    from visaflow_core import registry
+    from visaflow_envs.playtable.expert import ExpertPolicy
+
+    assert isinstance(registry.create("policy", "expert", env=env), FrankaExpert)
+    assert isinstance(registry.create("policy", "expert"), ExpertPolicy)  # no env: the playtable's

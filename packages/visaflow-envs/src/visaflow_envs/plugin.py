@@ -27,12 +27,14 @@ def _calvin(**options):
 
 
 def _expert(**options):
-    """The scripted expert of whichever env is passed as `env` (playtable by default)."""
-    if type(options.get("env")).__name__ == "FrankaEnv":
-        return _franka_expert(**options)
-    from visaflow_envs.experts import ExpertPolicy
+    """The scripted expert of the env passed as `env`: its `scripted_expert(**options)` (the playtable's
+    expert for an env without one, e.g. CALVIN's own, whose tasks it shares, or with no env)."""
+    factory = getattr(options.get("env"), "scripted_expert", None)
+    if factory is None:
+        from visaflow_envs.playtable.expert import ExpertPolicy
 
-    return ExpertPolicy(**options)
+        factory = ExpertPolicy
+    return factory(**options)
 
 
 def _franka_expert(**options):

@@ -67,13 +67,9 @@ class PlaytableProtocol:
 
 
 def protocol_for(env):
-    """The protocol adapter of an env: its own `multistep_protocol()` (e.g. CalvinEnv) or the playtable's."""
+    """The protocol adapter an env gives with its `multistep_protocol()` (PlaytableEnv, CalvinEnv, a plugin's env)."""
     if hasattr(env, "multistep_protocol"):
         return env.multistep_protocol()
-    from visaflow_envs.playtable.env import PlaytableEnv
-
-    if isinstance(env, PlaytableEnv):
-        return PlaytableProtocol(env)
     raise TypeError(
         f"{type(env).__name__} cannot run CALVIN's multistep protocol: give it a multistep_protocol() method "
         "returning an object with reset(state, seed), info(), success(start_info, info, task), instruction(task) "

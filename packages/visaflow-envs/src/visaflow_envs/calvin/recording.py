@@ -132,7 +132,7 @@ def record_episode(env, task: str, seed: int, noise: float, start_noise_cm: floa
     demonstrations start from varied robot poses as chained CALVIN subtasks do.
     """
     from visaflow_envs.calvin.evaluate import protocol_for
-    from visaflow_envs.experts import ExpertPolicy
+    from visaflow_envs.playtable.expert import ExpertPolicy
 
     rng = np.random.default_rng(seed)
     state, prefix = _start_state(task, rng)

@@ -50,8 +50,8 @@ def _stream(seed: int, *keys: int) -> int:
 def _prepare(env, proto, task: str, ep_seed: int) -> tuple[dict, list[str], dict]:
     """Reset to a drawn start state of `task` and run its preparatory tasks -> (obs, prep tasks, symbolic state)."""
     from visaflow_envs.calvin.recording import _start_state
-    from visaflow_envs.experts import ExpertPolicy
     from visaflow_envs.playtable.env import PlaytableEnv
+    from visaflow_envs.playtable.expert import ExpertPolicy
 
     for attempt in range(PREP_ATTEMPTS):
         layout = _stream(ep_seed, _LAYOUT, attempt)

@@ -77,6 +77,13 @@ class FrankaEnv:
 
     entity_names: ClassVar[dict[int, str]] = dict(ENTITY_NAMES)
 
+    @staticmethod
+    def scripted_expert(**options):
+        """This env's scripted expert (the `expert` policy plugin asks the env it is given for it)."""
+        from visaflow_envs.franka.expert import FrankaExpert
+
+        return FrankaExpert(**options)
+
     def __init__(
         self,
         render: bool = True,

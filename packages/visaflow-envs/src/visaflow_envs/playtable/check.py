@@ -94,7 +94,7 @@ def expert_check(scene: str = "D", episodes: int = 10, seed: int = 0, progress: 
     """{task: success rate} of the expert over `episodes` seeded initial states per task (render=False)."""
     from tqdm import tqdm
 
-    from visaflow_envs.experts import ExpertPolicy
+    from visaflow_envs.playtable.expert import ExpertPolicy
 
     from .env import PlaytableEnv
 

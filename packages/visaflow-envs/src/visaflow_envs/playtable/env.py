@@ -394,6 +394,19 @@ class PlaytableEnv:
                 out[m] = lut[np.clip(link1[m], 0, len(lut) - 1)]
         return out
 
+    def multistep_protocol(self):
+        """CALVIN's multistep protocol on this env (symbolic reset, task oracle, validation instructions)."""
+        from visaflow_envs.calvin.evaluate import PlaytableProtocol
+
+        return PlaytableProtocol(self)
+
+    @staticmethod
+    def scripted_expert(**options):
+        """This env's scripted expert (the `expert` policy plugin asks the env it is given for it)."""
+        from visaflow_envs.playtable.expert import ExpertPolicy
+
+        return ExpertPolicy(**options)
+
     def close(self) -> None:
         """Disconnect pybullet and delete the generated assets."""
         if getattr(self, "_cid", None) is not None:
