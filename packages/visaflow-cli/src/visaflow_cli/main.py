@@ -3,7 +3,7 @@
 Each module exposes `COMMANDS: list[click.Command]`; modules import heavy libraries inside their
 command functions so that `visaflow --help` stays fast.
 
-One error path: an expected failure (EXPECTED_ERRORS: an unknown plugin, a bad configuration, missing data
+One error path: an expected failure (`expected_errors()`: an unknown plugin, a bad configuration, missing data
 or weights, a run folder started with other inputs, ...) exits 1 with its message, no traceback, unless
 `visaflow --debug` or VISAFLOW_DEBUG=1 asks for one. Anything else is a bug and keeps its traceback.
 """
@@ -42,7 +42,7 @@ def _debug(ctx: click.Context) -> bool:
 
 
 class VisaflowGroup(click.Group):
-    """A click group that turns EXPECTED_ERRORS into one-paragraph errors (exit 1)."""
+    """A click group that turns `expected_errors()` into one-paragraph errors (exit 1)."""
 
     def invoke(self, ctx: click.Context):
         try:

@@ -17,9 +17,20 @@ FLOW_STAGES = ("grounder", "segmenter", "tracker", "encoder")
 STAGES = (*FLOW_STAGES, "language")
 
 
-def option_flag(help_text: str):
-    """The `-o/--option [STAGE.]KEY=VALUE` click option (into the `plugin_options` parameter)."""
-    return click.option("-o", "--option", "plugin_options", multiple=True, metavar="[STAGE.]KEY=VALUE", help=help_text)
+def option_flag(help_text: str, dest: str = "plugin_options", metavar: str = "[STAGE.]KEY=VALUE"):
+    """The `-o/--option [STAGE.]KEY=VALUE` click option, into the parameter `dest`."""
+    return click.option("-o", "--option", dest, multiple=True, metavar=metavar, help=help_text)
+
+
+def _stage_in(path: list[str], stages: tuple[str, ...]) -> str | None:
+    return path[0] if len(path) > 1 and path[0] in stages else None
+
+
+def stage_of(text: str, stages: tuple[str, ...] = STAGES) -> str | None:
+    """The STAGE an `-o STAGE.KEY=VALUE` text names (one of `stages`), else None (a bare KEY=VALUE)."""
+    from visaflow_cli.config import parse_override
+
+    return _stage_in(parse_override(text)[0], stages)
 
 
 def split_options(texts: tuple[str, ...] | list[str], stages: tuple[str, ...] = STAGES,
@@ -36,8 +47,8 @@ def split_options(texts: tuple[str, ...] | list[str], stages: tuple[str, ...] = 
             path, value = parse_override(text)
         except ConfigError as exc:
             raise click.BadParameter(str(exc), param_hint="-o") from exc
-        if len(path) > 1 and path[0] in known:
-            stage, path = path[0], path[1:]
+        if (stage := _stage_in(path, known)) is not None:
+            path = path[1:]
         elif default is not None:
             stage = default
         else:

@@ -10,7 +10,7 @@ from typing import Any
 
 import click
 
-from visaflow_cli.options import STAGES, option_flag, split_options
+from visaflow_cli.options import STAGES, option_flag, split_options, stage_of
 
 
 def registry_policy_factory(name: str, options: dict[str, Any]) -> Callable[[Any, int], Any]:
@@ -240,8 +240,7 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
             raise click.UsageError("--tasks runs in process: drop --workers")
         tasks = parse_tasks(task_list)
     options = split_options(plugin_options, (*STAGES, "policy"), default="policy")["policy"]  # checks every -o
-    flow_options = tuple(t for t in plugin_options if t.split("=", 1)[0].split(".", 1)[0].strip() in STAGES
-                         and "." in t.split("=", 1)[0])
+    flow_options = tuple(t for t in plugin_options if stage_of(t) is not None)
     if flow_options and policy_name != "visaflow":
         raise click.UsageError(f"{', '.join(flow_options)}: flow-plugin options apply to --policy visaflow only")
     if policy_name == "visaflow":

@@ -17,6 +17,7 @@ from typing import Any
 import click
 
 from visaflow_cli.config import build_config
+from visaflow_cli.options import option_flag
 
 COMMON_HELP = "Plugins by name (`visaflow plugins list`); options per stage with -o STAGE.KEY=VALUE."
 
@@ -32,9 +33,9 @@ def common_options(fn):
         click.option("--language", default=None, help="Language encoder plugin [minilm]."),
         click.option("--env", "env_name", default=None, help="Evaluation env [playtable]."),
         click.option("--scene", default=None, help="Evaluation scene [D]."),
-        click.option("-o", "--option", "stage_options", multiple=True, metavar="STAGE.KEY=VALUE",
-                     help="A plugin option, e.g. -o grounder.checkpoint=W/groundingdino_swint_ogc.pth "
-                          "-o tracker.weights=facebook/cotracker3 -o encoder.weights=facebook/vit-mae-base."),
+        option_flag("A plugin option, e.g. -o grounder.checkpoint=W/groundingdino_swint_ogc.pth "
+                    "-o tracker.weights=facebook/cotracker3 -o encoder.weights=facebook/vit-mae-base.",
+                    dest="stage_options", metavar="STAGE.KEY=VALUE"),
         click.option("--source", default=None, help="Human videos in Something-Something-V2 layout [data.source]."),
         click.option("--robot", multiple=True, help="Robot demos in CALVIN layout (repeatable) [data.robot]."),
         click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -51,19 +52,6 @@ def common_options(fn):
     for option in reversed(options):
         fn = option(fn)
     return fn
-
-
-def _setup(fn):
-    """Turn SetupError / ConfigError into a clean CLI error."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        from visaflow_cli.compose import SetupError
-
-        try:
-            return fn(*args, **kwargs)
-        except SetupError as exc:
-            raise click.ClickException(str(exc)) from exc
-    return wrapper
 
 
 def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: Sequence[str] = ()) -> None:
@@ -127,7 +115,6 @@ def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=N
 @common_options
 @click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default="full",
               show_default=True, help="Flow variant of the features (ablation switches).")
-@_setup
 def pretrain_cmd(variant: str, **kwargs) -> None:
     """Stage 1 (Eq. 3): extract ViSA-Flow features of the human videos and pre-train g_psi on them."""
     from visaflow_cli.compose import Experiment, validate
@@ -148,7 +135,6 @@ def pretrain_cmd(variant: str, **kwargs) -> None:
 @click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default="full",
               show_default=True, help="Flow variant of the features (use the stage-1 model's).")
 @click.option("--evaluate/--no-evaluate", default=False, show_default=True, help="Run CALVIN's protocol afterwards.")
-@_setup
 def finetune_cmd(init: Path | None, variant: str, evaluate: bool, **kwargs) -> None:
     """Stage 2 (Eq. 4): extract the robot demos' features and fine-tune g_psi (optionally evaluate it)."""
     from visaflow_cli.compose import Experiment, validate
@@ -170,7 +156,6 @@ def finetune_cmd(init: Path | None, variant: str, evaluate: bool, **kwargs) -> N
 
 @click.command("run")
 @common_options
-@_setup
 def run_cmd(**kwargs) -> None:
     """extract -> stage 1 -> stage 2 -> evaluate, in one resumable run folder.
 
@@ -187,7 +172,6 @@ def run_cmd(**kwargs) -> None:
 
 @click.command("ablate")
 @common_options
-@_setup
 def ablate_cmd(**kwargs) -> None:
     """Table II: full, w/o pre, w/o Seg, w/o Trace, w/o Hand (w/o pre reuses the full features)."""
     from visaflow_cli.compose import ARMS, EXPERIMENTS
@@ -199,7 +183,6 @@ def ablate_cmd(**kwargs) -> None:
 @common_options
 @click.option("--fractions", default="5,10,50", show_default=True,
               help="Percentages of CALVIN ABC (first-K-per-task rule: 5% -> 26, 10% -> 52, 50% -> 262 per task).")
-@_setup
 def scale_cmd(fractions: str, **kwargs) -> None:
     """Table III: the full method with 5 / 10 / 50% of the robot demos (one extraction, one stage 1)."""
     from visaflow_cli.compose import scale_arms
@@ -225,7 +208,6 @@ def _record_scene(args: tuple) -> dict:
 @click.command("demo")
 @click.option("--quick", is_flag=True, help="Toy size (< 5 minutes on 2 cores): 2 tasks, 2 sequences, EP_LEN 12.")
 @common_options
-@_setup
 def demo_cmd(quick: bool, **kwargs) -> None:
     """The whole method on CPU with nothing to download: hand videos, playtable demos of scenes A, B, C, a small
     MAE pre-trained here, sim grounding + LK tracking, stage 1, stage 2, and CALVIN's protocol on scene D for
