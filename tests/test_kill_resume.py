@@ -65,7 +65,7 @@ def _assert_same_arrays(a: Path, b: Path) -> None:
 
 
 def _no_partial_files(folder: Path) -> None:
-    leftovers = [p for p in folder.rglob("*") if p.suffix in (".tmp", ".partial") or p.name.endswith((".tmp", ".partial"))]
+    leftovers = [p for p in folder.rglob("*") if p.name.endswith((".tmp", ".partial"))]
     assert not leftovers, leftovers
 
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 import numpy as np
 from visaflow_core.rotations import euler_to_matrix, matrix_to_euler
 
-__all__ = ["POS_SCALE", "ROT_SCALE", "ee_to_world_action", "euler_to_matrix", "matrix_to_euler", "world_to_ee_actions"]
-
 POS_SCALE = 50.0
 ROT_SCALE = 20.0
 

@@ -185,10 +185,10 @@ class Journal:
 
     def start(self, done: dict[int, dict]) -> None:
         """Rewrite the journal with its header and the `done` results (drops a cut-short line)."""
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text("".join(json.dumps(r, default=_json_default) + "\n"
-                               for r in [{"settings": self.settings}, *done.values()]))
-        os.replace(tmp, self.path)
+        from visaflow_envs.calvin.recording import _atomic_write
+
+        text = "".join(json.dumps(r, default=_json_default) + "\n" for r in [{"settings": self.settings}, *done.values()])
+        _atomic_write(self.path, lambda tmp: tmp.write_text(text))
 
     def append(self, result: dict) -> None:
         with self.path.open("a") as f:
@@ -323,9 +323,9 @@ def evaluate_multistep(
 
 def write_outputs(results: dict, out: Path, label: str) -> None:
     """results.json, results.md (paper table + 95% intervals + per-task rates) and success_rates.png."""
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2, default=_json_default))
-    os.replace(tmp, out / "results.json")
+    from visaflow_envs.calvin.recording import _atomic_write
+
+    _atomic_write(out / "results.json", lambda tmp: tmp.write_text(json.dumps(results, indent=2, default=_json_default)))
     ci = results["ci95"]
     lines = [metrics.markdown_table({label: results}).rstrip("\n"), "",
              f"{results['sequences']} sequences, seed {results['seed']}, EP_LEN {results['ep_len']}.", "",

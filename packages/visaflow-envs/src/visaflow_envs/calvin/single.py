@@ -264,9 +264,9 @@ def plot_per_task(results: dict, path) -> None:
 
 def write_single_outputs(results: dict, out: Path) -> None:
     """results.json, results.md and per_task.png in `out`."""
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2, default=_json_default))
-    os.replace(tmp, out / "results.json")
+    from visaflow_envs.calvin.recording import _atomic_write
+
+    _atomic_write(out / "results.json", lambda tmp: tmp.write_text(json.dumps(results, indent=2, default=_json_default)))
     n = results["overall"]["episodes"] // max(1, len(results["per_task"]))
     note = (f"{results['label']}: {n} episode(s) per task, seed {results['seed']}, EP_LEN {results['ep_len']}, "
             f"start noise {results['start_noise_cm']:g} cm, action noise {results['action_noise']:g}. "
