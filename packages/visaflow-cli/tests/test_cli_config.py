@@ -207,6 +207,7 @@ def test_one_spelling_for_plugin_options_on_every_command():
     got = split_options(("tracker.win_size=15", "run_dir=runs/x", "encoder.a.b=true", "policy.k=[1, 2]"),
                         ("tracker", "encoder", "policy"), default="policy")
     assert got == {"tracker": {"win_size": 15}, "encoder": {"a": {"b": True}}, "policy": {"run_dir": "runs/x", "k": [1, 2]}}
+    assert split_options(("grounder.box-threshold=0.3",), ("grounder",)) == {"grounder": {"box_threshold": 0.3}}
     with pytest.raises(click.BadParameter, match="STAGE.KEY=VALUE with STAGE one of grounder, segmenter"):
         split_options(("win_size=3",), ("grounder", "segmenter"))
     for command in (["ground"], ["track"], ["extract"], ["eval"], ["encode", "probe"], ["run"], ["finetune"], ["demo"]):

@@ -37,7 +37,7 @@ def split_options(texts: tuple[str, ...] | list[str], stages: tuple[str, ...] = 
                   default: str | None = None) -> dict[str, dict[str, Any]]:
     """("tracker.win_size=15", "run_dir=x", ...) -> {stage: {key: value}} with every stage of `stages` (and
     `default`) present; a bare KEY goes to `default` (a click.BadParameter naming the stages when None);
-    STAGE.A.B=V nests ({"A": {"B": V}})."""
+    STAGE.A.B=V nests ({"A": {"B": V}}); hyphens in the option's name become underscores."""
     from visaflow_cli.config import ConfigError, parse_override, set_path
 
     known = tuple(dict.fromkeys((*stages, *([default] if default else []))))
@@ -54,6 +54,7 @@ def split_options(texts: tuple[str, ...] | list[str], stages: tuple[str, ...] = 
         else:
             raise click.BadParameter(f"{text!r}: expected STAGE.KEY=VALUE with STAGE one of {', '.join(known)}",
                                      param_hint="-o")
+        path = [path[0].replace("-", "_"), *path[1:]]  # the option is a keyword argument: box-threshold = box_threshold
         try:
             set_path(out[stage], path, value)
         except ConfigError as exc:
