@@ -1,0 +1,64 @@
+"""Hub-style persistence (huggingface_hub's ModelHubMixin): save_pretrained writes config, weights and a model
+card; from_pretrained takes a local folder or a hub id, resolved offline here from a pre-filled hub cache."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+from visaflow_policy import VisaFlowConfig, VisaFlowPolicy
+
+CFG = {"z_tokens": 5, "z_dim": 8, "lang_dim": 8, "hidden": 32, "heads": 2, "layers": 1, "cvae_dim": 16,
+       "cvae_heads": 2, "resampler_dim_head": 16}
+
+
+def _inputs(cfg: VisaFlowConfig) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(3)
+    return {"z": torch.randn(2, cfg.history, cfg.z_tokens, cfg.z_dim, generator=g),
+            "lang": torch.randn(2, cfg.lang_dim, generator=g),
+            "state": torch.randn(2, cfg.history, cfg.state_dim, generator=g),
+            "valid": torch.ones(2, cfg.history, dtype=torch.bool)}
+
+
+def _same_actions(a: VisaFlowPolicy, b: VisaFlowPolicy) -> bool:
+    x = _inputs(a.config)
+    with torch.no_grad():
+        out_a, out_b = a.eval()(**x), b.eval()(**x)
+    return all(torch.equal(out_a[k], out_b[k]) for k in ("arm", "gripper_logit", "obs", "progress"))
+
+
+@pytest.fixture
+def model() -> VisaFlowPolicy:
+    torch.manual_seed(0)
+    return VisaFlowPolicy(VisaFlowConfig.preset("tiny", **CFG))
+
+
+def test_save_pretrained_writes_a_model_card_with_the_config_and_the_runs_results(model, tmp_path):
+    folder = model.save_pretrained(tmp_path / "m", model_card_kwargs={"results": {"avg_len": 2.5},
+                                                                     "train_config": {"steps": 7}})
+    assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.json", "model.safetensors"]
+    card = (folder / "README.md").read_text()
+    assert "library_name: visaflow" in card and "robotics" in card
+    assert '"avg_len": 2.5' in card and '"steps": 7' in card and f'"hidden": {model.config.hidden}' in card
+    assert _same_actions(model, VisaFlowPolicy.from_pretrained(folder))
+
+
+def test_a_hub_id_loads_offline_from_the_hub_cache(model, tmp_path, monkeypatch):
+    """The layout huggingface_hub's cache uses: models--ORG--NAME/{refs/main, snapshots/REV/...}."""
+    saved = model.save_pretrained(tmp_path / "m")
+    repo = tmp_path / "hub" / "models--visaflow--tiny"
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text("0" * 40)
+    shutil.copytree(saved, repo / "snapshots" / ("0" * 40))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    loaded = VisaFlowPolicy.from_pretrained("visaflow/tiny", cache_dir=str(tmp_path / "hub"), local_files_only=True)
+    assert _same_actions(model, loaded)
+
+
+def test_missing_folders_and_unreachable_hub_ids_say_what_is_missing(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError, match="neither a folder written by save_pretrained nor a hub id"):
+        VisaFlowPolicy.from_pretrained(tmp_path / "absent")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(FileNotFoundError, match="could not fetch the policy 'visaflow/absent'.*local folder"):
+        VisaFlowPolicy.from_pretrained("visaflow/absent", cache_dir=str(tmp_path / "hub"), local_files_only=True)
