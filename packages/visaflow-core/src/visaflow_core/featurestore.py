@@ -19,7 +19,7 @@ import os
 from collections import OrderedDict
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -148,7 +148,7 @@ class FeatureStoreWriter:
     def close(self) -> None:
         self.flush()
 
-    def __enter__(self) -> FeatureStoreWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

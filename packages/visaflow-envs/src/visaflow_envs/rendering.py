@@ -8,6 +8,7 @@ and the answer is cached for this process and exported to child processes throug
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -35,10 +36,8 @@ def _preload_triton() -> None:
     import importlib.util
 
     if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
-        try:
+        with contextlib.suppress(Exception):  # a broken triton only matters to code that uses it
             import triton  # noqa: F401
-        except Exception:  # a broken triton only matters to code that uses it
-            pass
 
 
 def probe(backend: str, timeout: float = 60.0) -> tuple[bool, str]:
