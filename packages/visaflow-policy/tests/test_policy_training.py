@@ -141,7 +141,7 @@ def test_bf16_autocast_and_checkpoint_rotation(tmp_path, robot_store, tiny_confi
 
 
 def test_a_checkpoint_of_another_config_is_refused_naming_the_difference(tmp_path, robot_store, tiny_config, tiny_language):
-    from visaflow_policy.trainer import CheckpointMismatchError
+    from visaflow_policy.checkpoint import CheckpointMismatchError
 
     kw = {"max_steps": 4, "checkpoint_every": 2, "eval_windows": 8, "stop_after": 2}
     finetune(robot_store, tmp_path / "run", config=tiny_config, language=tiny_language, train=_train("finetune", **kw))

@@ -27,7 +27,8 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     from visaflow_core.registry import PluginError, UnknownPluginError
     from visaflow_core.video import VideoError
     from visaflow_core.weights import WeightsNotFoundError
-    from visaflow_policy.trainer import CheckpointMismatchError, NonFiniteLossError
+    from visaflow_policy.checkpoint import CheckpointMismatchError
+    from visaflow_policy.trainer import NonFiniteLossError
 
     from visaflow_cli.compose import SetupError
     from visaflow_cli.config import ConfigError

@@ -15,6 +15,7 @@ _EXPORTS = {
     "run_training": "visaflow_policy.trainer",
     "TrainConfig": "visaflow_policy.trainer",
     "NonFiniteLossError": "visaflow_policy.trainer",
+    "CheckpointMismatchError": "visaflow_policy.checkpoint",
     "VisaFlowConfig": "visaflow_policy.configuration",
     "VisaFlowPolicy": "visaflow_policy.modeling",
     "VisaFlowAgent": "visaflow_policy.agent",

@@ -1,9 +1,9 @@
 """The trainer behind `pretrain` (stage 1, Eq. 3) and `finetune` (stage 2, Eq. 4).
 
 AdamW, linear warmup + cosine decay, gradient clipping, optional bf16 autocast, seeding, a tqdm bar with
-the loss, metrics as JSON lines, checkpoints in `OUT/checkpoints/STEP/` (model.safetensors + config.json +
-trainer_state.pt: optimizer, scheduler, every rank's RNG, data position) with a `last` link, exact resume,
-a NaN/inf guard, and torch.distributed DDP under torchrun (gloo on CPU, nccl on GPU):
+the loss, metrics as JSON lines, checkpoints with exact resume (`checkpoint.py`, which draws the run
+folder), a NaN/inf guard, and torch.distributed DDP under torchrun (`distributed.py`). `train_step` is one
+optimisation step; `run_training` the loop around it:
 
     torchrun --nproc_per_node 2 -m visaflow_policy.trainer pretrain --store STORE --out RUN --preset tiny
 
@@ -19,7 +19,6 @@ import json
 import math
 import os
 import random
-import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from visaflow_policy.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from visaflow_policy.configuration import VisaFlowConfig
 from visaflow_policy.datasets import (
     WindowDataset,
@@ -39,19 +39,14 @@ from visaflow_policy.datasets import (
     split_holdout,
     z_shape,
 )
+from visaflow_policy.distributed import Dist, all_mean, barrier, setup_distributed
 from visaflow_policy.language import create_language_encoder
 from visaflow_policy.losses import LossWeights, finetune_loss, pretrain_loss
 from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowPolicy
 
-STATE_NAME = "trainer_state.pt"
-
 
 class NonFiniteLossError(FloatingPointError):
     """The training loss became NaN or inf."""
-
-
-class CheckpointMismatchError(ValueError):
-    """The run folder's checkpoint belongs to another model configuration."""
 
 
 @dataclass
@@ -96,75 +91,6 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
-
-
-# ----- distributed helpers ------------------------------------------------------------------------------
-@dataclass
-class _Dist:
-    rank: int = 0
-    world: int = 1
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def _setup_distributed(device: str) -> _Dist:
-    import torch.distributed as dist
-
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    use_cuda = torch.cuda.is_available() if device == "auto" else device.startswith("cuda")
-    if world > 1:
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        if not dist.is_initialized():
-            dist.init_process_group(backend="nccl" if use_cuda else "gloo")
-        if use_cuda:
-            torch.cuda.set_device(local)
-        return _Dist(dist.get_rank(), world, torch.device(f"cuda:{local}" if use_cuda else "cpu"))
-    return _Dist(0, 1, torch.device("cuda" if use_cuda and device == "auto" else (device if device != "auto" else "cpu")))
-
-
-def _all_mean(values: dict[str, float], d: _Dist) -> dict[str, float]:
-    if d.world == 1:
-        return values
-    import torch.distributed as dist
-
-    t = torch.tensor(list(values.values()), dtype=torch.float64, device=d.device)
-    dist.all_reduce(t)
-    return dict(zip(values, (t / d.world).tolist()))
-
-
-def _barrier(d: _Dist) -> None:
-    if d.world > 1:
-        import torch.distributed as dist
-
-        dist.barrier()
-
-
-def _rng_state() -> dict[str, Any]:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _gather(obj: Any, d: _Dist) -> list[Any]:
-    if d.world == 1:
-        return [obj]
-    import torch.distributed as dist
-
-    out: list[Any] = [None] * d.world
-    dist.all_gather_object(out, obj)
-    return out
 
 
 # ----- schedule and data order --------------------------------------------------------------------------
@@ -269,39 +195,30 @@ def evaluate(model: VisaFlowPolicy, dataset: WindowDataset, stage: str, weights:
     return {k: v / len(idx) for k, v in sums.items()}
 
 
-# ----- checkpoints --------------------------------------------------------------------------------------
-def _checkpoint_dir(out_dir: Path, step: int) -> Path:
-    return out_dir / "checkpoints" / f"{step:07d}"
+# ----- one optimisation step ---------------------------------------------------------------------------
+def train_step(net: torch.nn.Module, batch: dict[str, torch.Tensor], stage: str, train: TrainConfig,
+               optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
+               d: Dist) -> tuple[dict[str, float], float]:
+    """One optimisation step on `batch` (already on `d.device`): forward and loss (bf16 autocast with
+    `train.bf16`), the loss terms averaged over ranks, the NaN/inf guard, backward, gradient clipping at
+    `train.grad_clip` (0: off), the optimizer step and the scheduler step.
 
-
-def _save_checkpoint(out_dir: Path, step: int, model: VisaFlowPolicy, optimizer, scheduler, position: dict,
-                     train: TrainConfig, d: _Dist, keep: int) -> Path:
-    rngs = _gather(_rng_state(), d)
-    final = _checkpoint_dir(out_dir, step)
-    if d.main:
-        tmp = final.with_name(f".tmp-{final.name}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        model.save_pretrained(tmp)
-        torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": rngs,
-                    "position": position, "world_size": d.world, "train": train.to_dict()}, tmp / STATE_NAME)
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(tmp, final)
-        link = final.parent / "last"
-        tmp_link = final.parent / ".last.tmp"
-        tmp_link.unlink(missing_ok=True)
-        tmp_link.symlink_to(final.name)
-        os.replace(tmp_link, link)
-        steps = sorted(p for p in final.parent.iterdir() if p.is_dir() and not p.is_symlink() and p.name.isdigit())
-        for old in steps[:-keep] if keep > 0 else []:
-            shutil.rmtree(old)
-    _barrier(d)
-    return final
-
-
-def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
-    """`OUT/checkpoints/last` resolved, or None when the run has no checkpoint yet."""
-    link = Path(out_dir) / "checkpoints" / "last"
-    return link.resolve() if link.exists() else None
+    net: the VisaFlowPolicy or its DDP wrapper. Returns ({term: value averaged over ranks}, gradient norm
+    before clipping, nan with clipping off). A non-finite loss raises NonFiniteLossError naming the terms
+    before any gradient or weight changes (on every rank alike, the terms being averaged).
+    """
+    with torch.autocast(device_type=d.device.type, dtype=torch.bfloat16, enabled=train.bf16):
+        losses = _forward(net, batch, stage, train.loss)
+    values = all_mean({k: float(v.detach()) for k, v in losses.items()}, d)
+    if not math.isfinite(values["loss"]):
+        raise NonFiniteLossError(", ".join(f"{k}={v:.4g}" for k, v in values.items()))
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(net.parameters(), train.grad_clip)) \
+        if train.grad_clip > 0 else float("nan")
+    optimizer.step()
+    scheduler.step()
+    return values, grad_norm
 
 
 # ----- the training run ---------------------------------------------------------------------------------
@@ -372,7 +289,7 @@ def run_training(
     init_dir = Path(init) if init is not None else None
     if init_dir is not None and not (init_dir / WEIGHTS_NAME).is_file():
         raise FileNotFoundError(f"init={init_dir} holds no {WEIGHTS_NAME}; pass a stage-1 run folder or checkpoint")
-    d = _setup_distributed(train.device)
+    d = setup_distributed(train.device)
     started = time.time()
     random.seed(train.seed)
     np.random.seed(train.seed)
@@ -431,26 +348,11 @@ def run_training(
     start_step, resumed_from = 0, None
     last = latest_checkpoint(out_dir) if train.resume else None
     if last is not None:
-        from safetensors.torch import load_file
-
-        saved = VisaFlowConfig.load(last)
-        if saved != cfg:
-            diff = [f"{k}: {v!r} -> {cfg.to_dict()[k]!r}" for k, v in saved.to_dict().items() if cfg.to_dict().get(k) != v]
-            raise CheckpointMismatchError(f"{last} was trained with another model config ({'; '.join(diff[:6])}); "
-                                          "use a new --out folder or resume=False")
-        state = torch.load(last / STATE_NAME, map_location="cpu", weights_only=False)
-        if state["world_size"] != d.world:
-            raise ValueError(f"{last} was written by {state['world_size']} processes, this run has {d.world}; "
-                             f"exact resume needs the same number of processes")
-        model.load_state_dict(load_file(str(last / WEIGHTS_NAME), device=str(d.device)))
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        _set_rng_state(state["rng"][d.rank])
-        start_step, resumed_from = int(state["position"]["step"]), str(last)
+        start_step, resumed_from = load_checkpoint(last, model, optimizer, scheduler, d), str(last)
 
     eval_start = evaluate(model, eval_set, stage, train.loss, d.device, train.eval_windows, action_means=action_means) \
         if d.main and resumed_from is None else None
-    _barrier(d)
+    barrier(d)
 
     net = model
     if d.world > 1:
@@ -470,7 +372,6 @@ def run_training(
     disable = True if not d.main else (None if train.progress_bar is None else not train.progress_bar)
     bar = tqdm(total=total, initial=start_step, desc=f"visaflow {stage}", unit="step", disable=disable,
                dynamic_ncols=True)
-    autocast = torch.autocast(device_type=d.device.type, dtype=torch.bfloat16, enabled=train.bf16)
     metrics_path = out_dir / "metrics.jsonl"
     window: dict[str, float] = {}
     model.train()
@@ -482,22 +383,13 @@ def run_training(
         loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches, num_workers=train.num_workers,
                                              generator=torch.Generator().manual_seed(train.seed + epoch))
         for batch in loader:
-            batch = _to(batch, d.device)
-            with autocast:
-                losses = _forward(net, batch, stage, train.loss)
-            values = _all_mean({k: float(v.detach()) for k, v in losses.items()}, d)
-            if not math.isfinite(values["loss"]):
-                terms = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
+            try:
+                values, grad_norm = train_step(net, _to(batch, d.device), stage, train, optimizer, scheduler, d)
+            except NonFiniteLossError as err:
                 raise NonFiniteLossError(
-                    f"{stage}: non-finite loss at step {step + 1} ({terms}); last good checkpoint: "
+                    f"{stage}: non-finite loss at step {step + 1} ({err}); last good checkpoint: "
                     f"{latest_checkpoint(out_dir) or 'none'}. Lower lr, keep grad_clip on or check the features."
-                )
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), train.grad_clip)) \
-                if train.grad_clip > 0 else float("nan")
-            optimizer.step()
-            scheduler.step()
+                ) from err
             step += 1
             for k, v in values.items():
                 window[k] = window.get(k, 0.0) + v
@@ -515,7 +407,8 @@ def run_training(
             position = {"step": step, "epoch": epoch, "batch_in_epoch": step - epoch * steps_per_epoch}
             stop = train.stop_after is not None and step >= train.stop_after and step < total
             if step % train.checkpoint_every == 0 or step == total or stop:
-                _save_checkpoint(out_dir, step, model, optimizer, scheduler, position, train, d, train.keep_checkpoints)
+                save_checkpoint(out_dir, step, model, optimizer, scheduler, position, train.to_dict(), d,
+                                train.keep_checkpoints)
             if stop:
                 stopped_at = step
                 break
@@ -549,7 +442,7 @@ def run_training(
             (out_dir / "summary.md").write_text(_summary(info))
     elif d.main:
         (out_dir / "run.json").write_text(json.dumps({**info, "eval_start": eval_start}, indent=2))
-    _barrier(d)
+    barrier(d)
     return info
 
 
