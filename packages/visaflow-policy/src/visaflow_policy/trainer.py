@@ -3,7 +3,7 @@
 AdamW, linear warmup + cosine decay, gradient clipping, optional bf16 autocast, seeding, a tqdm bar with
 the loss, metrics as JSON lines, checkpoints with exact resume (`checkpoint.py`, which draws the run
 folder), a NaN/inf guard, and torch.distributed DDP under torchrun (`distributed.py`). `train_step` is one
-optimisation step; `run_training` the loop around it:
+optimisation step; `run_training` the loop around it. The command line has one option per TrainConfig field:
 
     torchrun --nproc_per_node 2 -m visaflow_policy.trainer pretrain --store STORE --out RUN --preset tiny
 
@@ -21,6 +21,7 @@ import os
 import random
 import sys
 import time
+import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -463,31 +464,68 @@ def finetune(store_dirs, out_dir, init: str | os.PathLike | None = None, config:
                         train=train or TrainConfig.for_stage("finetune"), **options)
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """Command line for torchrun: `python -m visaflow_policy.trainer {pretrain,finetune} --store S --out O`."""
+# ----- command line (torchrun) -------------------------------------------------------------------------
+def _config_fields(cls: type = TrainConfig, prefix: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], type]]:
+    """(path, type) of every setting of `cls`; a dataclass-valued field gives its own fields (("loss", "arm"), ...)."""
+    out = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        kind = next((a for a in typing.get_args(hints[f.name]) if a is not type(None)), hints[f.name])
+        path = (*prefix, f.name)
+        out += _config_fields(kind, path) if dataclasses.is_dataclass(kind) else [(path, kind)]
+    return out
+
+
+def _setting(config: Any, path: tuple[str, ...]) -> Any:
+    """The value at `path` (from `_config_fields`) of `config`."""
+    for name in path:
+        config = getattr(config, name)
+    return config
+
+
+def _with_setting(config: Any, path: tuple[str, ...], value: Any) -> Any:
+    """A copy of `config` with the value at `path` replaced."""
+    inner = value if len(path) == 1 else _with_setting(getattr(config, path[0]), path[1:], value)
+    return dataclasses.replace(config, **{path[0]: inner})
+
+
+def _add_train_options(parser: argparse.ArgumentParser) -> None:
+    """--NAME per TrainConfig field, --loss-NAME per LossWeights field (booleans also --no-NAME); an unset
+    option keeps the stage's default (`TrainConfig.for_stage`)."""
+    group = parser.add_argument_group("training (TrainConfig; unset: the stage's default)")
+    stages = [TrainConfig.for_stage(stage) for stage in ("pretrain", "finetune")]
+    for path, kind in _config_fields():
+        pre, fine = (_setting(cfg, path) for cfg in stages)
+        default = f"{pre}" if pre == fine else f"pretrain {pre}, finetune {fine}"
+        parse: dict[str, Any] = {"action": argparse.BooleanOptionalAction} if kind is bool else \
+            {"type": kind, "metavar": kind.__name__.upper()}
+        group.add_argument("--" + "-".join(path).replace("_", "-"), dest=".".join(path), default=None,
+                           help=f"TrainConfig.{'.'.join(path)} (default {default})", **parse)
+
+
+def parse_command_line(argv: Sequence[str] | None = None) -> tuple[argparse.Namespace, TrainConfig]:
+    """The arguments of `python -m visaflow_policy.trainer` and the TrainConfig they give."""
     p = argparse.ArgumentParser(prog="python -m visaflow_policy.trainer", description=__doc__.split("\n")[0])
     p.add_argument("stage", choices=["pretrain", "finetune"])
     p.add_argument("--store", action="append", required=True, help="feature-store folder (repeatable)")
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default=None, help="model preset (default: the --init checkpoint's, else tiny)")
     p.add_argument("--init", default=None, help="stage-1 run folder (finetune)")
-    p.add_argument("--epochs", type=float, default=None)
-    p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None)
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--bf16", action="store_true")
     p.add_argument("--per-task", type=int, default=None)
-    p.add_argument("--checkpoint-every", type=int, default=None)
-    p.add_argument("--eval-windows", type=int, default=None, help="windows of the start/end evaluation")
     p.add_argument("--language", default=None, help="language encoder name (default: the preset's, minilm)")
     p.add_argument("--language-weights", default=None, help="local folder or hub id of the language encoder")
+    _add_train_options(p)
     a = p.parse_args(argv)
-    overrides = {k: v for k, v in {"epochs": a.epochs, "max_steps": a.max_steps, "batch_size": a.batch_size,
-                                   "lr": a.lr, "seed": a.seed, "checkpoint_every": a.checkpoint_every,
-                                   "eval_windows": a.eval_windows}.items()
-                 if v is not None}
-    cfg = TrainConfig.for_stage(a.stage, bf16=a.bf16, **overrides)
+    train = TrainConfig.for_stage(a.stage)
+    for path, _ in _config_fields():
+        if (value := getattr(a, ".".join(path))) is not None:
+            train = _with_setting(train, path, value)
+    return a, train
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Command line for torchrun: `python -m visaflow_policy.trainer {pretrain,finetune} --store S --out O`."""
+    a, cfg = parse_command_line(argv)
     model_cfg = VisaFlowConfig.preset(a.preset or "tiny") if a.preset or not a.init else None
     if model_cfg is not None and (a.language or a.language_weights):
         model_cfg = model_cfg.replace(language=a.language or model_cfg.language,
