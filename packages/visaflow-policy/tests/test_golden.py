@@ -1,8 +1,10 @@
 """Backward compatibility (as LeRobot's test_backward_compatibility): a small VisaFlowPolicy saved once with
 `save_pretrained` (tests/golden/tiny-policy: config.json + model.safetensors, 120 KB) must keep loading with
-`from_pretrained` and give the outputs recorded beside it (inputs.safetensors -> outputs.safetensors), to 1e-5.
+`from_pretrained` and give the outputs recorded beside it (inputs.safetensors -> outputs.safetensors), and the
+stage-2 training loss recorded beside it (every term of `finetune_loss`, GR-MG weights, of one training-mode
+forward seeded with 0, on those inputs against the fixed targets.safetensors -> loss.safetensors), to 1e-5.
 
-A change that alters the network's function on purpose regenerates them, and says so in its commit:
+A change that alters the network's function or the loss on purpose regenerates them, and says so in its commit:
     VISAFLOW_REGENERATE_GOLDEN=1 uv run pytest packages/visaflow-policy/tests/test_golden.py
 """
 
@@ -13,7 +15,8 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
-from visaflow_policy import VisaFlowConfig, VisaFlowPolicy
+from visaflow_policy import LossWeights, VisaFlowConfig, VisaFlowPolicy
+from visaflow_policy.losses import finetune_loss
 
 GOLDEN = Path(__file__).parent / "golden" / "tiny-policy"
 CONFIG = {"z_tokens": 5, "z_dim": 8, "lang_dim": 8, "hidden": 32, "heads": 2, "layers": 1, "cvae_dim": 16,
@@ -31,6 +34,31 @@ def _inputs(cfg: VisaFlowConfig) -> dict[str, torch.Tensor]:
             "state": torch.randn(2, cfg.history, cfg.state_dim, generator=g), "valid": valid}
 
 
+def _targets(cfg: VisaFlowConfig, valid: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Stage-2 targets for `_inputs`, masked like a window ending at its clip's last step (valid (B, h))."""
+    g = torch.Generator().manual_seed(2)
+    b, h = valid.shape
+    arm = torch.rand(b, h, cfg.chunk, cfg.arm_dim, generator=g) * 2 - 1
+    gripper = (torch.rand(b, h, cfg.chunk, 1, generator=g) > 0.5).float()
+    action_mask = valid[..., None].repeat(1, 1, cfg.chunk)
+    action_mask[:, -1, 1:] = False  # the chunk runs past the clip's end
+    obs_mask = valid[..., None].repeat(1, 1, cfg.fwd_n)
+    obs_mask[:, -1] = False  # no future after the last step
+    return {"actions": torch.cat([arm, gripper], -1), "action_mask": action_mask,
+            "obs_target": torch.randn(b, h, cfg.fwd_n, cfg.obs_targets, cfg.z_dim, generator=g),
+            "obs_mask": obs_mask, "progress": torch.rand(b, h, generator=g)}
+
+
+def _loss(model: VisaFlowPolicy, inputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """finetune_loss's terms (0-d) of a training-mode forward (CVAE posterior sampled after seeding with 0)."""
+    model.train()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        out = model(**inputs, actions=targets["actions"], action_mask=targets["action_mask"])
+    model.eval()
+    return finetune_loss(out, {**inputs, **targets}, LossWeights())
+
+
 def _regenerate() -> None:
     torch.manual_seed(0)
     model = VisaFlowPolicy(VisaFlowConfig.preset("tiny", **CONFIG)).eval()
@@ -40,9 +68,12 @@ def _regenerate() -> None:
         out = model(**inputs)
     save_file({k: v.contiguous() for k, v in inputs.items()}, str(GOLDEN / "inputs.safetensors"))
     save_file({k: out[k].contiguous() for k in OUTPUTS}, str(GOLDEN / "outputs.safetensors"))
+    targets = _targets(model.config, inputs["valid"])
+    save_file({k: v.contiguous() for k, v in targets.items()}, str(GOLDEN / "targets.safetensors"))
+    save_file(_loss(model, inputs, targets), str(GOLDEN / "loss.safetensors"))
 
 
-def test_the_saved_tiny_policy_loads_and_gives_its_recorded_outputs():
+def test_the_saved_tiny_policy_loads_and_gives_its_recorded_outputs_and_loss():
     if os.environ.get("VISAFLOW_REGENERATE_GOLDEN"):
         _regenerate()
     model = VisaFlowPolicy.from_pretrained(GOLDEN).eval()
@@ -53,3 +84,8 @@ def test_the_saved_tiny_policy_loads_and_gives_its_recorded_outputs():
         out = model(**inputs)
     for key in OUTPUTS:
         assert torch.allclose(out[key], expected[key], atol=1e-5), (key, (out[key] - expected[key]).abs().max())
+    loss = _loss(model, inputs, load_file(str(GOLDEN / "targets.safetensors")))
+    expected_loss = load_file(str(GOLDEN / "loss.safetensors"))
+    assert loss.keys() == expected_loss.keys()
+    for key, value in loss.items():
+        assert torch.allclose(value, expected_loss[key], atol=1e-5), (key, value, expected_loss[key])
