@@ -47,6 +47,8 @@ def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store
     scratch = finetune(robot_store, tmp_path / "scratch", init=None, config=tiny_config, language=tiny_language,
                        train=_train("finetune", max_steps=5))
     assert scratch["init"] is None and scratch["steps"] == 5
+    card = (tmp_path / "scratch" / "README.md").read_text()  # the model card carries the run's settings and numbers
+    assert '"stage": "finetune"' in card and '"max_steps": 5' in card and "### results" in card
 
     # predicted vs expert actions over a whole clip, as the agent would act (what action_predictions.png draws)
     from visaflow_policy import VisaFlowPolicy

@@ -9,10 +9,12 @@ A run folder (`run_training`'s `out_dir`):
     ├── summary.md                 loss terms at the start and the end beside their trivial baselines
     ├── config.json                final model (save_pretrained), written when the run completes
     ├── model.safetensors
+    ├── README.md                  the model card (config, train config, end-of-run evaluation)
     └── checkpoints/
         ├── 0000500/               one folder per saved step (7 digits), the newest `keep` of them
         │   ├── config.json
         │   ├── model.safetensors
+        │   ├── README.md          its model card (model config)
         │   └── trainer_state.pt   optimizer, scheduler, rng (one entry per rank), position, world_size, train
         ├── 0001000/
         └── last -> 0001000        relative symlink, replaced atomically

@@ -433,7 +433,8 @@ def run_training(
             info["eval_start"] = eval_start
             info["eval_end"] = evaluate(model, eval_set, stage, train.loss, d.device, train.eval_windows,
                                         action_means=action_means)
-            model.save_pretrained(out_dir)
+            model.save_pretrained(out_dir, model_card_kwargs={"train_config": {"stage": stage, **train.to_dict()},
+                                                              "results": info["eval_end"]})
         info["wall_s"] = round(time.time() - started, 3)
         if d.main:
             previous = json.loads((out_dir / "run.json").read_text()) if (out_dir / "run.json").exists() else {}
