@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from visaflow_cli.compose import EXPERIMENTS
+from visaflow_cli.experiment.catalogue import EXPERIMENTS
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

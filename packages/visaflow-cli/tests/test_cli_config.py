@@ -7,7 +7,6 @@ import tomllib
 
 import click
 import pytest
-from visaflow_cli.compose import ARMS, VARIANTS, Experiment, flow_spec, scale_arms, slug
 from visaflow_cli.config import (
     DEFAULTS,
     DEMO,
@@ -18,6 +17,8 @@ from visaflow_cli.config import (
     resolve,
     to_toml,
 )
+from visaflow_cli.experiment.catalogue import ARMS, VARIANTS, flow_spec, scale_arms, slug
+from visaflow_cli.experiment.stages import Experiment
 from visaflow_cli.runs import Run
 
 
@@ -84,7 +85,7 @@ def test_flow_variants_are_switches_on_one_spec():
 
 
 def test_gripper_flag_reaches_the_pipeline_and_the_policy(tmp_path):
-    from visaflow_cli.compose import build_pipeline
+    from visaflow_cli.experiment.factories import build_pipeline
 
     config = resolve(overrides=["flow.gripper=true", "flow.encoder_options.weights=embedded"])
     spec = flow_spec(config, "full")

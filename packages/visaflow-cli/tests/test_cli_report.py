@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from visaflow_cli.compose import missing_paths
 from visaflow_cli.config import resolve
+from visaflow_cli.experiment.checks import missing_paths
 from visaflow_cli.report import draw_overlay, training_curves, write_results
 from visaflow_envs.calvin.metrics import summarize
 

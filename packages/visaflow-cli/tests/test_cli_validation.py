@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 from click.testing import CliRunner
-from visaflow_cli.compose import SetupError, validate
 from visaflow_cli.config import resolve
+from visaflow_cli.experiment.checks import SetupError, validate
 from visaflow_cli.main import cli
 
 
@@ -72,7 +72,7 @@ def test_expected_failures_are_one_clean_message_and_leave_nothing(tmp_path, arg
 def test_optional_engines_are_checked_before_any_work(monkeypatch):
     import importlib.util
 
-    from visaflow_cli.compose import check_engines
+    from visaflow_cli.experiment.checks import check_engines
 
     config = resolve(overrides=["eval.workers=2", "extract.engine='ray'"])
     real = importlib.util.find_spec

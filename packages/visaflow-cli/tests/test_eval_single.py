@@ -7,8 +7,8 @@ import json
 import pytest
 from click.testing import CliRunner
 from visaflow_cli.commands import eval as eval_cmd
-from visaflow_cli.compose import flow_spec
 from visaflow_cli.config import build_config
+from visaflow_cli.experiment.catalogue import flow_spec
 from visaflow_cli.main import cli
 
 
@@ -52,7 +52,7 @@ def test_flow_flags_disagreeing_with_flow_json_fail_before_the_model_loads(model
     def no_validation(*args, **kwargs):
         raise AssertionError("the mismatch must be reported before any plugin is built")
 
-    monkeypatch.setattr("visaflow_cli.compose.validate", no_validation)
+    monkeypatch.setattr("visaflow_cli.experiment.checks.validate", no_validation)
     result = CliRunner().invoke(cli, [
         "eval", "--policy", "visaflow", "-o", f"run_dir={model_dir}", "--tasks", "open_drawer", "--episodes", "1",
         "--encoder", "dino", "--variant", "full", "-o", "encoder.weights=other/mae", "--tracker", "static",
@@ -71,7 +71,7 @@ def test_flow_json_decides_the_spec(model_dir, monkeypatch):
     def validate(config, variants, **kwargs):
         seen["spec"] = flow_spec(config, *variants)
 
-    monkeypatch.setattr("visaflow_cli.compose.validate", validate)
+    monkeypatch.setattr("visaflow_cli.experiment.checks.validate", validate)
     model = json.loads((model_dir / "flow.json").read_text())
     factory = eval_cmd.visaflow_policy_factory("playtable", {"run_dir": str(model_dir)}, None,
                                                stage_options=("encoder.device=cuda",), tracker="static")
@@ -80,7 +80,7 @@ def test_flow_json_decides_the_spec(model_dir, monkeypatch):
 
 
 def test_without_flow_json_the_flags_are_assumed_with_a_warning(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("visaflow_cli.compose.validate", lambda *args, **kwargs: None)
+    monkeypatch.setattr("visaflow_cli.experiment.checks.validate", lambda *args, **kwargs: None)
     factory = eval_cmd.visaflow_policy_factory("playtable", {"run_dir": str(tmp_path)}, "no_seg", tracker="static")
     assert "not checked against the model" in capsys.readouterr().err
     assert factory.spec["tracker"] == "static" and factory.spec["use_segmentation"] is False

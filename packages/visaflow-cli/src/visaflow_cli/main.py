@@ -29,8 +29,8 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     from visaflow_core.weights import WeightsNotFoundError
     from visaflow_policy.trainer import CheckpointMismatchError, NonFiniteLossError
 
-    from visaflow_cli.compose import SetupError
     from visaflow_cli.config import ConfigError
+    from visaflow_cli.experiment.checks import SetupError
     from visaflow_cli.runs import RunConflictError
 
     return (UnknownPluginError, PluginError, ConfigError, SetupError, RunConflictError, WeightsNotFoundError,

@@ -97,8 +97,10 @@ def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str
     (defaults where not given), with a warning. The plugins are then built once, so unknown plugins or
     missing weights fail before any rollout.
     """
-    from visaflow_cli.compose import AgentFactory, SetupError, flow_spec, validate
     from visaflow_cli.config import build_config
+    from visaflow_cli.experiment.catalogue import flow_spec
+    from visaflow_cli.experiment.checks import SetupError, validate
+    from visaflow_cli.experiment.factories import AgentFactory
 
     if env_name == "franka":
         raise click.UsageError("--policy visaflow is evaluated on playtable or calvin (CALVIN's protocol)")

@@ -56,7 +56,8 @@ def common_options(fn):
 
 def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: Sequence[str] = ()) -> None:
     """Training curves, Fig. 5, overlay rollouts, results.json/md, and the table on stdout."""
-    from visaflow_cli.compose import make_env, robot_roots, slug
+    from visaflow_cli.experiment.catalogue import slug
+    from visaflow_cli.experiment.factories import make_env, robot_roots
     from visaflow_cli.report import fig5, overlay_rollouts, training_curves, write_results
 
     run, config, rep, ev = exp.run, exp.config, exp.config.get("report", {}), exp.config["eval"]
@@ -98,7 +99,8 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
 
 
 def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=None, notes: Sequence[str] = ()) -> None:
-    from visaflow_cli.compose import Experiment, validate
+    from visaflow_cli.experiment.checks import validate
+    from visaflow_cli.experiment.stages import Experiment
     from visaflow_cli.runs import Run
 
     started = time.time()
@@ -117,7 +119,8 @@ def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=N
               show_default=True, help="Flow variant of the features (ablation switches).")
 def pretrain_cmd(variant: str, **kwargs) -> None:
     """Stage 1 (Eq. 3): extract ViSA-Flow features of the human videos and pre-train g_psi on them."""
-    from visaflow_cli.compose import Experiment, validate
+    from visaflow_cli.experiment.checks import validate
+    from visaflow_cli.experiment.stages import Experiment
     from visaflow_cli.runs import Run
 
     config = build_config(None, **kwargs)
@@ -137,7 +140,8 @@ def pretrain_cmd(variant: str, **kwargs) -> None:
 @click.option("--evaluate/--no-evaluate", default=False, show_default=True, help="Run CALVIN's protocol afterwards.")
 def finetune_cmd(init: Path | None, variant: str, evaluate: bool, **kwargs) -> None:
     """Stage 2 (Eq. 4): extract the robot demos' features and fine-tune g_psi (optionally evaluate it)."""
-    from visaflow_cli.compose import Experiment, validate
+    from visaflow_cli.experiment.checks import validate
+    from visaflow_cli.experiment.stages import Experiment
     from visaflow_cli.runs import Run
 
     started = time.time()
@@ -165,7 +169,7 @@ def run_cmd(**kwargs) -> None:
            -o tracker.weights=W/scaled_offline.pth -o encoder.weights=facebook/vit-mae-base \\
            --source SSV2 --robot task_ABC_D --out runs/gdino
     """
-    from visaflow_cli.compose import ARMS, EXPERIMENTS
+    from visaflow_cli.experiment.catalogue import ARMS, EXPERIMENTS
 
     _experiment("run", {a: ARMS[a] for a in EXPERIMENTS["run"]}, kwargs)
 
@@ -174,7 +178,7 @@ def run_cmd(**kwargs) -> None:
 @common_options
 def ablate_cmd(**kwargs) -> None:
     """Table II: full, w/o pre, w/o Seg, w/o Trace, w/o Hand (w/o pre reuses the full features)."""
-    from visaflow_cli.compose import ARMS, EXPERIMENTS
+    from visaflow_cli.experiment.catalogue import ARMS, EXPERIMENTS
 
     _experiment("ablate", {a: ARMS[a] for a in EXPERIMENTS["ablate"]}, kwargs)
 
@@ -185,7 +189,7 @@ def ablate_cmd(**kwargs) -> None:
               help="Percentages of CALVIN ABC (first-K-per-task rule: 5% -> 26, 10% -> 52, 50% -> 262 per task).")
 def scale_cmd(fractions: str, **kwargs) -> None:
     """Table III: the full method with 5 / 10 / 50% of the robot demos (one extraction, one stage 1)."""
-    from visaflow_cli.compose import scale_arms
+    from visaflow_cli.experiment.catalogue import scale_arms
 
     try:
         values = sorted({float(v) for v in fractions.split(",") if v.strip()})
@@ -217,8 +221,11 @@ def demo_cmd(quick: bool, **kwargs) -> None:
 
     from tqdm.auto import tqdm
 
-    from visaflow_cli.compose import ARMS, EXPERIMENTS, Experiment, apply_threads, validate
     from visaflow_cli.config import DEFAULTS, DEMO, DEMO_QUICK, deep_merge
+    from visaflow_cli.experiment.catalogue import ARMS, EXPERIMENTS
+    from visaflow_cli.experiment.checks import validate
+    from visaflow_cli.experiment.factories import apply_threads
+    from visaflow_cli.experiment.stages import Experiment
     from visaflow_cli.runs import Run
 
     started = time.time()

@@ -1,4 +1,4 @@
-"""Composition by plugin name: flow specs, early validation, the experiment stages and their arms.
+"""The stage runner: Experiment runs one run folder's stages for a set of arms.
 
 An experiment is a set of *arms* (rows of a results table). Each arm names a flow *variant* (which
 features it trains on) and whether it starts from stage 1:
@@ -14,298 +14,27 @@ eval/<arm>/. Arms that share a variant share its extractions and its stage-1 mod
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
 import json
 import logging
 import math
-import os
-import re
 import shutil
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from visaflow_cli.experiment.catalogue import flow_spec, slug
+from visaflow_cli.experiment.factories import (
+    AgentFactory,
+    apply_threads,
+    build_pipeline,
+    make_env,
+    plugin_key,
+    robot_roots,
+)
+
 log = logging.getLogger("visaflow")
-
-#: Switches on the one ViSA-Flow path (visaflow_encode.pipeline), per flow variant.
-VARIANTS: dict[str, dict[str, Any]] = {
-    "full": {},
-    "no_seg": {"use_segmentation": False},  # w/o Seg: grid points over the whole image
-    "no_trace": {"tracker": "static"},  # w/o Trace: the frame-0 mask held
-    "no_hand": {"manipulator": False},  # w/o Hand: no manipulator entity
-    # no flow at all (GR-1-style features z = phi(o_t)): alpha 0 makes Eq. 2 the identity; the grid and
-    # the static tracker keep the (unused) tracking free
-    "no_flow": {"use_segmentation": False, "tracker": "static", "alpha": 0.0},
-}
-
-#: Arms: the flow variant they train on and whether stage 2 starts from that variant's stage-1 model.
-ARMS: dict[str, dict[str, Any]] = {
-    "ViSA-Flow": {"variant": "full", "pretrain": True},
-    "w/o pre": {"variant": "full", "pretrain": False},
-    "w/o Seg": {"variant": "no_seg", "pretrain": True},
-    "w/o Trace": {"variant": "no_trace", "pretrain": True},
-    "w/o Hand": {"variant": "no_hand", "pretrain": True},
-    "no-flow (GR-1-style)": {"variant": "no_flow", "pretrain": True},
-}
-
-EXPERIMENTS: dict[str, list[str]] = {
-    "run": ["ViSA-Flow"],
-    "ablate": ["ViSA-Flow", "w/o pre", "w/o Seg", "w/o Trace", "w/o Hand"],
-    "demo": ["ViSA-Flow", "w/o pre", "no-flow (GR-1-style)"],
-}
-
-#: config key (flow.<key>) -> registry kind
-FLOW_KINDS = {"grounder": "grounder", "segmenter": "segmenter", "tracker": "tracker", "encoder": "encoder"}
-
-
-class SetupError(RuntimeError):
-    """Something the run needs is missing; raised before any long work, listing every problem."""
-
-    def __init__(self, problems: list[str]):
-        self.problems = problems
-        lines = "\n".join(f"  - {p}" for p in problems)
-        super().__init__(f"cannot start: {len(problems)} problem(s) found before any work was done:\n{lines}")
-
-
-def scale_arms(fractions: Iterable[float]) -> dict[str, dict[str, Any]]:
-    """Table III arms: the full method with the first-K-per-task rule of each percentage of CALVIN ABC."""
-    return {f"{p:g}%": {"variant": "full", "pretrain": True, "percent": float(p)} for p in fractions}
-
-
-def slug(name: str) -> str:
-    """Folder-safe arm name: 'w/o Seg' -> 'wo-seg'."""
-    return re.sub(r"[^a-z0-9%.]+", "-", name.lower().replace("w/o", "wo")).strip("-").replace("%", "pct")
-
-
-def flow_spec(config: dict[str, Any], variant: str = "full") -> dict[str, Any]:
-    """`FlowPipeline.from_registry` keyword arguments of a variant (JSON-able; no entity parser yet)."""
-    from visaflow_encode.pipeline import DEFAULT_ALPHA, DEFAULT_NUM_POINTS, DEFAULT_RADIUS
-
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown flow variant {variant!r}; variants: {', '.join(VARIANTS)}")
-    f = config["flow"]
-    spec = {
-        "grounder": f["grounder"], "segmenter": f["segmenter"], "tracker": f["tracker"], "encoder": f["encoder"],
-        "grounder_options": copy.deepcopy(f.get("grounder_options", {})),
-        "segmenter_options": copy.deepcopy(f.get("segmenter_options", {})),
-        "tracker_options": copy.deepcopy(f.get("tracker_options", {})),
-        "encoder_options": copy.deepcopy(f.get("encoder_options", {})),
-        "radius": DEFAULT_RADIUS if f.get("radius") is None else float(f["radius"]),
-        "alpha": DEFAULT_ALPHA if f.get("alpha") is None else float(f["alpha"]),
-        "num_points": DEFAULT_NUM_POINTS if f.get("points") is None else int(f["points"]),
-        "use_segmentation": bool(f.get("use_segmentation", True)),
-        "manipulator": bool(f.get("manipulator", True)),
-        "gripper": bool(f.get("gripper", False)),
-    }
-    spec.update(VARIANTS[variant])
-    if spec["tracker"] == "static":
-        spec["tracker_options"] = {}
-    if config.get("device", "cpu") != "cpu" and "device" not in spec["encoder_options"]:
-        spec["encoder_options"]["device"] = config["device"]
-    return spec
-
-
-def _plugins_of(spec: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
-    """(kind, name, options) of every plugin a spec builds."""
-    keys = ["tracker", "encoder"] + (["grounder", "segmenter"] if spec["use_segmentation"] else [])
-    return [(FLOW_KINDS[k], spec[k], spec[f"{k}_options"]) for k in keys]
-
-
-def _plugin_key(kind: str, name: str, options: dict[str, Any]) -> str:
-    return json.dumps([kind, name, options], sort_keys=True, default=str)
-
-
-def build_pipeline(spec: dict[str, Any], plugins: dict[str, Any] | None = None):
-    """A FlowPipeline for `spec`, reusing already built plugin objects from `plugins` (filled in place)."""
-    from visaflow_core import registry
-    from visaflow_encode.pipeline import FlowPipeline
-    from visaflow_ground import entities
-
-    plugins = {} if plugins is None else plugins
-
-    def get(key: str):
-        if not (key in ("grounder", "segmenter") and not spec["use_segmentation"]):
-            k = _plugin_key(FLOW_KINDS[key], spec[key], spec[f"{key}_options"])
-            if k not in plugins:
-                plugins[k] = registry.create(FLOW_KINDS[key], spec[key], **spec[f"{key}_options"])
-            return plugins[k]
-        return None
-
-    return FlowPipeline(get("grounder"), get("segmenter"), get("tracker"), get("encoder"),
-                        radius=spec["radius"], alpha=spec["alpha"], num_points=spec["num_points"],
-                        use_segmentation=spec["use_segmentation"], manipulator=spec["manipulator"], entities=entities,
-                        gripper=bool(spec.get("gripper", False)))
-
-
-def robot_roots(config: dict[str, Any]) -> list[Path]:
-    robot = config["data"].get("robot")
-    if robot is None:
-        return []
-    return [Path(r) for r in ([robot] if isinstance(robot, (str, os.PathLike)) else robot)]
-
-
-def check_data(config: dict[str, Any], source: bool, robot: bool) -> list[str]:
-    """Problems with the data folders (missing, wrong layout), each with how to produce the data."""
-    problems = []
-    data = config["data"]
-    if source:
-        if not data.get("source"):
-            problems.append("no human-video dataset: pass --source DIR (Something-Something-V2 layout) or set "
-                            "data.source; generate one with `visaflow videos generate --n 200 --out DIR`")
-        else:
-            from visaflow_core.datasets.sthv2 import SthV2Dataset
-
-            try:
-                SthV2Dataset(data["source"], data.get("source_split", "train"))
-            except Exception as exc:  # noqa: BLE001 - reported with the others
-                problems.append(f"data.source {data['source']}: {exc} (generate one with "
-                                f"`visaflow videos generate --n 200 --out {data['source']}`)")
-    if robot:
-        roots = robot_roots(config)
-        if not roots:
-            problems.append("no robot dataset: pass --robot DIR (CALVIN layout) or set data.robot; record one with "
-                            "`visaflow data generate --env playtable --scenes A,B,C --per-task 2 --out DIR`")
-        from visaflow_core.datasets.calvin import CalvinDataset
-
-        for root in roots:
-            try:
-                CalvinDataset(root, data.get("robot_split", "training"))
-            except Exception as exc:  # noqa: BLE001
-                problems.append(f"data.robot {root}: {exc} (record one with `visaflow data generate --env playtable "
-                                f"--scenes A,B,C --per-task 2 --out {root}`)")
-    return problems
-
-
-#: Plugin options that name weights (a local path or a hub id).
-WEIGHT_OPTIONS = ("weights", "checkpoint", "config", "text_encoder", "repo")
-
-
-def missing_paths(options: dict[str, Any]) -> list[tuple[str, str]]:
-    """(option, value) of weight options that are neither an existing path nor a hub id ('org/name')."""
-    out = []
-    for option in WEIGHT_OPTIONS:
-        value = options.get(option)
-        if not isinstance(value, str) or value in ("", "random", "embedded"):
-            continue
-        parts = value.split("/")
-        hub_id = len(parts) == 2 and all(parts) and not value.startswith((".", "/", "~"))
-        if not hub_id and not Path(value).expanduser().exists():
-            out.append((option, value))
-    return out
-
-
-def validate(config: dict[str, Any], variants: Iterable[str], *, source: bool = True, robot: bool = True,
-             evaluate: bool = True, defer_encoder: bool = False, build: bool = True) -> dict[str, Any]:
-    """Check everything a run needs before any long work; returns the built plugins for reuse.
-
-    Names: every flow plugin of every variant, the language encoder, the env. Weights: each distinct
-    plugin is built once (that resolves its local path or hub id; a missing file raises the plugin's own
-    WeightsNotFoundError with instructions). defer_encoder: the encoder's weights are produced by the
-    run itself (the demo's MAE), so only its name is checked. Raises SetupError listing every problem.
-    """
-    from visaflow_core import registry
-
-    problems: list[str] = []
-    plugins: dict[str, Any] = {}
-    specs = [flow_spec(config, v) for v in dict.fromkeys(variants)]
-    wanted: dict[str, tuple[str, str, dict, str]] = {}
-    for spec in specs:
-        for kind, name, options in _plugins_of(spec):
-            wanted.setdefault(_plugin_key(kind, name, options), (kind, name, options, kind))
-    lang = config["language"]
-    wanted[_plugin_key("language", lang["name"], lang.get("options", {}))] = ("language", lang["name"],
-                                                                               lang.get("options", {}), "language")
-    for key, (kind, name, options, _) in wanted.items():
-        if name not in registry.names(kind):
-            available = ", ".join(registry.names(kind)) or "none installed"
-            problems.append(f"unknown {kind} {name!r}; available: {available} (`visaflow plugins list`)")
-            continue
-        if kind == "encoder" and defer_encoder:
-            continue
-        section = "language.options" if kind == "language" else f"flow.{kind}_options"
-        hint = f"[set its options with `-o {kind}.KEY=VALUE` or `--set {section}.KEY=VALUE`]"
-        missing = missing_paths(options)
-        problems += [f"{kind} {name!r}: {option}={value} does not exist {hint}" for option, value in missing]
-        if not build:
-            continue
-        try:
-            plugins[key] = registry.create(kind, name, **options)
-        except Exception as exc:  # noqa: BLE001 - every problem is reported at once
-            if not any(str(value) in str(exc) for _, value in missing):
-                problems.append(f"{kind} {name!r}: {type(exc).__name__}: {exc} {hint}")
-    if evaluate:
-        env = config["eval"]["env"]
-        if env not in registry.names("env"):
-            problems.append(f"unknown env {env!r}; available: {', '.join(registry.names('env'))}")
-        elif env == "franka":
-            problems.append("env 'franka' runs its own protocol: evaluate there with `visaflow eval --env franka`")
-    problems += check_data(config, source, robot)
-    problems += check_engines(config, evaluate)
-    if problems:
-        raise SetupError(problems)
-    return plugins
-
-
-def check_engines(config: dict[str, Any], evaluate: bool = True) -> list[str]:
-    """Optional engines the configuration chooses (Ray for extract.engine=ray or eval.workers > 1) must import;
-    each problem names the extra that installs it and the setting that avoids it."""
-    import importlib.util
-
-    wants = []
-    if config.get("extract", {}).get("engine", "local") == "ray":
-        wants.append(("extract.engine=ray", "visaflow-encode[ray]", "--set extract.engine=local"))
-    if evaluate and int(config["eval"].get("workers", 1)) > 1:
-        wants.append((f"eval.workers={config['eval']['workers']}", "visaflow-envs[ray]", "--set eval.workers=1"))
-    if not wants or importlib.util.find_spec("ray") is not None:
-        return []
-    return [f"{setting} needs Ray, which is not installed: pip install '{extra}' (or {avoid})" for setting, extra, avoid in wants]
-
-
-class AgentFactory:
-    """policy_factory(env, seed) for `evaluate_multistep`: the `visaflow` agent over a streaming featurizer.
-
-    Picklable (Ray workers build their own copy); the pipeline and agent are built once per process.
-    overlay=True wraps the agent so each step also records a flow-overlay frame (see report.py).
-    """
-
-    def __init__(self, run_dir: str, spec: dict[str, Any], language: dict[str, Any], device: str = "cpu",
-                 overlay: bool = False):
-        self.run_dir, self.spec, self.language, self.device, self.overlay = run_dir, spec, language, device, overlay
-        self._agent = None
-
-    def __call__(self, env, seed: int):
-        if self._agent is None:
-            from visaflow_core import registry
-            from visaflow_encode.pipeline import StreamingFlow
-
-            from visaflow_cli.report import OverlayAgent
-
-            featurizer = StreamingFlow(build_pipeline(self.spec), domain="robot")
-            language = registry.create("language", self.language["name"], **self.language.get("options", {}))
-            agent = registry.create("policy", "visaflow", run_dir=self.run_dir, featurizer=featurizer,
-                                    language=language, device=self.device)
-            self._agent = OverlayAgent(agent, featurizer) if self.overlay else agent
-        self._agent.entity_names = getattr(env, "entity_names", None)
-        if self.overlay:
-            self._agent.agent.entity_names = self._agent.entity_names
-        return self._agent
-
-
-def make_env(env_name: str, scene: str, render: bool = True):
-    """env_factory(render=...) for `evaluate_multistep`."""
-    from visaflow_core import registry
-
-    return registry.create("env", env_name, scene=scene, render=render)
-
-
-def apply_threads(config: dict[str, Any]) -> None:
-    """torch.set_num_threads(config["threads"]) when set (1 keeps small models fast on a shared CPU)."""
-    if config.get("threads"):
-        import torch
-
-        torch.set_num_threads(int(config["threads"]))
 
 
 class Experiment:
@@ -326,7 +55,7 @@ class Experiment:
             from visaflow_core import registry
 
             lang = self.config["language"]
-            key = _plugin_key("language", lang["name"], lang.get("options", {}))
+            key = plugin_key("language", lang["name"], lang.get("options", {}))
             if key not in self.plugins:
                 self.plugins[key] = registry.create("language", lang["name"], **lang.get("options", {}))
             self._language = self.plugins[key]

@@ -1,0 +1,97 @@
+"""Factories: the objects a run is made of, built from its configuration: flow pipelines (sharing built
+plugins by their name and options), the closed-loop agent and env factories of the evaluation, torch's
+thread count, and the robot dataset folders."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from visaflow_cli.experiment.catalogue import FLOW_KINDS
+
+
+def plugins_of(spec: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    """(kind, name, options) of every plugin a spec builds."""
+    keys = ["tracker", "encoder"] + (["grounder", "segmenter"] if spec["use_segmentation"] else [])
+    return [(FLOW_KINDS[k], spec[k], spec[f"{k}_options"]) for k in keys]
+
+
+def plugin_key(kind: str, name: str, options: dict[str, Any]) -> str:
+    return json.dumps([kind, name, options], sort_keys=True, default=str)
+
+
+def build_pipeline(spec: dict[str, Any], plugins: dict[str, Any] | None = None):
+    """A FlowPipeline for `spec`, reusing already built plugin objects from `plugins` (filled in place)."""
+    from visaflow_core import registry
+    from visaflow_encode.pipeline import FlowPipeline
+    from visaflow_ground import entities
+
+    plugins = {} if plugins is None else plugins
+
+    def get(key: str):
+        if not (key in ("grounder", "segmenter") and not spec["use_segmentation"]):
+            k = plugin_key(FLOW_KINDS[key], spec[key], spec[f"{key}_options"])
+            if k not in plugins:
+                plugins[k] = registry.create(FLOW_KINDS[key], spec[key], **spec[f"{key}_options"])
+            return plugins[k]
+        return None
+
+    return FlowPipeline(get("grounder"), get("segmenter"), get("tracker"), get("encoder"),
+                        radius=spec["radius"], alpha=spec["alpha"], num_points=spec["num_points"],
+                        use_segmentation=spec["use_segmentation"], manipulator=spec["manipulator"], entities=entities,
+                        gripper=bool(spec.get("gripper", False)))
+
+
+def robot_roots(config: dict[str, Any]) -> list[Path]:
+    """The robot dataset folders data.robot names (one folder or a list; none when unset)."""
+    robot = config["data"].get("robot")
+    if robot is None:
+        return []
+    return [Path(r) for r in ([robot] if isinstance(robot, (str, os.PathLike)) else robot)]
+
+
+class AgentFactory:
+    """policy_factory(env, seed) for `evaluate_multistep`: the `visaflow` agent over a streaming featurizer.
+
+    Picklable (Ray workers build their own copy); the pipeline and agent are built once per process.
+    overlay=True wraps the agent so each step also records a flow-overlay frame (see report.py).
+    """
+
+    def __init__(self, run_dir: str, spec: dict[str, Any], language: dict[str, Any], device: str = "cpu",
+                 overlay: bool = False):
+        self.run_dir, self.spec, self.language, self.device, self.overlay = run_dir, spec, language, device, overlay
+        self._agent = None
+
+    def __call__(self, env, seed: int):
+        if self._agent is None:
+            from visaflow_core import registry
+            from visaflow_encode.pipeline import StreamingFlow
+
+            from visaflow_cli.report import OverlayAgent
+
+            featurizer = StreamingFlow(build_pipeline(self.spec), domain="robot")
+            language = registry.create("language", self.language["name"], **self.language.get("options", {}))
+            agent = registry.create("policy", "visaflow", run_dir=self.run_dir, featurizer=featurizer,
+                                    language=language, device=self.device)
+            self._agent = OverlayAgent(agent, featurizer) if self.overlay else agent
+        self._agent.entity_names = getattr(env, "entity_names", None)
+        if self.overlay:
+            self._agent.agent.entity_names = self._agent.entity_names
+        return self._agent
+
+
+def make_env(env_name: str, scene: str, render: bool = True):
+    """env_factory(render=...) for `evaluate_multistep`."""
+    from visaflow_core import registry
+
+    return registry.create("env", env_name, scene=scene, render=render)
+
+
+def apply_threads(config: dict[str, Any]) -> None:
+    """torch.set_num_threads(config["threads"]) when set (1 keeps small models fast on a shared CPU)."""
+    if config.get("threads"):
+        import torch
+
+        torch.set_num_threads(int(config["threads"]))
