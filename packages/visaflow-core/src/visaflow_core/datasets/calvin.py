@@ -20,6 +20,10 @@ annotated trajectories per task" (GR-MG's `task_num`) is `select_split`; percent
 CALVIN ABC's 17870 annotations spread over 34 tasks: K = floor(17870 * percent / 100 / 34), so
 5% -> 26, 10% -> 52 (34 x 52 = 1768), 50% -> 262, 100% -> every annotation.
 
+Writers of the same layout (used by `visaflow data generate`; each index file is replaced atomically):
+`write_frame`, `write_episode_ids`, `write_scene_info`, `write_language_annotations`,
+`write_paraphrases`, `write_entity_names`.
+
 `pack_calvin` converts the annotated windows to a packed format (one safetensors file per shard plus
 `index.json`) that `PackedCalvinDataset` reads with memory-mapped slices; both readers return the same
 windows and the same Clips.
@@ -51,6 +55,9 @@ PACKED_FORMAT = "visaflow-calvin-packed"
 PACKED_VERSION = 1
 #: Sidecar of the language folder: {task: [every training paraphrase]}.
 PARAPHRASES = "paraphrases.json"
+
+LANG_FOLDER = "lang_annotations"
+
 
 class CalvinDatasetError(ValueError):
     """A CALVIN folder is missing a file or holds something unexpected."""
@@ -107,7 +114,7 @@ def select_split(
     return chosen
 
 
-def load_language_annotations(split_dir: Path, lang_folder: str = "lang_annotations") -> dict:
+def load_language_annotations(split_dir: Path, lang_folder: str = LANG_FOLDER) -> dict:
     """The pickled auto_lang_ann dict of a split folder."""
     path = Path(split_dir) / lang_folder / "auto_lang_ann.npy"
     if not path.is_file():
@@ -124,7 +131,7 @@ def load_language_annotations(split_dir: Path, lang_folder: str = "lang_annotati
     return data
 
 
-def load_paraphrases(split_dir: Path, lang_folder: str = "lang_annotations") -> dict[str, list[str]]:
+def load_paraphrases(split_dir: Path, lang_folder: str = LANG_FOLDER) -> dict[str, list[str]]:
     """The {task: [paraphrase, ...]} sidecar of a split folder ({} when absent)."""
     path = Path(split_dir) / lang_folder / PARAPHRASES
     if not path.is_file():
@@ -143,6 +150,81 @@ def task_paraphrases(annotations: Sequence[CalvinAnnotation], sidecar: dict[str,
     for ann in annotations:
         derived.setdefault(ann.task, set()).add(ann.instruction)
     return {task: sorted(sidecar.get(task) or derived.get(task, ())) for task in {*sidecar, *derived}}
+
+
+def episode_path(split_dir: str | os.PathLike, frame: int) -> Path:
+    """The file of one frame: `<split_dir>/episode_%07d.npz`."""
+    return Path(split_dir) / f"episode_{frame:07d}.npz"
+
+
+def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """write(tmp) then rename tmp over path, so a reader never sees a half-written file."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _write_npy(path: Path, value) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.save(f, value, allow_pickle=True)
+
+    _atomic_write(path, write)
+
+
+def _write_json(path: Path, value) -> None:
+    _atomic_write(path, lambda tmp: tmp.write_text(json.dumps(value, indent=1)))
+
+
+def write_frame(split_dir: str | os.PathLike, frame: int, arrays: dict[str, np.ndarray]) -> None:
+    """Write one frame's arrays (rgb_static, actions, ...) as the compressed `episode_path(split_dir, frame)`."""
+    np.savez_compressed(episode_path(split_dir, frame), **arrays)
+
+
+def write_episode_ids(split_dir: str | os.PathLike, ids: Sequence[Sequence[int]]) -> None:
+    """ep_start_end_ids.npy: (E, 2) int64 first / last frame id of each episode (inclusive)."""
+    _write_npy(Path(split_dir) / "ep_start_end_ids.npy", np.array(ids, dtype=np.int64).reshape(-1, 2))
+
+
+def write_scene_info(split_dir: str | os.PathLike, episodes: Sequence[tuple[str, int, int]]) -> None:
+    """scene_info.npy from (scene, first, last) per episode, in frame order.
+
+    Consecutive episodes of a scene merge into one range: CALVIN's {"calvin_scene_A": [first, last]};
+    a scene whose frames are not contiguous gets a list of [first, last] ranges.
+    """
+    ranges: dict[str, list[list[int]]] = {}
+    for scene, first, last in episodes:
+        spans = ranges.setdefault(f"calvin_scene_{scene}", [])
+        if spans and spans[-1][1] + 1 == first:
+            spans[-1][1] = last
+        else:
+            spans.append([first, last])
+    _write_npy(Path(split_dir) / "scene_info.npy", {k: v[0] if len(v) == 1 else v for k, v in ranges.items()})
+
+
+def write_language_annotations(split_dir: str | os.PathLike, ann: Sequence[str], task: Sequence[str],
+                               emb: np.ndarray, indx: Sequence[tuple[int, int]], lang_folder: str = LANG_FOLDER) -> None:
+    """`<lang_folder>/auto_lang_ann.npy`, the pickled dict `load_language_annotations` reads.
+
+    ann / task: one instruction and task name per window; emb float32 (E, 1, D) their embeddings;
+    indx: (start, end) inclusive frame ids per window.
+    """
+    folder = Path(split_dir) / lang_folder
+    folder.mkdir(parents=True, exist_ok=True)
+    lang = {"language": {"ann": ann, "task": task, "emb": emb}, "info": {"indx": indx, "episodes": []}}
+    _write_npy(folder / "auto_lang_ann.npy", lang)
+
+
+def write_paraphrases(split_dir: str | os.PathLike, paraphrases: dict[str, list[str]], lang_folder: str = LANG_FOLDER) -> None:
+    """The `<lang_folder>/paraphrases.json` sidecar: {task: [every training paraphrase]}."""
+    folder = Path(split_dir) / lang_folder
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_json(folder / PARAPHRASES, paraphrases)
+
+
+def write_entity_names(split_dir: str | os.PathLike, names: dict[int, str]) -> None:
+    """The entities.json sidecar: {"names": {id: name}} for every frame's seg_static."""
+    _write_json(Path(split_dir) / "entities.json", {"names": {str(k): v for k, v in names.items()}})
 
 
 def _scene_ranges(split_dir: Path) -> list[tuple[int, int, str]]:
@@ -240,7 +322,7 @@ class CalvinDataset(_CalvinReaderBase):
     `.annotations` lists the language windows; `.clip(annotation)` loads one as a Clip.
     """
 
-    def __init__(self, root: str | os.PathLike, split: str = "training", lang_folder: str = "lang_annotations"):
+    def __init__(self, root: str | os.PathLike, split: str = "training", lang_folder: str = LANG_FOLDER):
         root = Path(root)
         split_dir = root / split
         if not split_dir.is_dir():
@@ -269,7 +351,7 @@ class CalvinDataset(_CalvinReaderBase):
         self.episodes = np.load(ids_path).astype(np.int64).reshape(-1, 2) if ids_path.is_file() else None
 
     def frame_path(self, frame: int) -> Path:
-        return self.split_dir / f"episode_{frame:07d}.npz"
+        return episode_path(self.split_dir, frame)
 
     def load_frame(self, frame: int, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """One frame's arrays (all keys of the npz, or those of `keys` present in it)."""

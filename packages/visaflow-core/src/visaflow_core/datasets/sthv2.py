@@ -9,6 +9,9 @@ Split entries are {"id", "label", "template", "placeholders"}; labels.json maps 
 brackets to a class index string. An optional sidecar `<id>.seg.npz` beside the video (written by
 `visaflow videos generate`) holds entity masks: ids int (T, H, W) and names (JSON {id: name}).
 Videos decode lazily, one clip at a time, through PyAV.
+
+Writers of the same layout (used by `visaflow videos generate`; clips go through
+`visaflow_core.video.write_video`): `write_index` (the split files and labels.json) and `write_sidecar`.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import json
 import os
 import warnings
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,6 +52,41 @@ class SthV2Entry:
 def debracket(template: str) -> str:
     """ "Putting [something] into [something]" -> "Putting something into something" (labels.json keys)."""
     return template.replace("[", "").replace("]", "")
+
+
+def sidecar_path(video: str | os.PathLike) -> Path:
+    """`<dir>/<id>.webm` -> `<dir>/<id>.seg.npz`, the clip's entity-mask sidecar."""
+    video = Path(video)
+    return video.with_name(video.name.removesuffix(".webm") + ".seg.npz")
+
+
+def write_sidecar(path: str | os.PathLike, ids: np.ndarray, names: Mapping[int, str], meta: Mapping | None = None) -> None:
+    """Write a mask sidecar atomically: ids int (T, H, W) entity ids (0 = background), names {id: name}
+    and, when given, meta (any JSON-able mapping, ignored by the reader)."""
+    path = Path(path)
+    arrays = {"ids": ids, "names": np.array(json.dumps({str(k): v for k, v in names.items()}))}
+    if meta is not None:
+        arrays["meta"] = np.array(json.dumps(meta))
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    os.replace(tmp, path)
+
+
+def write_index(root: str | os.PathLike, splits: Mapping[str, Sequence[Mapping]], templates: Sequence[str]) -> None:
+    """Write `<root>/<split>.json` for each split ({split: [entry, ...]}) and `<root>/labels.json`.
+
+    Entries are {"id", "label", "template", "placeholders"}; class index i is `templates[i]`, stored
+    under its key without brackets (`debracket`), as Something-Something-V2's labels.json does.
+    """
+    root = Path(root)
+    unknown = sorted(set(splits) - set(SPLITS))
+    if unknown:
+        raise ValueError(f"splits must be among {SPLITS}, got {unknown}")
+    for split, items in splits.items():
+        (root / f"{split}.json").write_text(json.dumps(list(items), indent=1))
+    labels = {debracket(t): str(i) for i, t in enumerate(templates)}
+    (root / "labels.json").write_text(json.dumps(labels, indent=1))
 
 
 def _find(root: Path, folders: tuple[str, ...], name: str) -> Path | None:
@@ -159,7 +197,7 @@ class SthV2Dataset:
         )
 
     def _sidecar(self, video: Path, n: int, size: tuple[int, int]) -> EntitySegmentation | None:
-        path = video.with_name(video.name[: -len(".webm")] + ".seg.npz")
+        path = sidecar_path(video)
         if not path.is_file():
             return None
         try:

@@ -21,6 +21,7 @@ rel_actions float64 (7,) the executed relative action, robot_obs (15,), scene_ob
 lang_annotations/auto_lang_ann.npy (['language']['ann'|'task'|'emb'] with `minilm` 384-d embeddings,
 ['info']['indx'|'episodes']), lang_annotations/paraphrases.json, recording.json (the resumable manifest).
 
+The files are written by the format's writers beside its reader (`visaflow_core.datasets.calvin.write_*`).
 A demonstration's frames are written only once it succeeded, and the manifest and index files are then
 replaced atomically, so a crash never lists a half-written episode; rerunning skips what is done.
 """
@@ -35,6 +36,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from visaflow_core.datasets import calvin
 
 from visaflow_envs.calvin.sequences import TASK_NAMES, initial_states, plan_to
 
@@ -169,14 +171,6 @@ def _atomic_write(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
-def _save_npy(path: Path, value) -> None:
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as f:
-            np.save(f, value, allow_pickle=True)
-
-    _atomic_write(path, write)
-
-
 class _Embedder:
     """Instruction -> embedding via the registered `language` encoder (zeros with a warning if missing)."""
 
@@ -200,30 +194,20 @@ class _Embedder:
 
 
 def _write_index(split_dir: Path, manifest: dict, embed: _Embedder, entity_names: dict[int, str]) -> None:
+    """The split's index files (visaflow_core.datasets.calvin writers), then the manifest that lists them."""
     from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
 
     episodes = manifest["episodes"]
-    ids = np.array([[e["start"], e["end"]] for e in episodes], dtype=np.int64).reshape(-1, 2)
-    _save_npy(split_dir / "ep_start_end_ids.npy", ids)
-    ranges: dict[str, list[list[int]]] = {}  # consecutive episodes of a scene merge into one [first, last]
-    for e in episodes:
-        spans = ranges.setdefault(f"calvin_scene_{e['scene']}", [])
-        if spans and spans[-1][1] + 1 == e["start"]:
-            spans[-1][1] = e["end"]
-        else:
-            spans.append([e["start"], e["end"]])
-    # CALVIN's form {scene: [first, last]}; a resumed run that went back to a scene gives a list of ranges
-    _save_npy(split_dir / "scene_info.npy", {k: v[0] if len(v) == 1 else v for k, v in ranges.items()})
+    calvin.write_episode_ids(split_dir, [[e["start"], e["end"]] for e in episodes])
+    # a resumed run that went back to a scene gives that scene a list of ranges
+    calvin.write_scene_info(split_dir, [(e["scene"], e["start"], e["end"]) for e in episodes])
     anns = [e["instruction"] for e in episodes]
-    lang = {
-        "language": {"ann": anns, "task": [e["task"] for e in episodes], "emb": embed(anns) if anns else np.zeros((0, 1, 384), np.float32)},
-        "info": {"indx": [(e["ann_start"], e["end"]) for e in episodes], "episodes": []},
-    }
-    (split_dir / "lang_annotations").mkdir(exist_ok=True)
-    _save_npy(split_dir / "lang_annotations" / "auto_lang_ann.npy", lang)
-    paraphrases = {t: TRAIN_INSTRUCTIONS[t] for t in dict.fromkeys(e["task"] for e in episodes)}
-    _atomic_write(split_dir / "lang_annotations" / "paraphrases.json", lambda p: p.write_text(json.dumps(paraphrases, indent=1)))
-    _atomic_write(split_dir / "entities.json", lambda p: p.write_text(json.dumps({"names": {str(k): v for k, v in entity_names.items()}}, indent=1)))
+    calvin.write_language_annotations(
+        split_dir, anns, [e["task"] for e in episodes], embed(anns) if anns else np.zeros((0, 1, 384), np.float32),
+        [(e["ann_start"], e["end"]) for e in episodes],
+    )
+    calvin.write_paraphrases(split_dir, {t: TRAIN_INSTRUCTIONS[t] for t in dict.fromkeys(e["task"] for e in episodes)})
+    calvin.write_entity_names(split_dir, entity_names)
     _atomic_write(split_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
 
 
@@ -289,7 +273,7 @@ def record_split(
                 raise RecordingError(f"the expert failed {task} in scene {scene} {max_attempts} times (rep {rep}); lower --noise")
             frames, task_start = result
             for i, fr in enumerate(frames):
-                np.savez_compressed(split_dir / f"episode_{next_frame + i:07d}.npz", **fr)
+                calvin.write_frame(split_dir, next_frame + i, fr)
             manifest["episodes"].append({
                 "scene": scene, "task": task, "rep": rep, "seed": ep_seed, "start": next_frame,
                 "end": next_frame + len(frames) - 1, "ann_start": next_frame + task_start,

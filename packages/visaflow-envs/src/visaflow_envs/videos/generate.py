@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from visaflow_core.datasets.sthv2 import debracket
+from visaflow_core.datasets.sthv2 import sidecar_path, write_index, write_sidecar
 
 from visaflow_envs.videos import scene
 from visaflow_envs.videos.actions import PLANNERS, TEMPLATES, Plan
@@ -372,12 +372,9 @@ def _write_clip(args: tuple[int, str]) -> dict:
     meta = {"generator": _worker.config.as_dict(), "index": index, "attempt": script.attempt, "entry": entry,
             "frames": len(frames), "motion": report}
     rendered = time.perf_counter()
-    write_video(out / f"{clip_id}.webm", frames, fps=_worker.config.fps)
-    tmp = out / f"{clip_id}.seg.npz.partial"
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, ids=ids, names=np.array(json.dumps({str(k): v for k, v in names.items()})),
-                            meta=np.array(json.dumps(meta)))
-    os.replace(tmp, out / f"{clip_id}.seg.npz")
+    video = out / f"{clip_id}.webm"
+    write_video(video, frames, fps=_worker.config.fps)
+    write_sidecar(sidecar_path(video), ids, names, meta)
     return {"entry": entry, "render_s": rendered - start, "write_s": time.perf_counter() - rendered,
             "frames": len(frames), "attempt": script.attempt}
 
@@ -385,7 +382,8 @@ def _write_clip(args: tuple[int, str]) -> dict:
 def _existing(out: Path, index: int, config: GeneratorConfig) -> dict | None:
     """The entry of a clip already written by a run with the same settings, else None."""
     clip_id = str(index + 1)
-    video, seg = out / f"{clip_id}.webm", out / f"{clip_id}.seg.npz"
+    video = out / f"{clip_id}.webm"
+    seg = sidecar_path(video)
     if not (video.is_file() and seg.is_file()):
         return None
     try:
@@ -454,10 +452,7 @@ def generate_videos(out: str | os.PathLike, n: int, seed: int = 0, val_fraction:
     val = set(order[:n_val].tolist())
     splits = {"train": [entries[i] for i in range(n) if i not in val],
               "validation": [entries[i] for i in range(n) if i in val]}
-    for split, items in splits.items():
-        (out / f"{split}.json").write_text(json.dumps(items, indent=1))
-    labels = {debracket(t): str(i) for i, t in enumerate(TEMPLATES)}  # the key SthV2Dataset looks labels up by
-    (out / "labels.json").write_text(json.dumps(labels, indent=1))
+    write_index(out, splits, list(TEMPLATES))
 
     elapsed = time.perf_counter() - start
     summary = {
