@@ -16,11 +16,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from visaflow_core.datasets.calvin_tasks import VALIDATION_INSTRUCTION
 
 #: Folder for benchmark scratch data (deleted at interpreter exit).
 _SCRATCH = tempfile.TemporaryDirectory(prefix="visaflow_bench_")
 SCRATCH = Path(_SCRATCH.name)
-INSTRUCTION = "pull the handle to open the drawer"
+INSTRUCTION = VALIDATION_INSTRUCTION["open_drawer"]
 _clips: dict[tuple[int, int], dict[str, Any]] = {}
 _cache: dict[str, Any] = {}
 

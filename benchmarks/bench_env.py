@@ -18,9 +18,9 @@ TASKS = ["open_drawer", "turn_on_led", "move_slider_left", "turn_on_lightbulb",
 
 
 def _steps_per_s(render: bool, steps: int) -> float:
+    from visaflow_core.datasets.calvin_tasks import VALIDATION_INSTRUCTION
     from visaflow_envs.playtable import PlaytableEnv
     from visaflow_envs.playtable.expert import ExpertPolicy
-    from visaflow_envs.playtable.instructions import VALIDATION_INSTRUCTION
 
     env = PlaytableEnv(scene="D", render=render, seed=0)
     try:

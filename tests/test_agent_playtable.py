@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 import torch
 from visaflow_core import EntitySegmentation, registry
+from visaflow_core.datasets.calvin_tasks import VALIDATION_INSTRUCTION
 
 torch.set_num_threads(1)
 
-INSTRUCTIONS = ["pull the handle to open the drawer", "press the button to turn on the led light"]
+INSTRUCTIONS = [VALIDATION_INSTRUCTION["open_drawer"], VALIDATION_INSTRUCTION["turn_on_led"]]
 
 
 class HeldPoints:

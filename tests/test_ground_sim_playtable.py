@@ -47,7 +47,7 @@ def test_lift_the_red_block_masks_cover_block_and_gripper(frame):
 
 
 def test_every_playtable_instruction_names_entities_the_env_renders(frame):
-    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION
+    from visaflow_core.datasets.calvin_tasks import TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION
 
     _, seg = frame
     assert len(TRAIN_INSTRUCTIONS) == len(VALIDATION_INSTRUCTION) == 34

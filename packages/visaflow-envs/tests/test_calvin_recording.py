@@ -9,9 +9,9 @@ import pytest
 from click.testing import CliRunner
 from visaflow_cli.main import cli
 from visaflow_core.datasets.calvin import CalvinDataset, PackedCalvinDataset
+from visaflow_core.datasets.calvin_tasks import TRAIN_INSTRUCTIONS
 from visaflow_envs.calvin.recording import RecordingError, _paraphrase, record_split, start_offset
 from visaflow_envs.calvin.sequences import TASK_NAMES
-from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
 
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from visaflow_core import registry
+from visaflow_core.datasets.calvin_tasks import TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION
 from visaflow_envs.playtable import PlaytableEnv
 from visaflow_envs.playtable.check import expert_check, initial_scene_obs, run_task
 from visaflow_envs.playtable.expert import ExpertPolicy
-from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION
 from visaflow_envs.playtable.tasks import TASK_NAMES, get_task_info_for_set
 
 
@@ -24,7 +24,7 @@ def test_expert_is_a_registered_policy(env):
     obs, _ = env.reset(seed=0)
     a = policy.step(obs, VALIDATION_INSTRUCTION["open_drawer"])
     assert a.shape == (7,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1.0)
-    with pytest.raises(ValueError, match="unknown playtable instruction"):
+    with pytest.raises(ValueError, match="unknown CALVIN instruction"):
         policy.step(obs, "juggle the blocks")
 
 

@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from visaflow_envs.playtable.instructions import (
+from visaflow_core.datasets import calvin_tasks
+from visaflow_core.datasets.calvin_tasks import (
     EARLIER_VALIDATION_INSTRUCTION,
     TRAIN_INSTRUCTIONS,
     VALIDATION_INSTRUCTION,
@@ -129,7 +130,8 @@ def test_unknown_task_is_a_clear_error():
 
 
 def test_instructions_cover_every_task_and_map_back():
-    assert set(VALIDATION_INSTRUCTION) == set(TASK_NAMES) == set(TRAIN_INSTRUCTIONS)
+    assert TASK_NAMES == calvin_tasks.TASK_NAMES  # the playtable implements CALVIN's tasks, in the same order
+    assert list(VALIDATION_INSTRUCTION) == list(TASK_NAMES) == list(TRAIN_INSTRUCTIONS)
     assert VALIDATION_INSTRUCTION["open_drawer"] == "pull the handle to open the drawer"
     assert VALIDATION_INSTRUCTION["turn_on_led"] == "press the button to turn on the led light"
     for task in TASK_NAMES:
@@ -139,5 +141,5 @@ def test_instructions_cover_every_task_and_map_back():
         assert all(task_for_instruction(t) == task for t in TRAIN_INSTRUCTIONS[task])
         assert task_for_instruction(EARLIER_VALIDATION_INSTRUCTION[task]) == task
         assert task_for_instruction(task) == task
-    with pytest.raises(ValueError, match="unknown playtable instruction"):
+    with pytest.raises(ValueError, match="unknown CALVIN instruction"):
         task_for_instruction("make me a sandwich")

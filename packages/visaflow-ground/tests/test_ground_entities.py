@@ -1,20 +1,23 @@
 """entities(): manipulator + CALVIN objects for all 34 tasks' train and validation instructions; SthV2 placeholders."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
+from visaflow_core.datasets.calvin_tasks import (
+    COLORS,
+    EARLIER_VALIDATION_INSTRUCTION,
+    TASK_NAMES,
+    TRAIN_INSTRUCTIONS,
+    VALIDATION_INSTRUCTION,
+)
 from visaflow_ground import entities, normalize_phrase, sthv2_entities
 from visaflow_ground.entities import canonical_name, entity_names, task_objects
 
-_spec = importlib.util.spec_from_file_location("calvin_instructions", Path(__file__).with_name("calvin_instructions.py"))
-calvin = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(calvin)
+#: both published validation files (the later one is used by CALVIN's evaluation)
+VALIDATION = {t: [EARLIER_VALIDATION_INSTRUCTION[t], VALIDATION_INSTRUCTION[t]] for t in TASK_NAMES}
 
 
 def _expected(task: str) -> list[str]:
     """Canonical object names of a CALVIN task, in OBJECT_ORDER."""
-    color = next((c for c in calvin.COLORS if f"_{c}_" in task), None)
+    color = next((c for c in COLORS if f"_{c}_" in task), None)
     drawer = ["drawer handle", "drawer"]
     if task.startswith(("rotate_", "push_")) and color or task.startswith("lift_") and task.endswith("_table"):
         return [f"{color} block"]
@@ -41,7 +44,7 @@ def _expected(task: str) -> list[str]:
 
 @pytest.mark.parametrize("split", ["train", "validation"])
 def test_every_calvin_instruction(split):
-    table = calvin.TRAIN if split == "train" else calvin.VALIDATION
+    table = TRAIN_INSTRUCTIONS if split == "train" else VALIDATION
     assert len(table) == 34
     for task, instructions in table.items():
         for text in instructions:
@@ -54,8 +57,8 @@ def test_every_calvin_instruction(split):
 
 def test_train_and_validation_ground_the_same_entities():
     """The policy trains on any paraphrase and is evaluated on the validation sentence: one entity set per task."""
-    for task in calvin.TRAIN:
-        sets = {tuple(entity_names(t)) for t in calvin.TRAIN[task] + calvin.VALIDATION[task]}
+    for task in TASK_NAMES:
+        sets = {tuple(entity_names(t)) for t in TRAIN_INSTRUCTIONS[task] + VALIDATION[task]}
         assert len(sets) == 1, f"{task}: {sorted(sets)}"
 
 

@@ -158,7 +158,7 @@ def language(name, roots, split, json_out) -> None:
     """Per task: is CALVIN's validation instruction nearer its own training paraphrases than another task's?"""
     from visaflow_core import registry
     from visaflow_core.datasets.calvin import CalvinDataset
-    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION
+    from visaflow_core.datasets.calvin_tasks import TRAIN_INSTRUCTIONS, VALIDATION_INSTRUCTION
 
     encoder = registry.create("language", name)
     tables = {"paraphrases": TRAIN_INSTRUCTIONS}

@@ -53,7 +53,7 @@ class RecordingError(RuntimeError):
 
 def _paraphrase(seed: int, split: str, task: str, k: int) -> str:
     """Training paraphrase of the task's k-th demonstration: item k mod n of a shuffle seeded by (seed, split, task)."""
-    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
+    from visaflow_core.datasets.calvin_tasks import TRAIN_INSTRUCTIONS
 
     paraphrases = TRAIN_INSTRUCTIONS[task]
     order = np.random.default_rng([seed, sum(map(ord, split)), TASK_NAMES.index(task)]).permutation(len(paraphrases))
@@ -195,7 +195,7 @@ class _Embedder:
 
 def _write_index(split_dir: Path, manifest: dict, embed: _Embedder, entity_names: dict[int, str]) -> None:
     """The split's index files (visaflow_core.datasets.calvin writers), then the manifest that lists them."""
-    from visaflow_envs.playtable.instructions import TRAIN_INSTRUCTIONS
+    from visaflow_core.datasets.calvin_tasks import TRAIN_INSTRUCTIONS
 
     episodes = manifest["episodes"]
     calvin.write_episode_ids(split_dir, [[e["start"], e["end"]] for e in episodes])

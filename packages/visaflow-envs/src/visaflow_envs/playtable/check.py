@@ -64,7 +64,7 @@ def initial_scene_obs(task: str, scene: str, rng: np.random.Generator) -> np.nda
 
 def run_task(env, expert, task: str, scene_obs: np.ndarray, seed: int, ep_len: int = EP_LEN) -> bool:
     """Reset env to scene_obs, run the prerequisite (a grasp for place tasks) and the expert; success?"""
-    from .instructions import VALIDATION_INSTRUCTION
+    from visaflow_core.datasets.calvin_tasks import VALIDATION_INSTRUCTION
 
     obs, _ = env.reset(seed=seed, scene_obs=scene_obs)
     if task in ("place_in_slider", "place_in_drawer"):  # CALVIN's precondition: a block is grasped

@@ -15,10 +15,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from visaflow_core.datasets.calvin_tasks import task_for_instruction
 
 from visaflow_envs.playtable import scene as S
 from visaflow_envs.playtable.env import MAX_REL_ORN, MAX_REL_POS
-from visaflow_envs.playtable.instructions import task_for_instruction
 
 OPEN, CLOSE = 1.0, -1.0
 SAFE_Z = 0.62

@@ -11,8 +11,8 @@ from collections.abc import Callable, Iterable
 from functools import partial
 
 import numpy as np
+from visaflow_core.datasets.calvin_tasks import COLORS
 
-COLORS = ("red", "blue", "pink")
 BLOCK_NAMES = tuple(f"{c}_block" for c in COLORS)
 SURFACES = frozenset({"table", "plank", "drawer"})
 
