@@ -10,7 +10,6 @@ from visaflow_encode import (
     StreamingFlow,
     amplification_mask,
     default_entities,
-    grid_points,
     modulate,
 )
 
@@ -23,17 +22,6 @@ def test_default_entities_parse_names_from_the_instruction():
     assert default_entities("wipe the table", "human", names) == ["hand"]
     with pytest.raises(ValueError, match="domain"):
         default_entities("x", "dog")
-
-
-def test_grid_points_lie_in_the_mask_and_spread_over_it():
-    mask = np.zeros((50, 60), bool)
-    mask[10:30, 5:45] = True
-    pts = grid_points(mask, 50)
-    assert 0 < len(pts) <= 50 and pts.dtype == np.float32
-    assert mask[pts[:, 1].astype(int), pts[:, 0].astype(int)].all()
-    assert pts[:, 0].max() - pts[:, 0].min() > 25 and pts[:, 1].max() - pts[:, 1].min() > 10
-    assert len(grid_points(mask[10:11, 5:8], 50)) == 3  # a small mask gives all its pixels
-    assert len(grid_points(np.zeros((4, 4), bool), 5)) == 0
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ from visaflow_encode.pipeline import (
     FlowPipeline,
     StreamingFlow,
     default_entities,
-    grid_points,
 )
 
 __all__ = [
@@ -23,7 +22,6 @@ __all__ = [
     "amplification_mask",
     "amplification_mask_naive",
     "default_entities",
-    "grid_points",
     "modulate",
     "modulate_naive",
 ]

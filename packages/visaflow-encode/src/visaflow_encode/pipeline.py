@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from visaflow_core import Clip, EntitySegmentation, Tracks, registry
 from visaflow_core.contracts import check_image, check_video
+from visaflow_core.sampling import sample_points
 
 from visaflow_encode.mask import amplification_mask, best_of, modulate
 
@@ -65,22 +66,6 @@ def default_entities(instruction: str, domain: str, names: Sequence[str] = ()) -
             found.append(name)
             text = text.replace(key, " ")
     return found
-
-
-def grid_points(mask: np.ndarray, n: int) -> np.ndarray:
-    """Up to n points float32 (n', 2) (x, y) px on a regular grid inside bool mask (H, W), in raster order."""
-    ys, xs = np.nonzero(mask)
-    if n <= 0 or len(xs) == 0:
-        return np.zeros((0, 2), np.float32)
-    if len(xs) > n:
-        step = max(1, int(np.floor(np.sqrt(len(xs) / n))))
-        on_grid = (ys % step == step // 2) & (xs % step == step // 2)
-        if on_grid.sum() >= n:
-            ys, xs = ys[on_grid], xs[on_grid]
-        if len(xs) > n:
-            pick = np.linspace(0, len(xs) - 1, n).round().astype(np.int64)
-            ys, xs = ys[pick], xs[pick]
-    return np.stack([xs, ys], axis=1).astype(np.float32)
 
 
 class FlowPipeline:
@@ -179,11 +164,13 @@ class FlowPipeline:
         if not masks:
             masks = [np.ones((h, w), dtype=bool)]
             info["entities"] = ["<whole image>"]
+        # equal shares (the first num_points % K entities get one more); a mask smaller than its share gives
+        # all its pixels and the rest is not redistributed, so the points equal those of earlier runs
         shares = [self.num_points // len(masks) + (i < self.num_points % len(masks)) for i in range(len(masks))]
-        points = [grid_points(m, n) for m, n in zip(masks, shares)]
-        info["points_per_entity"] = [len(p) for p in points]
-        xy = np.concatenate(points) if points else np.zeros((0, 2), np.float32)
-        return np.concatenate([np.zeros((len(xy), 1), np.float32), xy], axis=1), info
+        queries = [sample_points(m, n, strategy="raster") if n else np.zeros((0, 3), np.float32)
+                   for m, n in zip(masks, shares)]
+        info["points_per_entity"] = [len(q) for q in queries]
+        return np.concatenate(queries), info
 
     # -- offline -----------------------------------------------------------------------------------
 

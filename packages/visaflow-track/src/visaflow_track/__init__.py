@@ -1,5 +1,7 @@
 """visaflow-track: point sampling in masks, point trackers (lk, cotracker, static) and TAP-Vid metrics.
 
+`sample_points` is visaflow_core.sampling's, the one sampler every package uses (re-exported here).
+
 Usable alone (core + numpy + OpenCV):
 
     from visaflow_core import registry
@@ -10,8 +12,9 @@ Usable alone (core + numpy + OpenCV):
 
 from importlib.metadata import PackageNotFoundError, version
 
+from visaflow_core.sampling import sample_points
+
 from visaflow_track.metrics import THRESHOLDS, tapvid_metrics
-from visaflow_track.sampling import sample_points
 
 try:
     __version__ = version("visaflow-track")

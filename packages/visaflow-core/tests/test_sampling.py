@@ -1,8 +1,8 @@
-"""sample_points: counts, per-entity quotas, points inside masks, grid vs random, clear errors."""
+"""sample_points: counts, per-entity quotas, points inside masks, grid vs random vs raster, clear errors."""
 
 import numpy as np
 import pytest
-from visaflow_track import sample_points
+from visaflow_core.sampling import sample_points
 
 
 def _masks():
@@ -17,7 +17,7 @@ def _inside(masks, queries, labels):
     return masks[labels, y, x].all()
 
 
-@pytest.mark.parametrize("strategy", ["grid", "random"])
+@pytest.mark.parametrize("strategy", ["grid", "random", "raster"])
 def test_count_is_exact_with_equal_quota(strategy):
     masks = _masks()
     queries, labels = sample_points(masks, 100, strategy=strategy, return_labels=True)
@@ -45,6 +45,25 @@ def test_grid_is_regular_and_random_is_seeded():
     b = sample_points(mask, 30, strategy="random", seed=3)
     c = sample_points(mask, 30, strategy="random", seed=4)
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_raster_keeps_the_flow_pipelines_points():
+    """Golden points of the pipeline's former `grid_points(mask, n)` (visaflow-encode), which "raster" replaced:
+    a pixel-aligned lattice (y % s == x % s == s // 2) thinned evenly in raster order."""
+    square = np.zeros((20, 24), bool)
+    square[3:15, 5:17] = True
+    assert sample_points(square, 9, strategy="raster")[:, 1:].tolist() == [
+        [6, 6], [10, 6], [14, 6], [6, 10], [10, 10], [14, 10], [6, 14], [10, 14], [14, 14]]
+    yy, xx = np.mgrid[:20, :24]
+    disk = (yy - 9.5) ** 2 + (xx - 11) ** 2 < 30
+    assert sample_points(disk, 6, strategy="raster")[:, 1:].tolist() == [
+        [7, 7], [13, 7], [10, 10], [13, 10], [7, 13], [13, 13]]
+    line = np.zeros((20, 24), bool)
+    line[4, 2:9] = True
+    assert sample_points(line, 5, strategy="raster")[:, 1:].tolist() == [[2, 4], [4, 4], [5, 4], [6, 4], [8, 4]]
+    assert len(sample_points(line, 50, strategy="raster")) == 7  # a small mask gives all its pixels
+    with pytest.raises(ValueError, match="raster"):
+        sample_points(line, stride=4, strategy="raster")
 
 
 def test_stride_keeps_thin_masks():

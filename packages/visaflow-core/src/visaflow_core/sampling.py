@@ -1,4 +1,8 @@
-"""Dense query points inside entity masks, with a per-entity quota so small objects are not starved."""
+"""Dense query points inside entity masks, with a per-entity quota so small objects are not starved.
+
+The one query sampler of visaflow: `visaflow track` (re-exported as `visaflow_track.sample_points`) and
+the flow pipeline of visaflow-encode (strategy "raster") both call `sample_points`.
+"""
 
 from __future__ import annotations
 
@@ -50,6 +54,28 @@ def _grid_count(mask: np.ndarray, count: int) -> np.ndarray:
     return points[keep]
 
 
+def _raster_count(mask: np.ndarray, count: int) -> np.ndarray:
+    """`count` points (x, y) of a pixel-aligned lattice inside a non-empty mask, in raster order.
+
+    The lattice is the pixels with y % s == x % s == s // 2 for s = floor(sqrt(area / count)); when it
+    holds fewer than `count` points every mask pixel is used instead. `count` of them are then kept,
+    evenly spaced in raster order (count >= area keeps every pixel).
+    """
+    ys, xs = np.nonzero(mask)
+    if len(xs) > count:
+        step = max(1, int(np.floor(np.sqrt(len(xs) / count))))
+        on_grid = (ys % step == step // 2) & (xs % step == step // 2)
+        if on_grid.sum() >= count:
+            ys, xs = ys[on_grid], xs[on_grid]
+        if len(xs) > count:
+            pick = np.linspace(0, len(xs) - 1, count).round().astype(np.int64)
+            ys, xs = ys[pick], xs[pick]
+    return np.stack([xs, ys], axis=1).astype(np.float32)
+
+
+STRATEGIES = ("grid", "random", "raster")
+
+
 def sample_points(
     masks: np.ndarray,
     n: int | None = None,
@@ -63,8 +89,10 @@ def sample_points(
 
     Give either `n` (total count, split equally over non-empty masks, so a small object gets as many
     points as a large one unless it has fewer pixels) or `stride` (every `stride` px on a grid; each
-    non-empty mask gets at least its most central pixel). strategy "grid" (regular lattice) or "random"
-    (uniform over the mask's pixels, seeded). return_labels adds int (N,) mask indices.
+    non-empty mask gets at least its most central pixel). strategy "grid" (regular lattice centred in
+    the image, the sparsest one with enough points), "random" (uniform over the mask's pixels, seeded)
+    or "raster" (the flow pipeline's: a pixel-aligned lattice in raster order, see `_raster_count`; with
+    `n` only). return_labels adds int (N,) mask indices.
     """
     masks = np.asarray(masks)
     if masks.dtype != bool:
@@ -73,10 +101,12 @@ def sample_points(
         masks = masks[None]
     if masks.ndim != 3:
         raise ValueError(f"masks must be bool (K, H, W), got shape {masks.shape}")
-    if strategy not in ("grid", "random"):
-        raise ValueError(f"strategy must be 'grid' or 'random', got {strategy!r}")
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     if (n is None) == (stride is None):
         raise ValueError("give exactly one of n (a point count) or stride (grid spacing in px)")
+    if strategy == "raster" and n is None:
+        raise ValueError("strategy 'raster' takes a point count n, not a stride")
     areas = masks.reshape(len(masks), -1).sum(axis=1).astype(int)
     nonempty = int((areas > 0).sum())
     if nonempty == 0:
@@ -97,6 +127,8 @@ def sample_points(
         if quotas is not None:
             if strategy == "grid":
                 pts = _grid_count(mask, int(quotas[k]))
+            elif strategy == "raster":
+                pts = _raster_count(mask, int(quotas[k]))
             else:
                 ys, xs = np.nonzero(mask)
                 pick = rng.choice(len(xs), size=int(quotas[k]), replace=False)
