@@ -14,18 +14,13 @@ from visaflow_core.datasets.calvin_tasks import (
     VALIDATION_INSTRUCTION,
     task_for_instruction,
 )
+from visaflow_core.rotations import axis_angle, quat_mul
 from visaflow_envs.playtable.tasks import TASK_NAMES, get_task_info, get_task_info_for_set
 
 
 def quat_z(deg: float, tilt_x: float = 0.0) -> np.ndarray:
     """xyzw quaternion of Rz(deg) * Rx(tilt_x) (degrees)."""
-    a, b = math.radians(deg) / 2, math.radians(tilt_x) / 2
-    qz = np.array([0, 0, math.sin(a), math.cos(a)])
-    qx = np.array([math.sin(b), 0, 0, math.cos(b)])
-    x1, y1, z1, w1 = qz
-    x2, y2, z2, w2 = qx
-    return np.array([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2, w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2])
+    return quat_mul(axis_angle([0, 0, 1], math.radians(deg)), axis_angle([1, 0, 0], math.radians(tilt_x)))
 
 
 def base_info() -> dict:

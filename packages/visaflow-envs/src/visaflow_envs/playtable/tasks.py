@@ -12,24 +12,15 @@ from functools import partial
 
 import numpy as np
 from visaflow_core.datasets.calvin_tasks import COLORS
+from visaflow_core.rotations import matrix_to_euler, quat_to_mat
 
 BLOCK_NAMES = tuple(f"{c}_block" for c in COLORS)
 SURFACES = frozenset({"table", "plank", "drawer"})
 
 
-def _quat_matrix(q) -> np.ndarray:
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def relative_euler_deg(q0, q1) -> tuple[float, float, float]:
     """Extrinsic xyz euler (deg) of the world-frame rotation taking quaternion q0 (xyzw) to q1, like CALVIN."""
-    r = _quat_matrix(q1) @ _quat_matrix(q0).T
-    x = np.degrees(np.arctan2(r[2, 1], r[2, 2]))
-    y = np.degrees(-np.arcsin(np.clip(r[2, 0], -1.0, 1.0)))
-    z = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+    x, y, z = np.degrees(matrix_to_euler(quat_to_mat(q1) @ quat_to_mat(q0).T))
     return float(x), float(y), float(z)
 
 

@@ -11,17 +11,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from visaflow_core.rotations import axis_angle, frame_matrix, mat_to_quat, quat_mul, quat_to_mat, slerp
 
 from visaflow_envs.videos import scene
-from visaflow_envs.videos.geometry import (
-    axis_angle,
-    frame_matrix,
-    mat_to_quat,
-    min_jerk,
-    quat_mul,
-    quat_to_mat,
-    slerp,
-)
 from visaflow_envs.videos.hand import PALM_HALF, HandStyle
 
 #: template -> planner name; the order fixes labels.json's class indices
@@ -48,6 +40,12 @@ def fill_template(template: str, placeholders: list[str]) -> str:
     for name, rest in zip(placeholders, parts[1:]):
         out += name + rest
     return out
+
+
+def min_jerk(s: np.ndarray | float) -> np.ndarray:
+    """Minimum-jerk time scaling of s in [0, 1] (zero velocity and acceleration at both ends)."""
+    s = np.clip(s, 0.0, 1.0)
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
 
 
 class HandTimeline:

@@ -11,8 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from visaflow_envs.videos.geometry import axis_angle, quat_mul
+from visaflow_core.rotations import axis_angle, quat_mul
 
 #: skin tones (RGB in [0, 1]) from light to dark; a clip jitters one of them
 SKIN_TONES = (

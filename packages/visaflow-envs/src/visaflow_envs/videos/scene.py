@@ -11,8 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from visaflow_envs.videos.geometry import axis_angle, quat_mul
+from visaflow_core.rotations import axis_angle, quat_mul
 
 TEXTURE_SIZE = 128
 
