@@ -9,19 +9,8 @@ from visaflow_encode import (
     FlowPipeline,
     StreamingFlow,
     amplification_mask,
-    default_entities,
     modulate,
 )
-
-
-def test_default_entities_parse_names_from_the_instruction():
-    names = ["gripper", "robot arm", "red block", "drawer", "drawer handle", "table"]
-    assert default_entities("Lift the red block", "robot", names) == ["gripper", "red block"]
-    assert default_entities("grasp the drawer handle and open the drawer", "robot", names) == \
-        ["gripper", "drawer handle", "drawer"]
-    assert default_entities("wipe the table", "human", names) == ["hand"]
-    with pytest.raises(ValueError, match="domain"):
-        default_entities("x", "dog")
 
 
 @pytest.fixture

@@ -10,7 +10,6 @@ from visaflow_encode.pipeline import (
     DEFAULT_RADIUS,
     FlowPipeline,
     StreamingFlow,
-    default_entities,
 )
 
 __all__ = [
@@ -21,7 +20,6 @@ __all__ = [
     "StreamingFlow",
     "amplification_mask",
     "amplification_mask_naive",
-    "default_entities",
     "modulate",
     "modulate_naive",
 ]

@@ -19,13 +19,13 @@ points a tracker loses are marked invisible and do not light the mask.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 from visaflow_core import Clip, EntitySegmentation, Tracks, registry
 from visaflow_core.contracts import check_image, check_video
+from visaflow_core.entities import entities
 from visaflow_core.sampling import sample_points
 
 from visaflow_encode.mask import amplification_mask, best_of, modulate
@@ -37,44 +37,19 @@ DEFAULT_ALPHA = 1.0
 #: Default number of query points per clip (split equally over the grounded entities).
 DEFAULT_NUM_POINTS = 256
 
-#: The manipulator phrase grounded for each domain.
-MANIPULATOR = {"robot": "gripper", "human": "hand"}
 #: Phrases treated as the manipulator (dropped by manipulator=False).
 MANIPULATOR_PHRASES = frozenset({"gripper", "robot gripper", "hand", "hands", "robot arm", "arm", "robot"})
-#: Segmentation names never taken as task objects by the default entity parser.
-_CONTEXT_NAMES = frozenset({"table", "robot arm", "background", "floor", "wall"})
 
 EntitiesFn = Callable[..., list[str]]
-
-
-def default_entities(instruction: str, domain: str, names: Sequence[str] = ()) -> list[str]:
-    """Registry-free entity parser: [manipulator phrase of the domain] + every name in `names` found in the instruction.
-
-    Names are matched as whole words, case-insensitively, longest first (so "drawer handle" wins over
-    "drawer"); "table", "robot arm" and the manipulators are never objects. Inject
-    `visaflow_ground.entities` instead for the full parser.
-    """
-    if domain not in MANIPULATOR:
-        raise ValueError(f"domain must be one of {sorted(MANIPULATOR)}, got {domain!r}")
-    text = " " + re.sub(r"[^a-z0-9]+", " ", instruction.lower()) + " "
-    found = [MANIPULATOR[domain]]
-    for name in sorted({n.lower() for n in names}, key=len, reverse=True):
-        if name in _CONTEXT_NAMES or name in MANIPULATOR_PHRASES:
-            continue
-        key = " " + re.sub(r"[^a-z0-9]+", " ", name).strip() + " "
-        if key in text:
-            found.append(name)
-            text = text.replace(key, " ")
-    return found
 
 
 class FlowPipeline:
     """Clip -> ViSA-Flow features z float32 (T, n_tokens, D) plus the tracks behind them.
 
     grounder/segmenter/tracker/encoder: Protocol objects (see `from_registry`). radius r (px) and alpha
-    as in Eq. 1/2. entities: callable (instruction, domain[, placeholders=...]) -> phrases, e.g.
-    `visaflow_ground.entities` (placeholders are passed when a clip's meta carries them, as
-    Something-Something-V2 labels do); None uses `default_entities` with the segmentation names.
+    as in Eq. 1/2. entities: callable (instruction, domain[, placeholders=...]) -> phrases (placeholders
+    are passed when a clip's meta carries them, as Something-Something-V2 labels do); None uses
+    visaflow's entity parser, `visaflow_core.entities.entities`.
     """
 
     def __init__(self, grounder: Any, segmenter: Any, tracker: Any, encoder: Any, *,
@@ -110,14 +85,11 @@ class FlowPipeline:
 
     # -- grounding ---------------------------------------------------------------------------------
 
-    def phrases(self, instruction: str, domain: str, segmentation: EntitySegmentation | None = None,
-                placeholders: Sequence[str] | None = None) -> list[str]:
+    def phrases(self, instruction: str, domain: str, placeholders: Sequence[str] | None = None) -> list[str]:
         """Entity phrases to ground for this instruction (manipulator first unless manipulator=False)."""
-        if self.entities_fn is not None:
-            hints = {} if placeholders is None else {"placeholders": list(placeholders)}
-            found = list(self.entities_fn(instruction, domain, **hints))
-        else:
-            found = default_entities(instruction, domain, segmentation.names.values() if segmentation else ())
+        parse = self.entities_fn if self.entities_fn is not None else entities
+        hints = {} if placeholders is None else {"placeholders": list(placeholders)}
+        found = list(parse(instruction, domain, **hints))
         if not self.manipulator:
             found = [p for p in found if p.lower() not in MANIPULATOR_PHRASES]
         return list(dict.fromkeys(found))
@@ -136,7 +108,7 @@ class FlowPipeline:
                                 "warnings": []}
         masks: list[np.ndarray] = []
         if self.use_segmentation:
-            phrases = self.phrases(instruction, domain, seg0, placeholders)
+            phrases = self.phrases(instruction, domain, placeholders)
             info["phrases"] = phrases
             context = {"segmentation": seg0} if seg0 is not None else {}
             detections = self.grounder.ground(frame, phrases, **context) if phrases else []

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 from visaflow_core import Detection, EntitySegmentation
 from visaflow_core.contracts import check_image
+from visaflow_core.entities import canonical_name, normalize_phrase
 
-from visaflow_ground.entities import canonical_name, normalize_phrase
 from visaflow_ground.result import record_missing
 
 
@@ -36,7 +36,7 @@ def _segmentation(context: dict[str, Any], image: np.ndarray, who: str) -> Entit
 
 def entity_ids(seg: EntitySegmentation, phrase: str) -> list[int]:
     """Ids whose entity name matches `phrase`, tried as written, then as its vocabulary name ("sliding door"
-    -> "slider", `visaflow_ground.entities.canonical_name`): the exact name, else names ending in it
+    -> "slider", `visaflow_core.entities.canonical_name`): the exact name, else names ending in it
     ("block" -> every "* block")."""
     want = normalize_phrase(phrase)
     keys = list(dict.fromkeys((want, canonical_name(want))))

@@ -8,8 +8,14 @@ from visaflow_core.datasets.calvin_tasks import (
     TRAIN_INSTRUCTIONS,
     VALIDATION_INSTRUCTION,
 )
-from visaflow_ground import entities, normalize_phrase, sthv2_entities
-from visaflow_ground.entities import canonical_name, entity_names, task_objects
+from visaflow_core.entities import (
+    canonical_name,
+    entities,
+    entity_names,
+    normalize_phrase,
+    sthv2_entities,
+    task_objects,
+)
 
 #: both published validation files (the later one is used by CALVIN's evaluation)
 VALIDATION = {t: [EARLIER_VALIDATION_INSTRUCTION[t], VALIDATION_INSTRUCTION[t]] for t in TASK_NAMES}

@@ -1,5 +1,9 @@
 """Instruction -> entity phrases (paper Sec. III-B: the manipulator plus the task objects named by l).
 
+visaflow's one entity parser: the grounding stage (visaflow-ground re-exports it, its `sim` grounder
+maps phrases back with `canonical_name`) and the flow pipeline of visaflow-encode (its default) both use
+it, so it lives in core.
+
 Every entity has a canonical `name` from the shared visaflow vocabulary, which the `sim` grounder finds
 in the renderer's segmentation: "gripper" / "robot arm" / "hand" for manipulators and CALVIN's objects
 "red block", "blue block", "pink block", "block" (any block), "drawer", "drawer handle", "slider",
@@ -24,15 +28,15 @@ import re
 from collections.abc import Iterable, Mapping
 from typing import Any, NamedTuple
 
+from visaflow_core.datasets.calvin_tasks import COLORS
+
 #: domain -> default manipulator phrase ("robot arm" is the documented alternative for robot data)
 MANIPULATORS: dict[str, str] = {"robot": "gripper", "human": "hand"}
-
-_COLORS = ("red", "blue", "pink")
 
 #: (regular expression, name, phrase): phrase None keeps the matched words as the grounding phrase.
 #: Longest match wins, so "handle of the drawer" beats "drawer" and "door handle" beats "handle".
 _VOCABULARY: tuple[tuple[str, str, str | None], ...] = (
-    *((rf"{c} (?:block|cube)s?", f"{c} block", None) for c in _COLORS),
+    *((rf"{c} (?:block|cube)s?", f"{c} block", None) for c in COLORS),
     (r"(?:drawer handle|handle of the drawer)", "drawer handle", None),
     (r"handle", "drawer handle", "drawer handle"),
     (r"(?:cabinet drawer|drawer)s?", "drawer", None),
