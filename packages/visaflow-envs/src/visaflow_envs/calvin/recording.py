@@ -36,7 +36,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from visaflow_core.datasets import calvin
+from visaflow_core.datasets import calvin as calvin_format
 
 from visaflow_envs.calvin.sequences import TASK_NAMES, initial_states, plan_to
 
@@ -198,16 +198,16 @@ def _write_index(split_dir: Path, manifest: dict, embed: _Embedder, entity_names
     from visaflow_core.datasets.calvin_tasks import TRAIN_INSTRUCTIONS
 
     episodes = manifest["episodes"]
-    calvin.write_episode_ids(split_dir, [[e["start"], e["end"]] for e in episodes])
+    calvin_format.write_episode_ids(split_dir, [[e["start"], e["end"]] for e in episodes])
     # a resumed run that went back to a scene gives that scene a list of ranges
-    calvin.write_scene_info(split_dir, [(e["scene"], e["start"], e["end"]) for e in episodes])
+    calvin_format.write_scene_info(split_dir, [(e["scene"], e["start"], e["end"]) for e in episodes])
     anns = [e["instruction"] for e in episodes]
-    calvin.write_language_annotations(
+    calvin_format.write_language_annotations(
         split_dir, anns, [e["task"] for e in episodes], embed(anns) if anns else np.zeros((0, 1, 384), np.float32),
         [(e["ann_start"], e["end"]) for e in episodes],
     )
-    calvin.write_paraphrases(split_dir, {t: TRAIN_INSTRUCTIONS[t] for t in dict.fromkeys(e["task"] for e in episodes)})
-    calvin.write_entity_names(split_dir, entity_names)
+    calvin_format.write_paraphrases(split_dir, {t: TRAIN_INSTRUCTIONS[t] for t in dict.fromkeys(e["task"] for e in episodes)})
+    calvin_format.write_entity_names(split_dir, entity_names)
     _atomic_write(split_dir / MANIFEST, lambda p: p.write_text(json.dumps(manifest, indent=1)))
 
 
@@ -273,7 +273,7 @@ def record_split(
                 raise RecordingError(f"the expert failed {task} in scene {scene} {max_attempts} times (rep {rep}); lower --noise")
             frames, task_start = result
             for i, fr in enumerate(frames):
-                calvin.write_frame(split_dir, next_frame + i, fr)
+                calvin_format.write_frame(split_dir, next_frame + i, fr)
             manifest["episodes"].append({
                 "scene": scene, "task": task, "rep": rep, "seed": ep_seed, "start": next_frame,
                 "end": next_frame + len(frames) - 1, "ann_start": next_frame + task_start,
