@@ -9,31 +9,8 @@ from visaflow_encode import (
     FlowPipeline,
     StreamingFlow,
     amplification_mask,
-    default_entities,
-    grid_points,
     modulate,
 )
-
-
-def test_default_entities_parse_names_from_the_instruction():
-    names = ["gripper", "robot arm", "red block", "drawer", "drawer handle", "table"]
-    assert default_entities("Lift the red block", "robot", names) == ["gripper", "red block"]
-    assert default_entities("grasp the drawer handle and open the drawer", "robot", names) == \
-        ["gripper", "drawer handle", "drawer"]
-    assert default_entities("wipe the table", "human", names) == ["hand"]
-    with pytest.raises(ValueError, match="domain"):
-        default_entities("x", "dog")
-
-
-def test_grid_points_lie_in_the_mask_and_spread_over_it():
-    mask = np.zeros((50, 60), bool)
-    mask[10:30, 5:45] = True
-    pts = grid_points(mask, 50)
-    assert 0 < len(pts) <= 50 and pts.dtype == np.float32
-    assert mask[pts[:, 1].astype(int), pts[:, 0].astype(int)].all()
-    assert pts[:, 0].max() - pts[:, 0].min() > 25 and pts[:, 1].max() - pts[:, 1].min() > 10
-    assert len(grid_points(mask[10:11, 5:8], 50)) == 3  # a small mask gives all its pixels
-    assert len(grid_points(np.zeros((4, 4), bool), 5)) == 0
 
 
 @pytest.fixture

@@ -10,8 +10,6 @@ from visaflow_encode.pipeline import (
     DEFAULT_RADIUS,
     FlowPipeline,
     StreamingFlow,
-    default_entities,
-    grid_points,
 )
 
 __all__ = [
@@ -22,8 +20,6 @@ __all__ = [
     "StreamingFlow",
     "amplification_mask",
     "amplification_mask_naive",
-    "default_entities",
-    "grid_points",
     "modulate",
     "modulate_naive",
 ]
