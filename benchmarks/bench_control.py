@@ -39,7 +39,7 @@ class TimedFeaturizer:
 def _agent(env, language):
     from visaflow_core import registry
     from visaflow_encode.pipeline import FlowPipeline, StreamingFlow
-    from visaflow_policy import VisaFlowAgent, VisaFlowConfig, VisaFlowPolicy
+    from visaflow_policy import VisaFlowAgent, VisaFlowConfig, VisaFlowModel
 
     encoder = registry.create("encoder", "mae", weights=str(small_mae()))
     pipe = FlowPipeline(registry.create("grounder", "sim"), registry.create("segmenter", "sim"),
@@ -47,7 +47,7 @@ def _agent(env, language):
     run_dir = SCRATCH / "policy-tiny"
     cfg = VisaFlowConfig.preset("tiny", z_tokens=encoder.n_tokens, z_dim=encoder.dim,
                                 lang_dim=int(np.asarray(language.encode(["probe"])).shape[-1]))
-    VisaFlowPolicy(cfg).save_pretrained(run_dir)
+    VisaFlowModel(cfg).save_pretrained(run_dir)
     featurizer = TimedFeaturizer(StreamingFlow(pipe))
     return VisaFlowAgent(run_dir, featurizer, language=language, entity_names=env.entity_names), featurizer
 

@@ -1,4 +1,4 @@
-"""Backward compatibility (as LeRobot's test_backward_compatibility): a small VisaFlowPolicy saved once with
+"""Backward compatibility (as LeRobot's test_backward_compatibility): a small VisaFlowModel saved once with
 `save_pretrained` (tests/golden/tiny-policy: config.json + model.safetensors, 120 KB) must keep loading with
 `from_pretrained` and give the outputs recorded beside it (inputs.safetensors -> outputs.safetensors), and the
 stage-2 training loss recorded beside it (every term of `finetune_loss`, GR-MG weights, of one training-mode
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
-from visaflow_policy import LossWeights, VisaFlowConfig, VisaFlowPolicy
+from visaflow_policy import LossWeights, VisaFlowConfig, VisaFlowModel
 from visaflow_policy.losses import finetune_loss
 
 GOLDEN = Path(__file__).parent / "golden" / "tiny-policy"
@@ -49,7 +49,7 @@ def _targets(cfg: VisaFlowConfig, valid: torch.Tensor) -> dict[str, torch.Tensor
             "obs_mask": obs_mask, "progress": torch.rand(b, h, generator=g)}
 
 
-def _loss(model: VisaFlowPolicy, inputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def _loss(model: VisaFlowModel, inputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """finetune_loss's terms (0-d) of a training-mode forward (CVAE posterior sampled after seeding with 0)."""
     model.train()
     torch.manual_seed(0)
@@ -61,7 +61,7 @@ def _loss(model: VisaFlowPolicy, inputs: dict[str, torch.Tensor], targets: dict[
 
 def _regenerate() -> None:
     torch.manual_seed(0)
-    model = VisaFlowPolicy(VisaFlowConfig.preset("tiny", **CONFIG)).eval()
+    model = VisaFlowModel(VisaFlowConfig.preset("tiny", **CONFIG)).eval()
     model.save_pretrained(GOLDEN)
     inputs = _inputs(model.config)
     with torch.no_grad():
@@ -76,7 +76,7 @@ def _regenerate() -> None:
 def test_the_saved_tiny_policy_loads_and_gives_its_recorded_outputs_and_loss():
     if os.environ.get("VISAFLOW_REGENERATE_GOLDEN"):
         _regenerate()
-    model = VisaFlowPolicy.from_pretrained(GOLDEN).eval()
+    model = VisaFlowModel.from_pretrained(GOLDEN).eval()
     assert model.config == VisaFlowConfig.preset("tiny", **CONFIG)
     inputs = load_file(str(GOLDEN / "inputs.safetensors"))
     expected = load_file(str(GOLDEN / "outputs.safetensors"))

@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 import torch
-from visaflow_policy import VisaFlowConfig, VisaFlowPolicy
+from visaflow_policy import VisaFlowConfig, VisaFlowModel
 
 CFG = {"z_tokens": 5, "z_dim": 8, "lang_dim": 8, "hidden": 32, "heads": 2, "layers": 1, "cvae_dim": 16,
        "cvae_heads": 2, "resampler_dim_head": 16}
@@ -21,7 +21,7 @@ def _inputs(cfg: VisaFlowConfig) -> dict[str, torch.Tensor]:
             "valid": torch.ones(2, cfg.history, dtype=torch.bool)}
 
 
-def _same_actions(a: VisaFlowPolicy, b: VisaFlowPolicy) -> bool:
+def _same_actions(a: VisaFlowModel, b: VisaFlowModel) -> bool:
     x = _inputs(a.config)
     with torch.no_grad():
         out_a, out_b = a.eval()(**x), b.eval()(**x)
@@ -29,9 +29,9 @@ def _same_actions(a: VisaFlowPolicy, b: VisaFlowPolicy) -> bool:
 
 
 @pytest.fixture
-def model() -> VisaFlowPolicy:
+def model() -> VisaFlowModel:
     torch.manual_seed(0)
-    return VisaFlowPolicy(VisaFlowConfig.preset("tiny", **CFG))
+    return VisaFlowModel(VisaFlowConfig.preset("tiny", **CFG))
 
 
 def test_save_pretrained_writes_a_model_card_with_the_config_and_the_runs_results(model, tmp_path):
@@ -41,7 +41,7 @@ def test_save_pretrained_writes_a_model_card_with_the_config_and_the_runs_result
     card = (folder / "README.md").read_text()
     assert "library_name: visaflow" in card and "robotics" in card
     assert '"avg_len": 2.5' in card and '"steps": 7' in card and f'"hidden": {model.config.hidden}' in card
-    assert _same_actions(model, VisaFlowPolicy.from_pretrained(folder))
+    assert _same_actions(model, VisaFlowModel.from_pretrained(folder))
 
 
 def test_a_hub_id_loads_offline_from_the_hub_cache(model, tmp_path, monkeypatch):
@@ -52,13 +52,13 @@ def test_a_hub_id_loads_offline_from_the_hub_cache(model, tmp_path, monkeypatch)
     (repo / "refs" / "main").write_text("0" * 40)
     shutil.copytree(saved, repo / "snapshots" / ("0" * 40))
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    loaded = VisaFlowPolicy.from_pretrained("visaflow/tiny", cache_dir=str(tmp_path / "hub"), local_files_only=True)
+    loaded = VisaFlowModel.from_pretrained("visaflow/tiny", cache_dir=str(tmp_path / "hub"), local_files_only=True)
     assert _same_actions(model, loaded)
 
 
 def test_missing_folders_and_unreachable_hub_ids_say_what_is_missing(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="neither a folder written by save_pretrained nor a hub id"):
-        VisaFlowPolicy.from_pretrained(tmp_path / "absent")
+        VisaFlowModel.from_pretrained(tmp_path / "absent")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(FileNotFoundError, match="could not fetch the policy 'visaflow/absent'.*local folder"):
-        VisaFlowPolicy.from_pretrained("visaflow/absent", cache_dir=str(tmp_path / "hub"), local_files_only=True)
+        VisaFlowModel.from_pretrained("visaflow/absent", cache_dir=str(tmp_path / "hub"), local_files_only=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from visaflow_policy import VisaFlowConfig, VisaFlowPolicy
+from visaflow_policy import VisaFlowConfig, VisaFlowModel
 from visaflow_policy.geometry import ee_to_world_action, euler_to_matrix, matrix_to_euler, world_to_ee_actions
 from visaflow_policy.modeling import pool_obs_targets
 
@@ -22,7 +22,7 @@ def _inputs(cfg, b=2, steps=None, seed=0):
 
 def test_output_shapes_and_presets():
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
-    model = VisaFlowPolicy(cfg).eval()
+    model = VisaFlowModel(cfg).eval()
     out = model(**_inputs(cfg))
     h, k, n = cfg.history, cfg.chunk, cfg.fwd_n
     assert out["obs"].shape == (2, h, n, 1 + cfg.obs_grid**2, 32)
@@ -40,7 +40,7 @@ def test_output_shapes_and_presets():
 def test_attention_is_causal_and_queries_are_not_attended():
     torch.manual_seed(0)
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
-    model = VisaFlowPolicy(cfg).eval()
+    model = VisaFlowModel(cfg).eval()
     x = _inputs(cfg, b=1)
     base = model(**x)
     # the future does not leak into the past
@@ -61,7 +61,7 @@ def test_attention_is_causal_and_queries_are_not_attended():
 def test_padding_and_missing_state_are_masked():
     torch.manual_seed(0)
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
-    model = VisaFlowPolicy(cfg).eval()
+    model = VisaFlowModel(cfg).eval()
     x = _inputs(cfg, b=1)
     valid = torch.tensor([[False, False, True, True]])
     a = model(**x, valid=valid)
@@ -77,7 +77,7 @@ def test_gripper_stream_feeds_the_action_and_is_masked_when_absent():
     torch.manual_seed(0)
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, gripper_stream=True)
     assert cfg.tokens_per_step == VisaFlowConfig.preset("tiny").tokens_per_step + 1 + cfg.resampler_latents
-    model = VisaFlowPolicy(cfg).eval()
+    model = VisaFlowModel(cfg).eval()
     x = _inputs(cfg, b=1)
     zg = torch.randn(1, cfg.history, 17, 32)
     a = model(**x, z_gripper=zg)
@@ -89,7 +89,7 @@ def test_gripper_stream_feeds_the_action_and_is_masked_when_absent():
     with pytest.raises(ValueError, match="z_gripper must be"):
         model(**x, z_gripper=zg[:, :, :5])
     with pytest.raises(ValueError, match="without gripper_stream"):
-        VisaFlowPolicy(cfg.replace(gripper_stream=False))(**x, z_gripper=zg)
+        VisaFlowModel(cfg.replace(gripper_stream=False))(**x, z_gripper=zg)
 
 
 def test_flow_geometry_and_flow_tokens():
@@ -107,14 +107,14 @@ def test_flow_geometry_and_flow_tokens():
 
     torch.manual_seed(0)
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, flow_tokens=True)
-    model = VisaFlowPolicy(cfg).eval()
+    model = VisaFlowModel(cfg).eval()
     x = _inputs(cfg, b=1)
     flow = torch.randn(1, cfg.history, cfg.flow_slots, 5)
     a, b = model(**x, flow=flow), model(**x, flow=flow + 1.0)
     assert not torch.allclose(a["arm"], b["arm"], atol=1e-4)  # where the entities are reaches [ACT]
     assert torch.isfinite(model(**x)["arm"]).all()  # absent: masked out
     with pytest.raises(ValueError, match="without flow_tokens"):
-        VisaFlowPolicy(cfg.replace(flow_tokens=False))(**x, flow=flow)
+        VisaFlowModel(cfg.replace(flow_tokens=False))(**x, flow=flow)
 
 
 def test_state_is_normalised_by_the_config_statistics():
@@ -122,7 +122,7 @@ def test_state_is_normalised_by_the_config_statistics():
     n = VisaFlowConfig().state_dim - 1
     mean, std = torch.linspace(-1, 1, n), torch.linspace(0.05, 0.5, n)
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, state_mean=mean.tolist(), state_std=std.tolist())
-    normed, raw = VisaFlowPolicy(cfg).eval(), VisaFlowPolicy(cfg.replace(state_mean=None, state_std=None)).eval()
+    normed, raw = VisaFlowModel(cfg).eval(), VisaFlowModel(cfg.replace(state_mean=None, state_std=None)).eval()
     raw.load_state_dict(normed.state_dict())  # the statistics are config, not weights
     state = torch.randn(2, 3, n + 1)
     shifted = state.clone()
@@ -145,18 +145,18 @@ def test_obs_targets_pool_cls_and_grid():
 def test_save_load_roundtrip_and_load_matching(tmp_path):
     torch.manual_seed(0)
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
-    model = VisaFlowPolicy(cfg).eval()
+    model = VisaFlowModel(cfg).eval()
     model.save_pretrained(tmp_path / "m")
     assert (tmp_path / "m" / "model.safetensors").is_file() and (tmp_path / "m" / "config.json").is_file()
-    loaded = VisaFlowPolicy.from_pretrained(tmp_path / "m").eval()
+    loaded = VisaFlowModel.from_pretrained(tmp_path / "m").eval()
     x = _inputs(cfg)
     assert torch.equal(model(**x)["arm"], loaded(**x)["arm"])
-    other = VisaFlowPolicy(cfg.replace(chunk=5))
+    other = VisaFlowModel(cfg.replace(chunk=5))
     report = other.load_matching(model.state_dict())
     assert "action_head.dec_queries" in report["mismatched"] and "action_head.dec_queries" in report["new"]
     assert "blocks.0.qkv.weight" in report["loaded"]
-    with pytest.raises(FileNotFoundError, match="not a VisaFlowPolicy checkpoint"):
-        VisaFlowPolicy.from_pretrained(tmp_path)
+    with pytest.raises(FileNotFoundError, match="not a VisaFlowModel checkpoint"):
+        VisaFlowModel.from_pretrained(tmp_path)
 
 
 def test_ee_frame_actions_roundtrip():
@@ -175,3 +175,12 @@ def test_ee_frame_actions_roundtrip():
     assert np.allclose(back[:, :3], rel[:, :3], atol=1e-4)  # position deltas are exact up to float32
     assert np.allclose(back[:, 3:6], rel[:, 3:6], atol=2e-2)  # euler deltas compose approximately
     assert np.array_equal(back[:, 6], rel[:, 6])
+
+
+def test_the_old_network_name_still_imports_for_one_release_with_a_deprecation_warning():
+    import visaflow_policy
+    from visaflow_policy import VisaFlowModel
+
+    with pytest.warns(DeprecationWarning, match="VisaFlowPolicy is now VisaFlowModel"):
+        assert visaflow_policy.VisaFlowPolicy is VisaFlowModel
+    assert "VisaFlowPolicy" not in visaflow_policy.__all__

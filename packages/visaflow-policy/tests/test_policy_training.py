@@ -51,10 +51,10 @@ def test_stage1_halves_obs_loss_then_stage2_trains_from_it(tmp_path, human_store
     assert '"stage": "finetune"' in card and '"max_steps": 5' in card and "### results" in card
 
     # predicted vs expert actions over a whole clip, as the agent would act (what action_predictions.png draws)
-    from visaflow_policy import VisaFlowPolicy
+    from visaflow_policy import VisaFlowModel
     from visaflow_policy.diagnostics import predict_clip_actions, r2_per_dim
 
-    model = VisaFlowPolicy.from_pretrained(run2)
+    model = VisaFlowModel.from_pretrained(run2)
     dataset = WindowDataset(collect_clips(open_stores(robot_store), "finetune"), model.config, tiny_language, "finetune")
     run = predict_clip_actions(model, dataset, 1)
     length = int(dataset.clips[1][2]["length"])

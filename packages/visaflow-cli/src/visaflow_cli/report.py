@@ -88,9 +88,9 @@ def fig5(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clips: Sequ
     import torch
     from visaflow_core.featurestore import FeatureStore
     from visaflow_policy.geometry import state_features
-    from visaflow_policy.modeling import VisaFlowPolicy, pool_obs_targets
+    from visaflow_policy.modeling import VisaFlowModel, pool_obs_targets
 
-    model = VisaFlowPolicy.from_pretrained(model_dir).eval()
+    model = VisaFlowModel.from_pretrained(model_dir).eval()
     cfg = model.config
     store = FeatureStore(store_dir)
     clips = [c for c in clips if c.clip_id in store]
@@ -152,9 +152,9 @@ def action_predictions(model_dir: str | os.PathLike, store_dir: str | os.PathLik
     import matplotlib.pyplot as plt
     from visaflow_policy.datasets import WindowDataset, collect_clips, open_stores
     from visaflow_policy.diagnostics import ACTION_DIMS, predict_clip_actions, r2_per_dim
-    from visaflow_policy.modeling import VisaFlowPolicy
+    from visaflow_policy.modeling import VisaFlowModel
 
-    model = VisaFlowPolicy.from_pretrained(model_dir).eval()
+    model = VisaFlowModel.from_pretrained(model_dir).eval()
     wanted = set(clip_ids)
     clips = [c for c in collect_clips(open_stores(store_dir), "finetune", gripper=model.config.gripper_stream)
              if c[1] in wanted]

@@ -1,7 +1,7 @@
 """visaflow-policy: the transformer g_psi, stage-1 pretraining (Eq. 3), stage-2 finetuning (Eq. 4), the agent.
 
 Public API (imported lazily so that loading the plugin stays fast):
-`pretrain`, `finetune`, `TrainConfig`, `VisaFlowConfig`, `VisaFlowPolicy`, `VisaFlowAgent`, `LossWeights`.
+`pretrain`, `finetune`, `TrainConfig`, `VisaFlowConfig`, `VisaFlowModel`, `VisaFlowAgent`, `LossWeights`.
 """
 
 from __future__ import annotations
@@ -17,12 +17,13 @@ _EXPORTS = {
     "NonFiniteLossError": "visaflow_policy.trainer",
     "CheckpointMismatchError": "visaflow_policy.checkpoint",
     "VisaFlowConfig": "visaflow_policy.configuration",
-    "VisaFlowPolicy": "visaflow_policy.modeling",
+    "VisaFlowModel": "visaflow_policy.modeling",
+    "VisaFlowPolicy": "visaflow_policy.modeling",  # deprecated name of VisaFlowModel, warns
     "VisaFlowAgent": "visaflow_policy.agent",
     "LossWeights": "visaflow_policy.losses",
 }
 
-__all__ = list(_EXPORTS)
+__all__ = [name for name in _EXPORTS if name != "VisaFlowPolicy"]
 
 
 def __getattr__(name: str) -> Any:

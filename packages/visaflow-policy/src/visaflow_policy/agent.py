@@ -21,7 +21,7 @@ import torch
 
 from visaflow_policy.geometry import ee_to_world_action, flow_geometry, state_features
 from visaflow_policy.language import create_language_encoder
-from visaflow_policy.modeling import VisaFlowPolicy
+from visaflow_policy.modeling import VisaFlowModel
 
 
 class VisaFlowAgent:
@@ -40,7 +40,7 @@ class VisaFlowAgent:
             )
         self.run_dir = Path(run_dir)
         self.device = torch.device(device)
-        self.model = VisaFlowPolicy.from_pretrained(self.run_dir, map_location=self.device).eval()
+        self.model = VisaFlowModel.from_pretrained(self.run_dir, map_location=self.device).eval()
         cfg = self.model.config
         self.featurizer = featurizer
         self.language = language if language is not None else create_language_encoder(cfg.language, **cfg.language_options)

@@ -37,7 +37,7 @@ from safetensors.torch import load_file
 
 from visaflow_policy.configuration import VisaFlowConfig
 from visaflow_policy.distributed import Dist, barrier, gather
-from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowPolicy
+from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowModel
 
 STATE_NAME = "trainer_state.pt"
 
@@ -68,7 +68,7 @@ def checkpoint_dir(out_dir: Path, step: int) -> Path:
     return out_dir / "checkpoints" / f"{step:07d}"
 
 
-def save_checkpoint(out_dir: Path, step: int, model: VisaFlowPolicy, optimizer, scheduler, position: dict,
+def save_checkpoint(out_dir: Path, step: int, model: VisaFlowModel, optimizer, scheduler, position: dict,
                     train: dict[str, Any], d: Dist, keep: int) -> Path:
     """Write checkpoints/STEP, point `last` at it and keep the newest `keep` (all when keep <= 0).
 
@@ -102,7 +102,7 @@ def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
-def load_checkpoint(path: Path, model: VisaFlowPolicy, optimizer, scheduler, d: Dist) -> int:
+def load_checkpoint(path: Path, model: VisaFlowModel, optimizer, scheduler, d: Dist) -> int:
     """Restore weights, optimizer, scheduler and this rank's RNG from checkpoint folder `path`; returns its step.
 
     Raises CheckpointMismatchError when it was trained with another model config than `model.config`, and

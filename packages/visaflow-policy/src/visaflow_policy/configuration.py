@@ -127,7 +127,7 @@ class VisaFlowConfig:
     def load(cls, directory: str | os.PathLike) -> VisaFlowConfig:
         path = Path(directory) / CONFIG_NAME
         if not path.is_file():
-            raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a VisaFlowPolicy checkpoint folder")
+            raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a VisaFlowModel checkpoint folder")
         data = json.loads(path.read_text())
         data.pop("model_type", None)
         return cls.from_dict(data)

@@ -14,13 +14,13 @@ import numpy as np
 import torch
 
 from visaflow_policy.datasets import WindowDataset, clip_task
-from visaflow_policy.modeling import VisaFlowPolicy
+from visaflow_policy.modeling import VisaFlowModel
 
 ACTION_DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 
 
 @torch.no_grad()
-def predict_clip_actions(model: VisaFlowPolicy, dataset: WindowDataset, clip: int, batch_size: int = 64,
+def predict_clip_actions(model: VisaFlowModel, dataset: WindowDataset, clip: int, batch_size: int = 64,
                          device: str | torch.device = "cpu") -> dict[str, Any]:
     """Clip `clip` of a stage-2 `dataset` -> {"clip_id", "task", "instruction", "predicted" (T, 7), "expert" (T, 7)}.
 

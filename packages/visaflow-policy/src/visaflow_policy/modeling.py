@@ -1,4 +1,4 @@
-"""`VisaFlowPolicy`: the GR-1-style transformer g_psi over language, state and ViSA-Flow tokens.
+"""`VisaFlowModel`: the GR-1-style transformer g_psi over language, state and ViSA-Flow tokens.
 
 Per timestep the sequence holds, in order: language (frozen embedding -> linear), state (arm 6 + one-hot
 gripper, GR-1 style), z CLS token, `resampler_latents` Perceiver-resampled patch tokens, with
@@ -44,8 +44,8 @@ A GR-1-style transformer over language, state and Video Semantic Action Flow tok
 trained with [visaflow](https://visaflow-web.github.io/ViSAFLOW). Load it with
 
 ```python
-from visaflow_policy import VisaFlowPolicy
-model = VisaFlowPolicy.from_pretrained("{{ repo_id | default('path/to/this/folder', true) }}")
+from visaflow_policy import VisaFlowModel
+model = VisaFlowModel.from_pretrained("{{ repo_id | default('path/to/this/folder', true) }}")
 ```
 
 {{ details }}
@@ -151,7 +151,7 @@ class ActionCVAE(nn.Module):
         return out[..., :-1], out[..., -1]
 
 
-class VisaFlowPolicy(nn.Module, ModelHubMixin, library_name="visaflow", tags=["robotics", "visaflow", "gr-1"],
+class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["robotics", "visaflow", "gr-1"],
                      model_card_template=MODEL_CARD):
     """g_psi(lang_emb, z_{t-h+1:t}, s_{t-h+1:t}) -> [ACT] chunk, [OBS] z^_{t+1:t+n}, [PROG] p^_t at every step."""
 
@@ -377,7 +377,7 @@ class VisaFlowPolicy(nn.Module, ModelHubMixin, library_name="visaflow", tags=["r
 
     @classmethod
     def from_pretrained(cls, pretrained_model_name_or_path: str | os.PathLike, *,  # type: ignore[override]
-                        map_location: str | torch.device = "cpu", **hub_kwargs: Any) -> VisaFlowPolicy:
+                        map_location: str | torch.device = "cpu", **hub_kwargs: Any) -> VisaFlowModel:
         """Load a local folder written by `save_pretrained`, or a hub id (`org/name`, via huggingface_hub)."""
         source = str(pretrained_model_name_or_path)
         if Path(source).is_dir():
@@ -393,7 +393,7 @@ class VisaFlowPolicy(nn.Module, ModelHubMixin, library_name="visaflow", tags=["r
     @classmethod
     def _from_pretrained(cls, *, model_id: str, revision: str | None = None, cache_dir: str | None = None,
                          force_download: bool = False, local_files_only: bool = False, token: str | bool | None = None,
-                         map_location: str | torch.device = "cpu", **_: Any) -> VisaFlowPolicy:
+                         map_location: str | torch.device = "cpu", **_: Any) -> VisaFlowModel:
         """The mixin's hook for hub ids: fetch config.json + model.safetensors into the hub cache, then load."""
         from huggingface_hub import snapshot_download
 
@@ -403,12 +403,12 @@ class VisaFlowPolicy(nn.Module, ModelHubMixin, library_name="visaflow", tags=["r
         return cls._load_folder(Path(folder), map_location)
 
     @classmethod
-    def _load_folder(cls, directory: Path, map_location: str | torch.device) -> VisaFlowPolicy:
+    def _load_folder(cls, directory: Path, map_location: str | torch.device) -> VisaFlowModel:
         from safetensors.torch import load_file
 
         weights = directory / WEIGHTS_NAME
         if not weights.is_file():
-            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {directory}: not a VisaFlowPolicy checkpoint folder")
+            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {directory}: not a VisaFlowModel checkpoint folder")
         model = cls(VisaFlowConfig.load(directory))
         model.load_state_dict(load_file(str(weights), device=str(map_location)))
         return model.to(map_location)
@@ -429,3 +429,14 @@ class VisaFlowPolicy(nn.Module, ModelHubMixin, library_name="visaflow", tags=["r
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+
+
+def __getattr__(name: str) -> Any:
+    """`VisaFlowPolicy`, the network's name before 0.2 (kept for one release, with a DeprecationWarning)."""
+    if name == "VisaFlowPolicy":
+        import warnings
+
+        warnings.warn("VisaFlowPolicy is now VisaFlowModel (the network; VisaFlowAgent is the closed-loop policy); "
+                      "the old name goes in visaflow-policy 0.3", DeprecationWarning, stacklevel=2)
+        return VisaFlowModel
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -43,7 +43,7 @@ from visaflow_policy.datasets import (
 from visaflow_policy.distributed import Dist, all_mean, barrier, setup_distributed
 from visaflow_policy.language import create_language_encoder
 from visaflow_policy.losses import LossWeights, finetune_loss, pretrain_loss
-from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowPolicy
+from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowModel
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -167,7 +167,7 @@ def _baselines(batch: dict[str, torch.Tensor], stage: str, action_means: torch.T
 
 
 @torch.no_grad()
-def evaluate(model: VisaFlowPolicy, dataset: WindowDataset, stage: str, weights: LossWeights,
+def evaluate(model: VisaFlowModel, dataset: WindowDataset, stage: str, weights: LossWeights,
              device: torch.device, max_windows: int = 256, batch_size: int = 32,
              action_means: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
     """Mean loss terms over a fixed, evenly spaced subset of windows, beside the trivial baselines.
@@ -204,7 +204,7 @@ def train_step(net: torch.nn.Module, batch: dict[str, torch.Tensor], stage: str,
     `train.bf16`), the loss terms averaged over ranks, the NaN/inf guard, backward, gradient clipping at
     `train.grad_clip` (0: off), the optimizer step and the scheduler step.
 
-    net: the VisaFlowPolicy or its DDP wrapper. Returns ({term: value averaged over ranks}, gradient norm
+    net: the VisaFlowModel or its DDP wrapper. Returns ({term: value averaged over ranks}, gradient norm
     before clipping, nan with clipping off). A non-finite loss raises NonFiniteLossError naming the terms
     before any gradient or weight changes (on every rank alike, the terms being averaged).
     """
@@ -235,7 +235,7 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _untrained_modules(model: VisaFlowPolicy) -> list[str]:
+def _untrained_modules(model: VisaFlowModel) -> list[str]:
     """Top-level modules none of whose parameters received a gradient in the last step."""
     used: dict[str, bool] = {}
     for name, p in model.named_parameters():
@@ -320,7 +320,7 @@ def run_training(
     eval_set = WindowDataset(held_out or train_clips, cfg, language, stage)
     if stage == "finetune" and cfg.state_mean is None:
         cfg = cfg.replace(**state_statistics(dataset))
-    model = VisaFlowPolicy(cfg)
+    model = VisaFlowModel(cfg)
     init_report = None
     if init_dir is not None:
         from safetensors.torch import load_file
