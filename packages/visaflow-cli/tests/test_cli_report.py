@@ -21,6 +21,9 @@ def test_write_results_has_the_papers_table(tmp_path):
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["arms"]["ViSA-Flow"]["success_rates"] == [0.75, 0.5, 0.5, 0.25, 0.25]
     assert data["arms"]["ViSA-Flow"]["avg_len"] == 2.25 and data["experiment"] == "ablate"
+    # each arm also carries CALVIN's own keys
+    assert data["arms"]["ViSA-Flow"]["avg_seq_len"] == 2.25
+    assert data["arms"]["w/o pre"]["chain_sr"] == {"1": 0.25, "2": 0.0, "3": 0.0, "4": 0.0, "5": 0.0}
     md = (tmp_path / "results.md").read_text()
     assert table in md and "| ViSA-Flow | 75.0% | 50.0% | 50.0% | 25.0% | 25.0% | 2.25 |" in md
     assert "4 sequences of 5 subtasks, EP_LEN 360" in md and "a note" in md

@@ -81,11 +81,16 @@ def test_eval_cli_writes_json(tmp_path):
     from visaflow_cli.main import cli
 
     json_out = tmp_path / "m.json"
-    result = CliRunner().invoke(cli, ["eval", "--env", "playtable", "--scene", "D", "--policy", "expert", "--sequences", "1",
+    result = CliRunner().invoke(cli, ["eval", "--env", "playtable", "--scene", "D", "--policy", "expert", "--sequences", "2",
                                       "--seed", "0", "--ep-len", "40", "--videos", "0", "--json", str(json_out), "--out", str(tmp_path / "run")])
     assert result.exit_code == 0, result.output
     metrics = json.loads(json_out.read_text())
-    assert {"success_rates", "avg_len", "ci95", "sequences", "per_task"} <= set(metrics) and metrics["sequences"] == 1
+    assert {"success_rates", "avg_len", "ci95", "sequences", "per_task"} <= set(metrics) and metrics["sequences"] == 2
+    # CALVIN's own keys, as its evaluate_policy.py writes them, so its aggregation scripts read the file
+    assert metrics["avg_seq_len"] == metrics["avg_len"]
+    assert metrics["chain_sr"] == {str(i): rate for i, rate in enumerate(metrics["success_rates"], start=1)}
+    assert metrics["task_info"] == {t: {"success": c["success"], "total": c["attempts"]} for t, c in metrics["per_task"].items()}
+    assert json.loads((tmp_path / "run" / "results.json").read_text())["chain_sr"] == metrics["chain_sr"]
     assert "| expert |" in result.output and (tmp_path / "run" / "results.md").is_file()
 
 

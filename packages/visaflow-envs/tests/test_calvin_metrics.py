@@ -41,3 +41,12 @@ def test_summary_table_and_plot(tmp_path):
     assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="5 entries"):
         metrics.markdown_table({"x": {"success_rates": np.ones(3), "avg_len": 1}})
+
+
+def test_summary_carries_calvins_own_keys():
+    """CALVIN's print_and_save writes {"avg_seq_len", "chain_sr": {"1".."5"}, "task_info": {task: {"success", "total"}}}."""
+    res = metrics.summarize([5, 4, 0], {"open_drawer": {"success": 2, "attempts": 3}, "turn_on_led": {"success": 1, "attempts": 1}})
+    assert res["avg_seq_len"] == res["avg_len"] == 3.0
+    assert res["chain_sr"] == {"1": 2 / 3, "2": 2 / 3, "3": 2 / 3, "4": 2 / 3, "5": 1 / 3}
+    assert list(res["chain_sr"].values()) == res["success_rates"]
+    assert res["task_info"] == {"open_drawer": {"success": 2, "total": 3}, "turn_on_led": {"success": 1, "total": 1}}

@@ -1,6 +1,7 @@
 """CALVIN multistep metrics: success rates for 1..5 tasks in a row, Avg. Len., 95% intervals, tables.
 
 `lengths` is the number of subtasks each sequence completed before its first failure (0..5).
+The summary carries CALVIN's own keys beside ours (`calvin_keys`), so CALVIN's scripts read our results.json.
 Intervals: Wilson score for each success rate (a binomial proportion, well behaved at 0 and 1);
 normal approximation (1.96 standard errors of the mean, clipped to [0, 5]) for Avg. Len.
 """
@@ -59,8 +60,24 @@ def ci95(lengths: Sequence[int], horizon: int = SEQUENCE_LENGTH) -> dict[str, li
     return {"success_rates": rates, "avg_len": [max(0.0, mean - Z95 * sem), min(float(horizon), mean + Z95 * sem)]}
 
 
+def calvin_keys(lengths: Sequence[int], per_task: Mapping[str, Mapping[str, int]] | None = None) -> dict:
+    """The entry CALVIN's `evaluate_policy.py` (`print_and_save`) writes per epoch into its results.json.
+
+    {"avg_seq_len": mean length, "chain_sr": {"1": s1, ..., "5": s5}, "task_info": {task: {"success": k,
+    "total": n}}}: chain_sr's keys are strings, as CALVIN's integer keys read back from its JSON file;
+    a task's total counts its attempts (its successes plus the subtask a sequence stopped at).
+    """
+    return {
+        "avg_seq_len": avg_len(lengths),
+        "chain_sr": {str(i): rate for i, rate in enumerate(success_rates(lengths), start=1)},
+        "task_info": {task: {"success": int(c["success"]), "total": int(c["attempts"])}
+                      for task, c in sorted((per_task or {}).items())},
+    }
+
+
 def summarize(lengths: Sequence[int], per_task: Mapping[str, Mapping[str, int]] | None = None) -> dict:
-    """The metrics dict `visaflow eval` writes: success_rates, avg_len, ci95, sequences, per_task.
+    """The metrics dict `visaflow eval` writes: success_rates, avg_len, ci95, sequences, per_task, and
+    CALVIN's avg_seq_len, chain_sr, task_info (`calvin_keys`).
 
     per_task maps task -> {"success": k, "attempts": n}; a "rate" is added to each entry.
     """
@@ -70,6 +87,7 @@ def summarize(lengths: Sequence[int], per_task: Mapping[str, Mapping[str, int]] 
         attempts = int(counts["attempts"])
         tasks[task] = {"success": int(counts["success"]), "attempts": attempts, "rate": counts["success"] / attempts if attempts else 0.0}
     out["per_task"] = tasks
+    out.update(calvin_keys(lengths, per_task))
     return out
 
 
