@@ -57,6 +57,17 @@ def test_same_seed_same_numbers_in_process_and_over_ray(local_run):
     assert _outcome(ray_res) == _outcome(res)
 
 
+def test_the_protocol_runs_on_envs_made_by_gymnasium(local_run):
+    import gymnasium
+
+    def make_gym_env(render: bool):
+        return gymnasium.make("visaflow/Playtable-v0", scene="D", render=render)
+
+    res = evaluate_multistep(make_gym_env, make_expert, SEQUENCES, seed=3, workers=1, videos=0, progress=False, ep_len=150,
+                             render=False)
+    assert _outcome(res) == _outcome(local_run[1])
+
+
 def test_failed_subtask_stops_the_sequence():
     res = evaluate_multistep(make_env, make_expert, [(STATE, ("open_drawer", "turn_on_led"))], seed=0, videos=0,
                              progress=False, ep_len=5, render=False)

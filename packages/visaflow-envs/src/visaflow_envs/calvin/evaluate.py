@@ -68,6 +68,7 @@ class PlaytableProtocol:
 
 def protocol_for(env):
     """The protocol adapter an env gives with its `multistep_protocol()` (PlaytableEnv, CalvinEnv, a plugin's env)."""
+    env = base_env(env)
     if hasattr(env, "multistep_protocol"):
         return env.multistep_protocol()
     raise TypeError(
@@ -75,6 +76,12 @@ def protocol_for(env):
         "returning an object with reset(state, seed), info(), success(start_info, info, task), instruction(task) "
         "and a tuple `recoverable` of exception types, or use the playtable / calvin envs"
     )
+
+
+def base_env(env):
+    """The env under gymnasium's wrappers (`gymnasium.make` adds a time limit and order checks that the protocol,
+    with its own EP_LEN and resets, must not go through); any other env as it is."""
+    return getattr(env, "unwrapped", env)
 
 
 class SequenceRunner:
@@ -102,7 +109,7 @@ class SequenceRunner:
         from visaflow_core.video import VideoWriter
 
         rendering = self.render or video
-        env = self._env(rendering)
+        env = base_env(self._env(rendering))
         proto = protocol_for(env)
         obs, _ = proto.reset(state, seed)
         policy = self.policy_factory(env, seed)
@@ -270,7 +277,8 @@ def evaluate_multistep(
 ) -> dict:
     """Run CALVIN's multistep protocol -> {"success_rates": [s1..s5], "avg_len", "ci95", "sequences", "per_task", ...}.
 
-    env_factory(render=bool) builds an env (playtable, calvin, or any env with `multistep_protocol()`);
+    env_factory(render=bool) builds an env (playtable, calvin, or any env with `multistep_protocol()`, also
+    under gymnasium's wrappers: `gymnasium.make("visaflow/Playtable-v0", render=render)`);
     policy_factory(env, seed) builds a fresh policy per sequence (cache heavy weights inside it).
     `sequences`: a count (seeded CALVIN sampling) or explicit (initial state, tasks) pairs.
     workers > 1 spreads sequences over Ray actors on this machine (ray.init is called if needed).

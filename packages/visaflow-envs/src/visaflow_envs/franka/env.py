@@ -10,15 +10,22 @@ Observations: rgb_static uint8 (200, 200, 3) (front, eye-to-hand camera), rgb_gr
 (wrist camera), robot_obs float64 (15,) in CALVIN's layout (tcp xyz, tcp euler, gripper width, 7 arm
 joints, last gripper action), scene_obs float64 (24,) in :data:`SCENE_OBS_LAYOUT`, seg_static int16
 (200, 200) entity ids named by ``env.entity_names``.
+
+It is a ``gymnasium.Env`` (``observation_space`` a ``spaces.Dict`` of exactly those keys, ``action_space``
+the (7,) relative action in [-1, 1]), registered as ``visaflow/Franka-v0``.
 """
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Self
+import operator
+from typing import Any, ClassVar
 
+import gymnasium
 import numpy as np
+from gymnasium.utils import seeding
 from visaflow_core.rotations import euler_to_matrix, matrix_to_euler
 
+from visaflow_envs import spaces
 from visaflow_envs.franka import scene, tasks
 from visaflow_envs.franka.kinematics import PandaIK
 from visaflow_envs.rendering import mujoco_backend
@@ -51,6 +58,7 @@ WORKSPACE = (np.array([0.25, -0.45, 0.02]), np.array([0.8, 0.45, 0.45]))
 #: home: TCP at (0.45, 0, 0.30) pointing down, fingers open
 HOME_JOINTS = np.array([0.0, -0.281, 0.0, -2.396, 0.0, 0.544, 0.0])
 GRIPPER_OPEN = 0.04
+CONTROL_HZ = 30
 
 
 def _check_gl(backend: str) -> None:
@@ -66,16 +74,18 @@ def _check_gl(backend: str) -> None:
         )
 
 
-class FrankaEnv:
+class FrankaEnv(gymnasium.Env):
     """The Franka tabletop scene (see the module docstring for the observation/action contract).
 
     Options: ``render`` (False skips the cameras: observations then hold robot_obs and scene_obs only,
     for fast expert checks), ``image_size`` (front camera, default 200), ``gripper_size`` (wrist, 84),
     ``task`` (default task for reset), ``seed`` (layouts drawn when reset gets no seed),
-    ``max_episode_steps`` (steps after which ``truncated`` is True).
+    ``max_episode_steps`` (steps after which ``truncated`` is True), ``render_mode`` ("rgb_array":
+    ``render()`` returns the front camera's frame, gymnasium's convention).
     """
 
     entity_names: ClassVar[dict[int, str]] = dict(ENTITY_NAMES)
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     @staticmethod
     def scripted_expert(**options):
@@ -92,10 +102,13 @@ class FrankaEnv:
         task: str | None = None,
         seed: int | None = None,
         max_episode_steps: int | None = None,
+        render_mode: str | None = None,
     ) -> None:
         import mujoco
 
-        if render:
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        if render or render_mode is not None:
             _check_gl(mujoco_backend())
         if image_size <= 0 or gripper_size <= 0:
             raise ValueError(f"image sizes must be positive, got {image_size} and {gripper_size}")
@@ -103,10 +116,14 @@ class FrankaEnv:
         self.model = mujoco.MjModel.from_xml_string(scene.scene_xml())
         self.data = mujoco.MjData(self.model)
         self.render_enabled = bool(render)
+        self.render_mode = render_mode
         self.image_size, self.gripper_size = int(image_size), int(gripper_size)
         self.default_task = tasks.check_task(task) if task is not None else None
         self.max_episode_steps = max_episode_steps
-        self._rng = np.random.default_rng(seed)
+        self.observation_space = self._observation_space()
+        self.action_space = spaces.relative_action()
+        if seed is not None:  # layouts drawn by reset() without a seed come from gymnasium's np_random
+            self._np_random, self._np_random_seed = seeding.np_random(operator.index(seed))
         self.task: str | None = None
         self.n_substeps = scene.N_SUBSTEPS
         self.ik = PandaIK(self.model, "tcp", HOME_JOINTS)
@@ -124,6 +141,20 @@ class FrankaEnv:
         self.start_info: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ scene
+    def _observation_space(self) -> gymnasium.spaces.Dict:
+        """The spaces of exactly the keys `observe()` returns with this env's render option."""
+        # positions, target and the zero padding [14:24] unbounded (gymnasium warns at every make about a
+        # Box whose low equals its high), the euler angles bounded
+        L = SCENE_OBS_LAYOUT
+        low, high = np.full(SCENE_OBS_DIM, -spaces.INF), np.full(SCENE_OBS_DIM, spaces.INF)
+        for name in ("container", "eggplant"):
+            low[L[f"{name}_euler"]], high[L[f"{name}_euler"]] = spaces.EULER_LOW, spaces.EULER_HIGH
+        boxes = {"robot_obs": spaces.robot_obs(), "scene_obs": spaces.box(low, high)}
+        if self.render_enabled:
+            boxes.update(rgb_static=spaces.rgb(self.image_size), rgb_gripper=spaces.rgb(self.gripper_size),
+                         seg_static=spaces.segmentation(self.image_size, ENTITY_NAMES))
+        return gymnasium.spaces.Dict(boxes)
+
     def _entity_of_geoms(self) -> np.ndarray:
         """geom id -> entity id (ENTITY_NAMES), 0 for geoms outside every entity (floor)."""
         m = self._mj
@@ -177,7 +208,8 @@ class FrankaEnv:
         """Place the scene (sampled for `task` from `seed`, or given by scene_obs (24,)) and the robot
         (home, or robot_obs (15,) whose joints [7:14], gripper width [6] and action [14] are used) -> (obs, info).
 
-        gymnasium-style ``options={"scene_obs": ..., "robot_obs": ..., "task": ...}`` are accepted too.
+        gymnasium-style ``options={"scene_obs": ..., "robot_obs": ..., "task": ...}`` are accepted too; a
+        seed reseeds ``np_random``, which draws the layouts.
         """
         options = dict(options or {})
         scene_obs = options.pop("scene_obs", scene_obs)
@@ -187,10 +219,9 @@ class FrankaEnv:
             raise ValueError(f"unknown reset options {sorted(options)}; accepted: scene_obs, robot_obs, task")
         task = task if task is not None else self.default_task
         self.task = tasks.check_task(task) if task is not None else None
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        super().reset(seed=None if seed is None else operator.index(seed))
         if scene_obs is None:
-            scene_obs = tasks.sample_scene(self._rng, task)
+            scene_obs = tasks.sample_scene(self.np_random, task)
         scene_obs = np.asarray(scene_obs, dtype=float)
         if scene_obs.shape != (SCENE_OBS_DIM,) or not np.isfinite(scene_obs).all():
             raise ValueError(
@@ -338,17 +369,17 @@ class FrankaEnv:
             self._renderers[key] = r
         return self._renderers[key]
 
+    def _camera(self, key: str, size: int, camera: str) -> np.ndarray:
+        """The frame of `camera` from the renderer `key` (rgb (size, size, 3); seg (size, size, 2))."""
+        renderer = self._renderer(key, size)
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render()
+
     def render_cameras(self) -> dict[str, np.ndarray]:
         """-> rgb_static uint8 (S, S, 3), rgb_gripper uint8 (G, G, 3), seg_static int16 (S, S)."""
-        front = self._renderer("static", self.image_size)
-        front.update_scene(self.data, camera="front")
-        rgb_static = front.render().copy()
-        wrist = self._renderer("gripper", self.gripper_size)
-        wrist.update_scene(self.data, camera="wrist")
-        rgb_gripper = wrist.render().copy()
-        seg = self._renderer("seg", self.image_size)
-        seg.update_scene(self.data, camera="front")
-        raw = seg.render()  # (S, S, 2): object id, object type
+        rgb_static = self._camera("static", self.image_size, "front").copy()
+        rgb_gripper = self._camera("gripper", self.gripper_size, "wrist").copy()
+        raw = self._camera("seg", self.image_size, "front")  # (S, S, 2): object id, object type
         geom = (raw[..., 1] == self._mj.mjtObj.mjOBJ_GEOM) & (raw[..., 0] >= 0)
         ids = np.zeros(raw.shape[:2], dtype=np.int16)
         ids[geom] = self._geom_entity[raw[..., 0][geom]]
@@ -361,14 +392,14 @@ class FrankaEnv:
             obs.update(self.render_cameras())
         return obs
 
+    def render(self) -> np.ndarray | None:
+        """render_mode "rgb_array": the front camera's rgb uint8 (S, S, 3); None without a render_mode."""
+        if self.render_mode is None:
+            return None
+        return self._camera("static", self.image_size, "front").copy()
+
     def close(self) -> None:
         """Free the renderers' GL contexts."""
         for r in self._renderers.values():
             r.close()
         self._renderers.clear()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()

@@ -7,16 +7,24 @@ Control runs at 30 Hz over 240 Hz physics (8 substeps per action). Observations 
 - ``robot_obs`` float64 (15,): tcp xyz, tcp euler xyz, gripper width, 7 arm joints, last gripper action;
 - ``scene_obs`` float64 (24,): slider, drawer, button, switch joints, lightbulb, green LED, then the red,
   blue and pink blocks (xyz + euler xyz each).
+
+It is a ``gymnasium.Env`` (``observation_space`` is a ``spaces.Dict`` of exactly the keys above that the
+options give, ``action_space`` the (7,) action of ``action_mode``), registered as ``visaflow/Playtable-v0``.
 """
 
 from __future__ import annotations
 
 import math
+import operator
 import shutil
 import tempfile
-from typing import Any
+from typing import Any, ClassVar
 
+import gymnasium
 import numpy as np
+from gymnasium.utils import seeding
+
+from visaflow_envs import spaces
 
 from . import scene as S
 from .state import NEUTRAL_JOINTS
@@ -39,7 +47,8 @@ WORKSPACE = ((-0.6, 0.6), (-0.75, 0.35), (0.3, 1.1))  # tcp target box
 BUTTON_PRESSED = -0.010  # button joint below this counts as a press (toggles the LED)
 BUTTON_RELEASED = -0.004
 SWITCH_ON = 0.5 * S.JOINT_RANGES["switch"][1]
-STATIC_CAMERA = {"eye": (2.05, -1.95, 2.15), "target": (0.02, -0.12, 0.42), "up": (0.0, 0.0, 1.0), "fov": 17.0}
+STATIC_CAMERA = {"eye": (2.05, -1.95, 2.15), "target": (0.02, -0.12, 0.42), "up": (0.0, 0.0, 1.0), "fov": 17.0,
+                 "near": 0.5, "far": 6.0}
 
 ENTITY_NAMES = {
     1: "table", 2: "robot arm", 3: "gripper", 4: "red block", 5: "blue block", 6: "pink block", 7: "drawer",
@@ -51,33 +60,44 @@ class SimulationError(RuntimeError):
     """The physics state became invalid (NaN or exploding); the episode cannot continue."""
 
 
-class PlaytableEnv:
+class PlaytableEnv(gymnasium.Env):
     """CALVIN-style playtable: desk with drawer, sliding door, button + LED, switch + lightbulb, 3 blocks.
 
-    ``reset(seed=, scene_obs=, robot_obs=) -> (obs, info)``; ``step(action (7,)) -> (obs, reward,
+    ``reset(seed=, scene_obs=, robot_obs=, options=) -> (obs, info)``; ``step(action (7,)) -> (obs, reward,
     terminated, truncated, info)`` with reward 0 and no termination (tasks are judged by
     ``tasks.get_task_info_for_set``). ``action_mode`` "relative": deltas in (-1, 1) scaled by 1/50 m and
     1/20 rad, gripper > 0 open; "absolute": tcp xyz (m), euler xyz (rad), gripper.
+    ``render`` puts the camera images into the observations; ``render_mode="rgb_array"`` makes ``render()``
+    return the static camera's frame (gymnasium's convention), with or without them.
     """
 
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
     def __init__(self, scene: str = "D", render: bool = True, seed: int | None = None,
-                 action_mode: str = "relative", depth: bool = False, max_episode_steps: int | None = None):
+                 action_mode: str = "relative", depth: bool = False, max_episode_steps: int | None = None,
+                 render_mode: str | None = None):
         import pybullet as p
         import pybullet_data
 
         if action_mode not in ("relative", "absolute"):
             raise ValueError(f"action_mode must be 'relative' or 'absolute', got {action_mode!r}")
-        self.spec = S.get_scene(scene)
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.scene_spec = S.get_scene(scene)
         self.entity_names: dict[int, str] = dict(ENTITY_NAMES)
-        self.scene = self.spec.name
+        self.scene = self.scene_spec.name
         self.render_enabled = bool(render)
+        self.render_mode = render_mode
         self.depth = bool(depth)
         self.action_mode = action_mode
         self.max_episode_steps = max_episode_steps
+        self.observation_space = self._observation_space()
+        self.action_space = spaces.relative_action() if action_mode == "relative" else _absolute_action_space()
         self._p = p
         self._cid = p.connect(p.DIRECT)
         self._tmp = tempfile.mkdtemp(prefix="visaflow_playtable_")
-        self._rng = np.random.default_rng(seed)
+        if seed is not None:  # layouts drawn by reset() without a seed come from gymnasium's np_random
+            self._np_random, self._np_random_seed = seeding.np_random(operator.index(seed))
         self._build(pybullet_data.getDataPath())
         self._steps = 0
         self._shown: tuple[int, int] | None = None
@@ -88,6 +108,16 @@ class PlaytableEnv:
         self._target_euler = np.array(NEUTRAL_EULER)
 
     # ------------------------------------------------------------------ construction
+    def _observation_space(self) -> gymnasium.spaces.Dict:
+        """The spaces of exactly the keys `_obs()` returns with this env's render / depth options."""
+        boxes = {"robot_obs": spaces.robot_obs(), "scene_obs": _scene_obs_space()}
+        if self.render_enabled:
+            boxes.update(rgb_static=spaces.rgb(200), rgb_gripper=spaces.rgb(84),
+                         seg_static=spaces.segmentation(200, ENTITY_NAMES))
+            if self.depth:
+                boxes["depth_static"] = spaces.depth(200, STATIC_CAMERA["near"], STATIC_CAMERA["far"])
+        return gymnasium.spaces.Dict(boxes)
+
     def _call(self, fn, *args, **kwargs):
         return fn(*args, physicsClientId=self._cid, **kwargs)
 
@@ -96,7 +126,7 @@ class PlaytableEnv:
         return self._call(self._p.loadURDF, path, basePosition=pos, useFixedBase=fixed)
 
     def _build(self, data_path: str) -> None:
-        p, spec = self._p, self.spec
+        p, spec = self._p, self.scene_spec
         self._call(p.setGravity, 0, 0, -9.81)
         self._call(p.setTimeStep, 1.0 / PHYSICS_HZ)
         self._call(p.setPhysicsEngineParameter, numSolverIterations=50, deterministicOverlappingPairs=1)
@@ -148,7 +178,7 @@ class PlaytableEnv:
         import struct
 
         path = f"{self._tmp}/wood_{self.scene}.tga"
-        tex = S.wood_texture(self.spec.desk_rgb, seed="ABCD".index(self.scene))
+        tex = S.wood_texture(self.scene_spec.desk_rgb, seed="ABCD".index(self.scene))
         header = struct.pack("<BBBHHBHHHHBB", 0, 0, 2, 0, 0, 0, 0, 0, tex.shape[1], tex.shape[0], 24, 0x20)
         with open(path, "wb") as f:  # uncompressed TGA (BGR, top-left origin): no imaging library needed
             f.write(header + np.ascontiguousarray(tex[..., ::-1]).tobytes())
@@ -228,7 +258,11 @@ class PlaytableEnv:
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None, scene_obs=None, robot_obs=None, options: dict | None = None):
-        """Reset to scene_obs (24,) / robot_obs (15,) if given, else a random valid scene; -> (obs, info)."""
+        """Reset to scene_obs (24,) / robot_obs (15,) if given, else a random valid scene; -> (obs, info).
+
+        gymnasium-style ``options={"scene_obs": ..., "robot_obs": ...}`` are accepted too; a seed reseeds
+        ``np_random``, which draws the random scenes.
+        """
         from .state import random_scene_obs
 
         options = dict(options or {})
@@ -236,10 +270,9 @@ class PlaytableEnv:
         robot_obs = options.pop("robot_obs", robot_obs)
         if options:
             raise ValueError(f"unknown reset options {sorted(options)}; accepted: scene_obs, robot_obs")
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        super().reset(seed=None if seed is None else operator.index(seed))
         if scene_obs is None:
-            scene_obs = random_scene_obs(self.spec, self._rng)
+            scene_obs = random_scene_obs(self.scene_spec, self.np_random)
         scene_obs = np.asarray(scene_obs, dtype=np.float64)
         if scene_obs.shape != (24,) or not np.all(np.isfinite(scene_obs)):
             raise ValueError(f"scene_obs must be a finite (24,) CALVIN vector, got shape {scene_obs.shape}")
@@ -339,8 +372,13 @@ class PlaytableEnv:
 
     # ------------------------------------------------------------------ observations
     def _light_colours(self, force: bool = False) -> None:
+        if self.render_enabled:
+            self._show_lights(force)
+
+    def _show_lights(self, force: bool = False) -> None:
+        """Colour the LED and the lightbulb by their states (if changed since last shown, or `force`)."""
         state = (self._led, self._lightbulb())
-        if not self.render_enabled or (not force and state == self._shown):
+        if not force and state == self._shown:
             return
         self._shown = state
         led = (0.1, 1.0, 0.2, 1) if self._led else (0.1, 0.3, 0.1, 1)
@@ -358,7 +396,7 @@ class PlaytableEnv:
     def render_static(self) -> dict[str, np.ndarray]:
         """rgb_static uint8 (200, 200, 3), seg_static int16 (200, 200) and optionally depth_static (200, 200)."""
         p, cam = self._p, STATIC_CAMERA
-        near, far = 0.5, 6.0
+        near, far = cam["near"], cam["far"]
         view = p.computeViewMatrix(cam["eye"], cam["target"], cam["up"])
         proj = p.computeProjectionMatrixFOV(cam["fov"], 1.0, near, far)
         _, _, rgb, depth, seg = self._call(p.getCameraImage, 200, 200, view, proj, renderer=p.ER_TINY_RENDERER,
@@ -394,6 +432,13 @@ class PlaytableEnv:
                 out[m] = lut[np.clip(link1[m], 0, len(lut) - 1)]
         return out
 
+    def render(self) -> np.ndarray | None:
+        """render_mode "rgb_array": the static camera's rgb uint8 (200, 200, 3); None without a render_mode."""
+        if self.render_mode is None:
+            return None
+        self._show_lights()  # an env without images in its observations has not coloured them
+        return self.render_static()["rgb_static"]
+
     def multistep_protocol(self):
         """CALVIN's multistep protocol on this env (symbolic reset, task oracle, validation instructions)."""
         from visaflow_envs.calvin.evaluate import PlaytableProtocol
@@ -416,15 +461,21 @@ class PlaytableEnv:
                 self._cid = None
                 shutil.rmtree(self._tmp, ignore_errors=True)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def __del__(self):
         if getattr(self, "_cid", None) is not None and self._p.isConnected(physicsClientId=self._cid):
             self.close()
+
+
+def _scene_obs_space() -> gymnasium.spaces.Box:
+    """(24,): 4 joints, lightbulb and LED states in [0, 1], then 3 blocks x (xyz, euler xyz)."""
+    block_low, block_high = (-spaces.INF,) * 3 + spaces.EULER_LOW, (spaces.INF,) * 3 + spaces.EULER_HIGH
+    return spaces.box((-spaces.INF,) * 4 + (0.0, 0.0) + block_low * 3, (spaces.INF,) * 4 + (1.0, 1.0) + block_high * 3)
+
+
+def _absolute_action_space() -> gymnasium.spaces.Box:
+    """(7,) tcp xyz in the WORKSPACE box (m), euler xyz in [-pi, pi] (rad), gripper (>= 0 open) in [-1, 1]."""
+    return gymnasium.spaces.Box(np.array([w[0] for w in WORKSPACE] + [-np.pi] * 3 + [-1.0]),
+                                np.array([w[1] for w in WORKSPACE] + [np.pi] * 3 + [1.0]), dtype=np.float64)
 
 
 def _wrap(angles: np.ndarray) -> np.ndarray:
