@@ -1,5 +1,6 @@
-"""`visaflow data generate | pack | info | language`: CALVIN-format demonstrations, the packed format, a summary,
-and how far CALVIN's validation instructions are from the training paraphrases."""
+"""`visaflow data generate | pack | export | import | info | language`: CALVIN-format demonstrations, the packed
+format, LeRobotDataset v3.0 both ways, a summary, and how far CALVIN's validation instructions are from the training
+paraphrases."""
 
 from __future__ import annotations
 
@@ -70,6 +71,39 @@ def pack(root, out, splits, percent, per_task, shard_frames, keys) -> None:
             path = pack_calvin(root, out, split=split, percent=percent, per_task=per_task, keys=key_list,
                                shard_frames=shard_frames, progress=bar.update)
         click.echo(f"{split}: {total} windows -> {path}")
+
+
+@data.command("export")
+@click.option("--format", "fmt", type=click.Choice(["lerobot"]), required=True, help="Target format (LeRobotDataset v3.0).")
+@click.option("--split", default="training", show_default=True, help="Split of DIR to export.")
+@click.option("--fps", default=30, show_default=True, help="Frame rate of the demonstrations (CALVIN: 30 Hz).")
+@click.option("--robot-type", default="franka", show_default=True, help="info.json robot_type.")
+@click.argument("root", type=click.Path(exists=True, file_okay=False, path_type=Path), metavar="DIR")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path), metavar="OUT")
+def export(fmt, split, fps, robot_type, root, out) -> None:
+    """Convert the CALVIN-layout split DIR/<split> into a LeRobotDataset v3.0 folder OUT (parquet + MP4 + meta/).
+
+    \b
+    Load it with LeRobot:  LeRobotDataset("local/calvin", root=OUT)
+    """
+    from visaflow_core.datasets.lerobot import export_lerobot
+
+    summary = export_lerobot(root, out, split=split, fps=fps, robot_type=robot_type)
+    click.echo(f"{split}: {summary['episodes']} episodes, {summary['frames']} frames, {summary['tasks']} tasks -> {summary['path']}")
+
+
+@data.command("import")
+@click.option("--format", "fmt", type=click.Choice(["lerobot"]), required=True, help="Source format (LeRobotDataset v3.0).")
+@click.option("--split", default="training", show_default=True, help="Split folder to write under OUT.")
+@click.argument("src", type=click.Path(exists=True, file_okay=False, path_type=Path), metavar="IN")
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path), metavar="OUT")
+def import_(fmt, split, src, out) -> None:
+    """Convert the LeRobotDataset v3.0 folder IN into CALVIN's layout OUT/<split>/ (per-frame npz + annotations)."""
+    from visaflow_core.datasets.lerobot import import_lerobot
+
+    summary = import_lerobot(src, out, split=split)
+    how = "CALVIN files from meta/calvin" if summary["sidecar"] else "frame ids and language windows derived"
+    click.echo(f"{split}: {summary['episodes']} episodes, {summary['frames']} frames ({how}) -> {summary['path']}")
 
 
 @data.command("info")
