@@ -4,7 +4,9 @@
 # Builds an isolated venv with lerobot from PyPI (nothing of visaflow installed in it), records a tiny CALVIN-layout
 # dataset with this repository's environment, exports it, and loads the export with
 # LeRobotDataset(repo_id, root=...) through both of LeRobot's video decoders: prints episodes / frames, one item's
-# keys and shapes, and the largest difference between LeRobot's decoded frame and the recorded one.
+# keys and shapes, and the largest difference between LeRobot's decoded frame and the recorded one. Then the other
+# way: a dataset written by LeRobot itself (LeRobotDataset.create / add_frame / save_episode) is imported with
+# `visaflow data import --format lerobot` and compared with what LeRobot wrote.
 #
 #   scripts/verify_lerobot_export.sh [WORKDIR]     (default /tmp/visaflow-lerobot-check; the venv is reused)
 set -euo pipefail
@@ -54,4 +56,54 @@ for backend in ("torchcodec", "pyav"):
     # the parquet holds float64; LeRobot's hf_transform_to_torch makes float32 tensors of every float list
     print(f"[{backend}] observation.state == the recorded robot_obs as float32:",
           bool(np.array_equal(item["observation.state"].numpy(), robot_obs.astype(np.float32))))
+    # history and chunks as policies ask for them: LeRobot checks every queried timestamp against the data
+    chunked = LeRobotDataset("local/visaflow-calvin", root=work / "lerobot", video_backend=backend,
+                             delta_timestamps={"action": [0, 1 / 30, 2 / 30], "observation.images.rgb_static": [-1 / 30, 0]})
+    item = chunked[45]
+    print(f"[{backend}] with delta_timestamps, item 45: action {tuple(item['action'].shape)}, "
+          f"rgb_static {tuple(item['observation.images.rgb_static'].shape)}, pads {item['action_is_pad'].tolist()}")
 EOF
+
+rm -rf "$WORK/native" "$WORK/imported"
+"$WORK/venv/bin/python" - "$WORK/native" <<'EOF'
+import sys
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+features = {
+    "observation.images.rgb_static": {"dtype": "video", "shape": (48, 48, 3), "names": ["height", "width", "channels"]},
+    "observation.state": {"dtype": "float32", "shape": (15,), "names": None},
+    "action": {"dtype": "float32", "shape": (7,), "names": None},
+}
+ds = LeRobotDataset.create("local/native", fps=30, root=Path(sys.argv[1]), features=features, use_videos=True, vcodec="h264")
+rng = np.random.default_rng(0)
+for episode, (length, task) in enumerate(((7, "open the drawer"), (5, "push the button"))):
+    for t in range(length):
+        ds.add_frame({"observation.images.rgb_static": np.full((48, 48, 3), 20 * t + 50 * episode, np.uint8),
+                      "observation.state": rng.normal(size=15).astype(np.float32),
+                      "action": rng.uniform(-1, 1, 7).astype(np.float32), "task": task})
+    ds.save_episode()
+ds.finalize()
+print(f"LeRobot wrote {ds.num_episodes} episodes, {ds.num_frames} frames")
+EOF
+(cd "$REPO" && uv run --no-sync visaflow data import --format lerobot "$WORK/native" "$WORK/imported")
+(cd "$REPO" && uv run --no-sync python - "$WORK" <<'EOF'
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+from visaflow_core.datasets.calvin import CalvinDataset
+
+work = Path(sys.argv[1])
+ds = CalvinDataset(work / "imported")
+print("imported episodes", ds.episodes.tolist(), "windows", [(a.start, a.end, a.instruction) for a in ds.annotations])
+state = pq.read_table(work / "native" / "data" / "chunk-000" / "file-000.parquet").column("observation.state")
+written = np.array(state.to_pylist(), dtype=np.float32)
+imported = np.stack([ds.load_frame(f)["robot_obs"] for f in range(len(written))])
+print("robot_obs == LeRobot's observation.state:", bool(np.array_equal(imported, written)))
+print("rgb_static of frame 8 (LeRobot wrote level 70):", int(np.median(ds.load_frame(8)["rgb_static"])))
+EOF
+)
