@@ -148,3 +148,20 @@ def test_export_refuses_a_split_without_episodes_and_a_full_folder(calvin_split,
             {"language": {"ann": [], "task": []}, "info": {"indx": []}}, allow_pickle=True)
     with pytest.raises(CalvinDatasetError, match="ep_start_end_ids"):
         export_lerobot(tmp_path / "bare", tmp_path / "x")
+
+
+def test_files_roll_over_at_the_size_limits(calvin_split, tmp_path, monkeypatch):
+    from visaflow_core.datasets import lerobot
+
+    monkeypatch.setattr(lerobot, "DATA_FILE_MB", 1e-6)
+    monkeypatch.setattr(lerobot, "VIDEO_FILE_MB", 1e-6)
+    export_lerobot(calvin_split, tmp_path / "ds")
+    assert sorted(p.name for p in (tmp_path / "ds" / "data" / "chunk-000").iterdir()) == ["file-000.parquet", "file-001.parquet"]
+    second = pq.read_table(tmp_path / "ds" / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()[1]
+    assert second["data/file_index"] == second["videos/observation.images.rgb_static/file_index"] == 1
+    assert second["videos/observation.images.rgb_static/from_timestamp"] == 0.0
+    import_lerobot(tmp_path / "ds", tmp_path / "back")
+    for f in (111, 112, 120):
+        a = np.load(calvin_split / "training" / f"episode_{f:07d}.npz")
+        b = np.load(tmp_path / "back" / "training" / f"episode_{f:07d}.npz")
+        assert np.array_equal(a["robot_obs"], b["robot_obs"]) and np.abs(a["rgb_static"].astype(int) - b["rgb_static"]).max() <= 2

@@ -177,9 +177,9 @@ def _episode_stats(arrays: dict[str, np.ndarray], features: dict[str, dict]) -> 
     out = {}
     for name, ft in features.items():
         if ft["dtype"] == "video":
-            frames = arrays[name][_image_sample(len(arrays[name]))].reshape(-1, 3) / 255.0
-            per_channel = _stats(frames)
-            per_channel["count"] = np.array([len(_image_sample(len(arrays[name])))])
+            sample = _image_sample(len(arrays[name]))
+            per_channel = _stats(arrays[name][sample].reshape(-1, 3) / 255.0)
+            per_channel["count"] = np.array([len(sample)])
             out[name] = {k: v if k == "count" else v.reshape(3, 1, 1) for k, v in per_channel.items()}
         elif len(ft["shape"]) == 1:
             out[name] = _stats(arrays[name].reshape(len(arrays[name]), -1))
@@ -202,24 +202,24 @@ def _aggregate(stats: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 
 # ---------------------------------------------------------------------------------------------- files
 class _Rolling:
-    """chunk / file indices of one file series, moved on when the current file passes `limit_mb`."""
+    """chunk / file indices of one file series (LeRobot's `update_chunk_file_indices`), moved on once the
+    current file has reached `limit_mb` on disk."""
 
-    def __init__(self, limit_mb: float):
-        self.limit, self.chunk, self.file, self.bytes = limit_mb * 1024**2, 0, 0, 0
+    def __init__(self, root: Path, template: str, limit_mb: float, **keys):
+        self.root, self.template, self.keys = root, template, keys
+        self.limit, self.chunk, self.file = limit_mb * 1024**2, 0, 0
 
-    def add(self, nbytes: int) -> bool:
-        """Count `nbytes` into the current file -> True when the next episode goes to a new file."""
-        self.bytes += nbytes
-        if self.bytes < self.limit:
-            return False
-        self.chunk, self.file = (self.chunk + 1, 0) if self.file == CHUNKS_SIZE - 1 else (self.chunk, self.file + 1)
-        self.bytes = 0
-        return True
-
-    def path(self, root: Path, template: str, **keys) -> Path:
-        path = root / template.format(chunk_index=self.chunk, file_index=self.file, **keys)
+    def path(self) -> Path:
+        path = self.root / self.template.format(chunk_index=self.chunk, file_index=self.file, **self.keys)
         path.parent.mkdir(parents=True, exist_ok=True)
         return path
+
+    def full(self) -> bool:
+        """True (and the next file chosen) when the current file has reached the limit."""
+        if self.path().stat().st_size < self.limit:
+            return False
+        self.chunk, self.file = (self.chunk + 1, 0) if self.file == CHUNKS_SIZE - 1 else (self.chunk, self.file + 1)
+        return True
 
 
 class _VideoFile:
@@ -300,12 +300,17 @@ def export_lerobot(root: str | os.PathLike, out: str | os.PathLike, split: str =
 
     task_index: dict[str, int] = {}
     episodes, stats = [], []
-    data_files, video_files = _Rolling(DATA_FILE_MB), {k: _Rolling(VIDEO_FILE_MB) for k, ft in features.items() if ft["dtype"] == "video"}
+    data_files = _Rolling(out, DATA_PATH, DATA_FILE_MB)
+    video_files = {k: _Rolling(out, VIDEO_PATH, VIDEO_FILE_MB, video_key=k) for k, ft in features.items() if ft["dtype"] == "video"}
     writer, videos, frames_total = None, {}, 0
     try:
         for e, (start, end) in enumerate(ds.episodes.tolist()):
             frames = [ds.load_frame(f) for f in range(start, end + 1)]
             length = len(frames)
+            for f, frame in zip(range(start, end + 1), frames):
+                if _layout(frame) != _layout(first):
+                    raise CalvinDatasetError(f"{ds.frame_path(f)} holds {_layout(frame)}; the first frame {_layout(first)}: "
+                                             "every frame of an export needs the same keys, dtypes and shapes")
             arrays = {keys[k]["feature"]: np.stack([fr[k] for fr in frames]).reshape(length, *features[keys[k]["feature"]]["shape"])
                       for k in keys}
             tasks = _frame_tasks(ds, start, end)
@@ -318,21 +323,21 @@ def export_lerobot(root: str | os.PathLike, out: str | os.PathLike, split: str =
                                    "data/chunk_index": data_files.chunk, "data/file_index": data_files.file,
                                    "dataset_from_index": frames_total, "dataset_to_index": frames_total + length}
             if writer is None:
-                writer = pq.ParquetWriter(data_files.path(out, DATA_PATH), schema, compression="snappy")
+                writer = pq.ParquetWriter(data_files.path(), schema, compression="snappy")
             writer.write_table(pa.table([_column(arrays[k], ft["dtype"], ft["shape"]) for k, ft in table_features.items()],
                                         schema=schema))
-            if data_files.add(sum(arrays[k].nbytes for k in table_features)):
+            if data_files.full():
                 writer.close()
                 writer = None
             for name, rolling in video_files.items():
                 if name not in videos:
                     h, w = features[name]["shape"][:2]
-                    videos[name] = _VideoFile(rolling.path(out, VIDEO_PATH, video_key=name), fps, h, w)
+                    videos[name] = _VideoFile(rolling.path(), fps, h, w)
                 row.update({f"videos/{name}/chunk_index": rolling.chunk, f"videos/{name}/file_index": rolling.file,
                             f"videos/{name}/from_timestamp": videos[name].frames / fps,
                             f"videos/{name}/to_timestamp": (videos[name].frames + length) / fps})
                 videos[name].write(arrays[name])
-                if rolling.add(arrays[name].nbytes // 20):  # ~ the lossless H.264 size of raw frames
+                if rolling.full():  # what the muxer has written so far
                     videos.pop(name).close()
             stats.append(_episode_stats(arrays, features))
             row.update({f"stats/{k}/{s}": v.tolist() for k, st in stats[-1].items() for s, v in st.items()})
@@ -361,6 +366,11 @@ def export_lerobot(root: str | os.PathLike, out: str | os.PathLike, split: str =
     (out / SIDECAR / "keys.json").write_text(json.dumps({"split": split, "keys": keys}, indent=1))
     return {"episodes": len(episodes), "frames": frames_total, "tasks": len(task_index), "features": sorted(features),
             "path": str(out)}
+
+
+def _layout(frame: dict[str, np.ndarray]) -> dict[str, str]:
+    """{key: "dtype(shape)"} of one frame's arrays."""
+    return {k: f"{v.dtype}{list(v.shape)}" for k, v in sorted(frame.items())}
 
 
 def _copy_sidecar(split_dir: Path, dest: Path) -> None:
