@@ -57,6 +57,17 @@ def test_same_seed_same_numbers_in_process_and_over_ray(local_run):
     assert _outcome(ray_res) == _outcome(res)
 
 
+def test_the_protocol_runs_on_envs_made_by_gymnasium(local_run):
+    import gymnasium
+
+    def make_gym_env(render: bool):
+        return gymnasium.make("visaflow/Playtable-v0", scene="D", render=render)
+
+    res = evaluate_multistep(make_gym_env, make_expert, SEQUENCES, seed=3, workers=1, videos=0, progress=False, ep_len=150,
+                             render=False)
+    assert _outcome(res) == _outcome(local_run[1])
+
+
 def test_failed_subtask_stops_the_sequence():
     res = evaluate_multistep(make_env, make_expert, [(STATE, ("open_drawer", "turn_on_led"))], seed=0, videos=0,
                              progress=False, ep_len=5, render=False)
@@ -81,11 +92,16 @@ def test_eval_cli_writes_json(tmp_path):
     from visaflow_cli.main import cli
 
     json_out = tmp_path / "m.json"
-    result = CliRunner().invoke(cli, ["eval", "--env", "playtable", "--scene", "D", "--policy", "expert", "--sequences", "1",
+    result = CliRunner().invoke(cli, ["eval", "--env", "playtable", "--scene", "D", "--policy", "expert", "--sequences", "2",
                                       "--seed", "0", "--ep-len", "40", "--videos", "0", "--json", str(json_out), "--out", str(tmp_path / "run")])
     assert result.exit_code == 0, result.output
     metrics = json.loads(json_out.read_text())
-    assert {"success_rates", "avg_len", "ci95", "sequences", "per_task"} <= set(metrics) and metrics["sequences"] == 1
+    assert {"success_rates", "avg_len", "ci95", "sequences", "per_task"} <= set(metrics) and metrics["sequences"] == 2
+    # CALVIN's own keys, as its evaluate_policy.py writes them, so its aggregation scripts read the file
+    assert metrics["avg_seq_len"] == metrics["avg_len"]
+    assert metrics["chain_sr"] == {str(i): rate for i, rate in enumerate(metrics["success_rates"], start=1)}
+    assert metrics["task_info"] == {t: {"success": c["success"], "total": c["attempts"]} for t, c in metrics["per_task"].items()}
+    assert json.loads((tmp_path / "run" / "results.json").read_text())["chain_sr"] == metrics["chain_sr"]
     assert "| expert |" in result.output and (tmp_path / "run" / "results.md").is_file()
 
 
