@@ -61,7 +61,7 @@ class PlaytableProtocol:
         return task in get_task_info_for_set(start_info, info, {task})
 
     def instruction(self, task: str) -> str:
-        from visaflow_envs.playtable.instructions import VALIDATION_INSTRUCTION
+        from visaflow_core.datasets.calvin_tasks import VALIDATION_INSTRUCTION
 
         return VALIDATION_INSTRUCTION[task]
 
