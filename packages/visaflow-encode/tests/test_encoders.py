@@ -26,7 +26,7 @@ def test_mae_tokens_are_cls_plus_patches_in_order(tiny_mae):
         px = enc._preprocess(x[:1])
         patches = emb.patch_embeddings(px) + emb.position_embeddings[:, 1:]
         seq = torch.cat([emb.cls_token + emb.position_embeddings[:, :1], patches], dim=1)
-        for layer in model.encoder.layer:
+        for layer in model.layers if hasattr(model, "layers") else model.encoder.layer:  # transformers 5 / 4
             out = layer(seq)
             seq = out[0] if isinstance(out, tuple) else out
         ref = model.layernorm(seq)

@@ -57,9 +57,9 @@ def _check_detections(dets, image, phrases):
 @pytest.fixture(scope="module")
 def gdino_files(tmp_path_factory, bert_tokenizer):
     pytest.importorskip("groundingdino")
-    from groundingdino.models import build_model
     from groundingdino.util.slconfig import SLConfig
     from visaflow_ground.gdino import packaged_config
+    from visaflow_ground.gdino_compat import build_model
 
     root = tmp_path_factory.mktemp("gdino")
     bert = root / "bert"
@@ -123,8 +123,43 @@ def test_gdino_empty_result_and_batch(gdino, images):
 def test_gdino_weights_errors(gdino_files, tmp_path):
     with pytest.raises(WeightsNotFoundError, match="checkpoint"):
         registry.create("grounder", "gdino", **{**gdino_files, "checkpoint": tmp_path / "missing.pth"}, device="cpu")
-    with pytest.raises(WeightsNotFoundError, match="vocab.txt"):
+    with pytest.raises(WeightsNotFoundError, match="config.json"):
         registry.create("grounder", "gdino", **{**gdino_files, "text_encoder": tmp_path}, device="cpu")
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(WeightsNotFoundError, match="tokenizer.json or vocab.txt"):
+        registry.create("grounder", "gdino", **{**gdino_files, "text_encoder": tmp_path}, device="cpu")
+
+
+def test_gdino_text_encoder_keeps_checkpoint_keys(gdino):
+    import groundingdino.models.GroundingDINO.groundingdino as gd
+    from groundingdino.models.GroundingDINO.bertwarper import BertModelWarper
+
+    assert gd.BertModelWarper is BertModelWarper  # build_model restores groundingdino's own class
+    assert isinstance(gdino.model.bert, transformers.BertModel)
+    keys = {k.split(".")[1] for k in gdino.model.state_dict() if k.startswith("bert.")}
+    assert keys == {"embeddings", "encoder", "pooler"}  # the warper's names, as in the released checkpoints
+
+
+def test_gdino_text_encoder_sub_sentence_mask(bert_tokenizer):
+    """Each phrase's tokens see only their phrase (positions restarting at 0): as if BERT ran on it alone."""
+    pytest.importorskip("groundingdino")
+    from groundingdino.models.GroundingDINO.bertwarper import (
+        generate_masks_with_special_tokens_and_transfer_map,
+    )
+    from visaflow_ground.gdino_compat import text_encoder
+
+    torch.manual_seed(0)
+    bert = text_encoder(transformers.BertModel(_tiny_bert(bert_tokenizer)).eval())
+    tokens = bert_tokenizer(["gripper . red block ."], return_tensors="pt")
+    assert bert_tokenizer.convert_ids_to_tokens(tokens["input_ids"][0])[1:7] == ["grip", "##per", ".", "red", "block", "."]
+    special = bert_tokenizer.convert_tokens_to_ids(["[CLS]", "[SEP]", ".", "?"])
+    mask, position_ids, _ = generate_masks_with_special_tokens_and_transfer_map(tokens, special, bert_tokenizer)
+    with torch.no_grad():
+        hidden = bert(input_ids=tokens["input_ids"], token_type_ids=tokens["token_type_ids"], attention_mask=mask,
+                      position_ids=position_ids)["last_hidden_state"]
+        for start, stop in [(1, 4), (4, 7)]:  # "grip ##per ." and "red block ."
+            alone = bert(input_ids=tokens["input_ids"][:, start:stop]).last_hidden_state
+            torch.testing.assert_close(hidden[:, start:stop], alone, atol=1e-5, rtol=1e-5)
 
 
 # ---------------------------------------------------------------- hf-gdino (transformers)
@@ -173,6 +208,9 @@ def test_hf_gdino(hf_gdino_dir, images):
 def test_hf_weights_errors(tmp_path):
     with pytest.raises(WeightsNotFoundError, match="config.json"):
         registry.create("grounder", "hf-gdino", weights=tmp_path, device="cpu")
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(WeightsNotFoundError, match="processor_config.json or preprocessor_config.json"):
+        registry.create("grounder", "hf-gdino", weights=tmp_path, device="cpu")
     with pytest.raises(WeightsNotFoundError, match="neither an existing local path"):
         registry.create("segmenter", "hf-sam", weights="not-a-path-or-hub-id", device="cpu")
     with pytest.raises(ValueError, match="box_threshold"):
@@ -184,7 +222,7 @@ def test_hf_weights_errors(tmp_path):
 
 @pytest.fixture(scope="module")
 def owlv2_dir(tmp_path_factory):
-    from transformers.models.clip.tokenization_clip import bytes_to_unicode
+    from transformers.convert_slow_tokenizer import bytes_to_unicode
 
     root = tmp_path_factory.mktemp("owlv2")
     # a character-level CLIP BPE vocabulary (no merges): a real CLIPTokenizer without hub files

@@ -1,4 +1,5 @@
-"""`gdino`: GroundingDINO through groundingdino-py (needs transformers < 5; see the `gdino` extra).
+"""`gdino`: GroundingDINO through groundingdino-py (the `gdino` extra; its BERT adapted to transformers 5
+by `gdino_compat`).
 
 Follows `groundingdino.util.inference.predict`: the image resized to `image_size` (shorter side,
 longer side <= `max_size`) and ImageNet-normalised, the caption lower-cased and '.'-separated,
@@ -28,6 +29,7 @@ from visaflow_ground.detect import (
     select_token_detections,
     torch_device,
 )
+from visaflow_ground.gdino_compat import build_model
 from visaflow_ground.result import record_missing
 
 log = logging.getLogger("visaflow_ground")
@@ -35,6 +37,8 @@ log = logging.getLogger("visaflow_ground")
 DEFAULT_CHECKPOINT = "ShilongLiu/GroundingDINO"
 DEFAULT_CHECKPOINT_FILE = "groundingdino_swint_ogc.pth"
 DEFAULT_TEXT_ENCODER = "google-bert/bert-base-uncased"
+#: a BERT tokenizer folder holds either (transformers 5 saves tokenizer.json only)
+TOKENIZER_FILES = ("tokenizer.json", "vocab.txt")
 
 
 def packaged_config(name: str = "GroundingDINO_SwinT_OGC.py") -> Path:
@@ -52,8 +56,9 @@ class GroundingDinoGrounder:
 
     config: a .py config file (default: the SwinT-OGC config shipped with groundingdino-py) or a hub id
     with `config_file`; checkpoint: a local .pth or hub id (default ShilongLiu/GroundingDINO,
-    groundingdino_swint_ogc.pth); text_encoder: a local folder with a BERT model and vocab.txt or a
-    hub id (default google-bert/bert-base-uncased), replacing the config's `text_encoder_type`.
+    groundingdino_swint_ogc.pth); text_encoder: a local folder with a BERT model and its tokenizer
+    (tokenizer.json or vocab.txt) or a hub id (default google-bert/bert-base-uncased), replacing the
+    config's `text_encoder_type`.
     """
 
     def __init__(
@@ -73,13 +78,11 @@ class GroundingDinoGrounder:
     ) -> None:
         try:
             import torch
-            from groundingdino.models import build_model
             from groundingdino.util.misc import clean_state_dict
             from groundingdino.util.slconfig import SLConfig
         except ImportError as exc:
             raise ImportError(
-                "the gdino grounder needs groundingdino-py: pip install 'visaflow-ground[gdino]' "
-                f"(it pins transformers<5) ({exc})"
+                f"the gdino grounder needs groundingdino-py: pip install 'visaflow-ground[gdino]' ({exc})"
             ) from exc
         check_thresholds(box_threshold=box_threshold, text_threshold=text_threshold)
         self.box_threshold, self.text_threshold = float(box_threshold), float(text_threshold)
@@ -98,8 +101,13 @@ class GroundingDinoGrounder:
         if config_path.is_dir():
             config_path = config_path / config_file
         text_path = resolve_weights(
-            text_encoder, what=f"{what} BERT text encoder", option="text_encoder", files=("config.json", "vocab.txt")
+            text_encoder, what=f"{what} BERT text encoder", option="text_encoder", files=("config.json",)
         )
+        if not any((text_path / name).is_file() for name in TOKENIZER_FILES):
+            raise WeightsNotFoundError(
+                f"{what} BERT text encoder: folder {text_path} has no tokenizer ({' or '.join(TOKENIZER_FILES)}); "
+                "save the tokenizer there too with `save_pretrained`."
+            )
         ckpt_path = resolve_weights(checkpoint, what=f"{what} checkpoint", option="checkpoint", filename=checkpoint_file)
         if ckpt_path.is_dir():
             ckpt_path = ckpt_path / checkpoint_file

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from visaflow_core import Detection, resolve_weights
+from visaflow_core import Detection, WeightsNotFoundError, resolve_weights
 from visaflow_core.contracts import check_image
 
 from visaflow_ground.detect import (
@@ -25,6 +25,9 @@ from visaflow_ground.detect import (
 from visaflow_ground.result import record_missing
 from visaflow_ground.sim import check_boxes
 
+#: a processor folder holds either (transformers 5 saves processor_config.json, earlier ones preprocessor_config.json)
+PROCESSOR_FILES = ("processor_config.json", "preprocessor_config.json")
+
 
 def _load(model_cls: str, weights: str | os.PathLike | None, what: str):
     """(model, processor) from a folder saved with save_pretrained (config.json + processor files) or a hub id."""
@@ -32,7 +35,12 @@ def _load(model_cls: str, weights: str | os.PathLike | None, what: str):
         import transformers
     except ImportError as exc:
         raise ImportError(f"{what} needs transformers: pip install 'visaflow-ground[hf]' ({exc})") from exc
-    path = resolve_weights(weights, what=what, option="weights", files=("config.json", "preprocessor_config.json"))
+    path = resolve_weights(weights, what=what, option="weights", files=("config.json",))
+    if path.is_dir() and not any((path / name).is_file() for name in PROCESSOR_FILES):
+        raise WeightsNotFoundError(
+            f"{what}: folder {path} has no processor ({' or '.join(PROCESSOR_FILES)}); save the processor there "
+            "too with `save_pretrained`."
+        )
     model = getattr(transformers, model_cls).from_pretrained(path)
     processor = transformers.AutoProcessor.from_pretrained(path)
     return model.eval(), processor
