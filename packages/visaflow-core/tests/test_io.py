@@ -74,7 +74,7 @@ def test_resolve_weights_local_and_missing(tmp_path, monkeypatch):
     with pytest.raises(WeightsNotFoundError, match="--weights"):
         resolve_weights(None, what="MAE encoder")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    with pytest.raises(WeightsNotFoundError, match="huggingface-cli download facebook/vit-mae-base"):
+    with pytest.raises(WeightsNotFoundError, match="hf download facebook/vit-mae-base"):
         resolve_weights("facebook/vit-mae-base", what="MAE encoder")
     with pytest.raises(WeightsNotFoundError, match="neither an existing local path"):
         resolve_weights("./no/such/dir", what="MAE encoder")

@@ -51,7 +51,7 @@ def resolve_weights(
             f"{what}: {source!r} is neither an existing local path nor a hub id of the form 'org/name'."
         )
     hint = (
-        f"On a machine with internet access run `huggingface-cli download {source}"
+        f"On a machine with internet access run `hf download {source}"
         f"{' ' + filename if filename else ''} --local-dir DIR`, copy DIR here and pass `{option}=DIR`."
     )
     try:
