@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import json
 import os
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import click
 
@@ -14,8 +17,8 @@ PACKAGES = (
     "visaflow-core", "visaflow-ground", "visaflow-track", "visaflow-encode", "visaflow-policy",
     "visaflow-envs", "visaflow-cli",
 )
-OPTIONAL = ("torch", "transformers", "timm", "segment-anything", "groundingdino-py", "opencv-python-headless",
-            "pybullet", "mujoco", "av", "ray", "cotracker")
+OPTIONAL = ("torch", "transformers", "huggingface-hub", "timm", "segment-anything", "groundingdino-py",
+            "gymnasium-robotics", "pybullet", "mujoco", "av", "ray", "cotracker")
 
 # Each probe runs in a fresh interpreter: render backends are process-global and may crash the process.
 RENDER_PROBES = {
@@ -112,15 +115,56 @@ def torch_summary() -> str:
     return f"{torch.__version__}, device {device}, {torch.get_num_threads()} CPU threads"
 
 
+def _binary_owner(distributions: list[str]) -> str | None:
+    """The distribution whose RECORD hash matches the cv2 extension binary on disk: the one `import cv2` loads.
+
+    opencv-python and opencv-python-headless write the same cv2/ files, so with both installed the last
+    one installed owns the binary.
+    """
+    from importlib.metadata import distribution
+
+    for name in distributions:
+        for file in distribution(name).files or []:
+            if file.parts[0] != "cv2" or not file.name.endswith((".so", ".pyd")) or file.hash is None:
+                continue
+            path = Path(file.locate())
+            if file.hash.mode == "sha256" and path.is_file():
+                digest = base64.urlsafe_b64encode(hashlib.sha256(path.read_bytes()).digest()).rstrip(b"=").decode()
+                if digest == file.hash.value:
+                    return name
+    return None
+
+
+def opencv_summary() -> dict[str, str]:
+    """The cv2 that is imported: version, GUI backend (build information), folder, the wheel its binary is from."""
+    try:
+        import cv2
+    except Exception as exc:  # noqa: BLE001 - never crash on a missing optional part
+        return {"error": f"not available ({exc.__class__.__name__}: {exc})"}
+    from importlib.metadata import packages_distributions
+
+    build = cv2.getBuildInformation().splitlines()
+    gui = next((line.split(":", 1)[1].strip() for line in build if line.strip().startswith("GUI:")), "unknown")
+    installed = sorted(set(packages_distributions().get("cv2", [])))
+    return {
+        "version": cv2.__version__,
+        "gui": gui,
+        "path": str(Path(cv2.__file__).parent),
+        "distribution": _binary_owner(installed) or "unknown",
+        "installed": ", ".join(installed) or "none",
+    }
+
+
 @click.command("info")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 def info(as_json: bool) -> None:
-    """Package versions, torch and device, and which render backends work here."""
+    """Package versions, torch and device, the imported OpenCV, and which render backends work here."""
     report = {
         "python": sys.version.split()[0],
         "packages": {p: _version(p) for p in PACKAGES},
         "optional": {p: _version(p) for p in OPTIONAL},
         "torch": torch_summary(),
+        "opencv": opencv_summary(),
         "render": {k: {"ok": ok, "detail": d} for k, (ok, d) in render_backends().items()},
     }
     try:
@@ -138,6 +182,9 @@ def info(as_json: bool) -> None:
         for name, ver in report[section].items():
             click.echo(f"  {name:<24} {ver or 'not installed'}")
     click.echo(click.style("torch", bold=True) + f"  {report['torch']}")
+    cv = report["opencv"]
+    click.echo(click.style("opencv", bold=True) + "  " + (cv.get("error") or (
+        f"{cv['version']} from {cv['distribution']}, GUI {cv['gui']}, {cv['path']} (installed: {cv['installed']})")))
     click.echo(click.style("render backends", bold=True))
     for name, r in report["render"].items():
         click.echo(f"  {name:<24} {'ok ' if r['ok'] else 'no '} {r['detail']}")
