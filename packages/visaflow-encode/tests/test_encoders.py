@@ -59,6 +59,14 @@ def test_mae_timm_backend(tmp_path):
     assert np.allclose(z, ref.numpy(), atol=1e-5)
 
 
+def test_mae_timm_backend_without_timm_names_the_extra(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "timm", None)  # `import timm` fails as if it were not installed
+    with pytest.raises(ImportError, match=r"pip install 'visaflow-encode\[timm\]'"):
+        registry.create("encoder", "mae", backend="timm", weights=str(tmp_path / "vit.safetensors"))
+
+
 def test_dino_encoder(tmp_path):
     import torch
     from transformers import Dinov2Config, Dinov2Model

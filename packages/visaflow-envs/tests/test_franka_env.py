@@ -16,6 +16,16 @@ def env():
     e.close()
 
 
+def test_missing_gymnasium_robotics_names_the_extra(monkeypatch):
+    import sys
+
+    from visaflow_envs.franka import scene
+
+    monkeypatch.setitem(sys.modules, "gymnasium_robotics", None)  # find_spec: not installed
+    with pytest.raises(ImportError, match=r"pip install 'visaflow-envs\[franka\]'"):
+        scene.franka_assets_dir()
+
+
 def test_observation_shapes_and_dtypes(env):
     obs, info = env.reset(seed=0, task="move_container")
     assert obs["rgb_static"].shape == (200, 200, 3) and obs["rgb_static"].dtype == np.uint8

@@ -158,7 +158,12 @@ class MAEEncoder(FrozenEncoder):
             num_patches = (self.image_size // self.model.config.patch_size) ** 2
             self._order = torch.arange(num_patches, dtype=torch.float32)[None]  # identity patch order
         elif backend == "timm":
-            import timm
+            try:
+                import timm
+            except ImportError as exc:
+                raise ImportError(
+                    f"the mae encoder's timm backend needs timm: pip install 'visaflow-encode[timm]' ({exc})"
+                ) from exc
 
             kwargs = dict(model_kwargs or {})
             if weights is None:

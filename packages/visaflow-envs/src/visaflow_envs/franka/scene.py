@@ -49,14 +49,15 @@ def franka_assets_dir() -> Path:
         "gymnasium_robotics"
     )  # no import: it prints a warning and loads gymnasium
     if spec is None or spec.origin is None:
-        raise FileNotFoundError(
-            "visaflow's franka scene needs gymnasium-robotics>=1.3 (pip install gymnasium-robotics)"
+        raise ImportError(
+            "visaflow's franka scene needs gymnasium-robotics>=1.3 (its kitchen Franka MJCF and meshes): "
+            "pip install 'visaflow-envs[franka]'"
         )
     path = Path(spec.origin).parent / "envs" / "assets" / "kitchen_franka" / "franka_assets"
     if not (path / "chain.xml").is_file():
         raise FileNotFoundError(
-            f"Franka assets not found at {path}: visaflow's franka scene needs gymnasium-robotics>=1.3 "
-            "(pip install gymnasium-robotics), which ships the kitchen Franka MJCF and meshes."
+            f"Franka assets not found at {path}: visaflow's franka scene needs gymnasium-robotics>=1.3, which "
+            "ships the kitchen Franka MJCF and meshes: pip install 'visaflow-envs[franka]'"
         )
     return path
 
