@@ -26,7 +26,7 @@ def test_mae_tokens_are_cls_plus_patches_in_order(tiny_mae):
         px = enc._preprocess(x[:1])
         patches = emb.patch_embeddings(px) + emb.position_embeddings[:, 1:]
         seq = torch.cat([emb.cls_token + emb.position_embeddings[:, :1], patches], dim=1)
-        for layer in model.encoder.layer:
+        for layer in model.layers if hasattr(model, "layers") else model.encoder.layer:  # transformers 5 / 4
             out = layer(seq)
             seq = out[0] if isinstance(out, tuple) else out
         ref = model.layernorm(seq)
@@ -57,6 +57,14 @@ def test_mae_timm_backend(tmp_path):
     with torch.no_grad():
         ref = model.eval().forward_features(enc._preprocess(frames(3)))
     assert np.allclose(z, ref.numpy(), atol=1e-5)
+
+
+def test_mae_timm_backend_without_timm_names_the_extra(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "timm", None)  # `import timm` fails as if it were not installed
+    with pytest.raises(ImportError, match=r"pip install 'visaflow-encode\[timm\]'"):
+        registry.create("encoder", "mae", backend="timm", weights=str(tmp_path / "vit.safetensors"))
 
 
 def test_dino_encoder(tmp_path):
