@@ -81,3 +81,13 @@ def test_optional_engines_are_checked_before_any_work(monkeypatch):
     assert len(problems) == 2 and "pip install 'visaflow-envs[ray]'" in problems[1] and "eval.workers=1" in problems[1]
     assert "visaflow-encode[ray]" in problems[0] and check_engines(config, evaluate=False) == problems[:1]
     assert check_engines(resolve()) == []
+
+
+def test_a_missing_extra_is_one_message_naming_it(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "gymnasium_robotics", None)  # as if visaflow-envs[franka] were not installed
+    result = CliRunner().invoke(cli, ["eval", "--policy", "expert", "--env", "franka", "--episodes", "1",
+                                      "--out", str(tmp_path / "out")])
+    assert result.exit_code == 1 and "pip install 'visaflow-envs[franka]'" in result.output, result.output
+    assert "Traceback" not in result.output

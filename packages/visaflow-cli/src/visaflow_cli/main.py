@@ -23,6 +23,7 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     """The exception types whose message is the whole story for a user (each names the problem and the fix)."""
     from visaflow_core.datasets.calvin import CalvinDatasetError
     from visaflow_core.datasets.sthv2 import SthV2Error
+    from visaflow_core.extras import MissingExtraError
     from visaflow_core.featurestore import FeatureStoreError
     from visaflow_core.registry import PluginError, UnknownPluginError
     from visaflow_core.video import VideoError
@@ -35,7 +36,8 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     from visaflow_cli.runs import RunConflictError
 
     return (UnknownPluginError, PluginError, ConfigError, SetupError, RunConflictError, WeightsNotFoundError,
-            CalvinDatasetError, SthV2Error, FeatureStoreError, VideoError, CheckpointMismatchError, NonFiniteLossError)
+            CalvinDatasetError, SthV2Error, FeatureStoreError, VideoError, CheckpointMismatchError, NonFiniteLossError,
+            MissingExtraError)
 
 
 def _debug(ctx: click.Context) -> bool:

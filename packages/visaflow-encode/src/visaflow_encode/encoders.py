@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from visaflow_core.extras import MissingExtraError
 
 #: `weights` value of the `mae` encoder that selects the MAE shipped inside this package.
 EMBEDDED = "embedded"
@@ -161,7 +162,7 @@ class MAEEncoder(FrozenEncoder):
             try:
                 import timm
             except ImportError as exc:
-                raise ImportError(
+                raise MissingExtraError(
                     f"the mae encoder's timm backend needs timm: pip install 'visaflow-encode[timm]' ({exc})"
                 ) from exc
 

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from visaflow_core import Detection, WeightsNotFoundError, resolve_weights
 from visaflow_core.contracts import check_image
+from visaflow_core.extras import MissingExtraError
 
 from visaflow_ground.detect import (
     caption_and_spans,
@@ -81,7 +82,7 @@ class GroundingDinoGrounder:
             from groundingdino.util.misc import clean_state_dict
             from groundingdino.util.slconfig import SLConfig
         except ImportError as exc:
-            raise ImportError(
+            raise MissingExtraError(
                 f"the gdino grounder needs groundingdino-py: pip install 'visaflow-ground[gdino]' ({exc})"
             ) from exc
         check_thresholds(box_threshold=box_threshold, text_threshold=text_threshold)

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from visaflow_core import Detection, WeightsNotFoundError, resolve_weights
 from visaflow_core.contracts import check_image
+from visaflow_core.extras import MissingExtraError
 
 from visaflow_ground.detect import (
     caption_and_spans,
@@ -34,7 +35,7 @@ def _load(model_cls: str, weights: str | os.PathLike | None, what: str):
     try:
         import transformers
     except ImportError as exc:
-        raise ImportError(f"{what} needs transformers: pip install 'visaflow-ground[hf]' ({exc})") from exc
+        raise MissingExtraError(f"{what} needs transformers: pip install 'visaflow-ground[hf]' ({exc})") from exc
     path = resolve_weights(weights, what=what, option="weights", files=("config.json",))
     if path.is_dir() and not any((path / name).is_file() for name in PROCESSOR_FILES):
         raise WeightsNotFoundError(

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 from visaflow_core import WeightsNotFoundError, resolve_weights
 from visaflow_core.contracts import check_image
+from visaflow_core.extras import MissingExtraError
 
 from visaflow_ground.detect import torch_device
 from visaflow_ground.sim import check_boxes
@@ -39,7 +40,7 @@ class SamSegmenter:
         try:
             from segment_anything import SamPredictor, sam_model_registry
         except ImportError as exc:
-            raise ImportError(f"the sam segmenter needs segment-anything: pip install 'visaflow-ground[sam]' ({exc})") from exc
+            raise MissingExtraError(f"the sam segmenter needs segment-anything: pip install 'visaflow-ground[sam]' ({exc})") from exc
         self.device = torch_device(device)
         if model is None:
             if model_type not in CHECKPOINTS:

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 from visaflow_core.contracts import Tracks
+from visaflow_core.extras import MissingExtraError
 from visaflow_core.weights import WeightsNotFoundError, resolve_weights
 
 from visaflow_track._checks import check_track_inputs
@@ -49,11 +50,11 @@ def import_cotracker(repo: str | os.PathLike | None = None) -> Any:
     try:
         import torch
     except ImportError as exc:
-        raise ImportError(f"the cotracker tracker needs torch: pip install 'visaflow-track[cotracker]'. {INSTALL}") from exc
+        raise MissingExtraError(f"the cotracker tracker needs torch: pip install 'visaflow-track[cotracker]'. {INSTALL}") from exc
     if repo is not None:
         folder = Path(repo).expanduser()
         if not (folder / "cotracker" / "__init__.py").is_file():
-            raise ImportError(f"repo={str(repo)!r} is not a co-tracker checkout (no cotracker/__init__.py). {INSTALL}")
+            raise MissingExtraError(f"repo={str(repo)!r} is not a co-tracker checkout (no cotracker/__init__.py). {INSTALL}")
         if str(folder) not in sys.path:
             sys.path.insert(0, str(folder))
     try:
@@ -61,7 +62,7 @@ def import_cotracker(repo: str | os.PathLike | None = None) -> Any:
     except ImportError as exc:
         hub = Path(torch.hub.get_dir()) / "facebookresearch_co-tracker_main"
         if repo is not None or not (hub / "cotracker" / "__init__.py").is_file():
-            raise ImportError(f"{INSTALL} (import failed: {exc})") from exc
+            raise MissingExtraError(f"{INSTALL} (import failed: {exc})") from exc
         sys.path.append(str(hub))
         _import_models()
     return sys.modules["cotracker"]

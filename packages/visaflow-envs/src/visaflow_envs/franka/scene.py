@@ -17,6 +17,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from visaflow_core.extras import MissingExtraError
 
 #: physics step and steps per control step: 16 x 1/480 s = 1/30 s (30 Hz control)
 TIMESTEP = 1.0 / 480.0
@@ -49,7 +50,7 @@ def franka_assets_dir() -> Path:
         "gymnasium_robotics"
     )  # no import: it prints a warning and loads gymnasium
     if spec is None or spec.origin is None:
-        raise ImportError(
+        raise MissingExtraError(
             "visaflow's franka scene needs gymnasium-robotics>=1.3 (its kitchen Franka MJCF and meshes): "
             "pip install 'visaflow-envs[franka]'"
         )
