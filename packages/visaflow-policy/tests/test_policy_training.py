@@ -150,3 +150,29 @@ def test_a_checkpoint_of_another_config_is_refused_naming_the_difference(tmp_pat
     other = tiny_config.replace(dropout=0.3)
     with pytest.raises(CheckpointMismatchError, match=r"another model config \(dropout: 0\.\d+ -> 0\.3\)"):
         finetune(robot_store, tmp_path / "run", config=other, language=tiny_language, train=_train("finetune", **kw))
+
+
+def test_tensorboard_logger_records_what_metrics_jsonl_records(tmp_path, robot_store, tiny_config, tiny_language):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    finetune(robot_store, tmp_path / "tb", config=tiny_config, language=tiny_language,
+             train=_train("finetune", max_steps=10, logger="tensorboard"))
+    lines = [json.loads(line) for line in (tmp_path / "tb" / "metrics.jsonl").read_text().splitlines()]
+    events = EventAccumulator(str(tmp_path / "tb" / "tensorboard"))
+    events.Reload()
+    loss = events.Scalars("finetune/loss")
+    assert [e.step for e in loss] == [r["step"] for r in lines]
+    assert [e.value for e in loss] == pytest.approx([r["loss"] for r in lines], rel=1e-6)
+    assert "finetune/eval_end/arm" in events.Tags()["scalars"]
+
+
+def test_an_unknown_or_missing_logger_says_what_to_do(tmp_path, robot_store, tiny_config, tiny_language, monkeypatch):
+    import sys
+
+    with pytest.raises(ValueError, match="unknown logger 'wandb': choose one of tensorboard or none"):
+        finetune(robot_store, tmp_path / "a", config=tiny_config, language=tiny_language,
+                 train=_train("finetune", max_steps=2, logger="wandb"))
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)
+    with pytest.raises(ImportError, match=r"pip install 'visaflow-policy\[tensorboard\]'"):
+        finetune(robot_store, tmp_path / "b", config=tiny_config, language=tiny_language,
+                 train=_train("finetune", max_steps=2, logger="tensorboard"))

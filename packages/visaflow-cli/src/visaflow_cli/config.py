@@ -51,8 +51,8 @@ DEFAULTS: dict[str, Any] = {
     "extract": {"engine": "local", "workers": 2, "z_dtype": "float16"},
     "policy": {"config": "tiny", "overrides": {}},
     # schedules in epochs over the training windows (`steps` caps them); see visaflow-policy's README
-    "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4},
-    "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3},
+    "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4, "logger": None},
+    "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3, "logger": None},
     "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360},
     "report": {"fig5_clips": 4, "fig5_rows": 4, "overlay_arms": 1},
 }
@@ -104,7 +104,8 @@ FREE_SECTIONS = ("grounder_options", "segmenter_options", "tracker_options", "en
 OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
     "threads": (int,), "flow.radius": (int, float), "flow.alpha": (int, float), "flow.points": (int,),
     "data.source": (str,), "data.robot": (str, list), "data.source_max_frames": (int,), "data.source_size": (int,),
-    "data.per_task": (int,), "pretrain.steps": (int,), "finetune.steps": (int,), "demo.tasks": (list,),
+    "data.per_task": (int,), "pretrain.steps": (int,), "finetune.steps": (int,),
+    "pretrain.logger": (str,), "finetune.logger": (str,), "demo.tasks": (list,),
 }
 
 _TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",

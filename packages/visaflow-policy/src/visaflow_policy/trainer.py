@@ -42,6 +42,7 @@ from visaflow_policy.datasets import (
 )
 from visaflow_policy.distributed import Dist, all_mean, barrier, setup_distributed
 from visaflow_policy.language import create_language_encoder
+from visaflow_policy.loggers import make_logger
 from visaflow_policy.losses import LossWeights, finetune_loss, pretrain_loss
 from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowModel
 
@@ -80,6 +81,7 @@ class TrainConfig:
     resume: bool = True
     stop_after: int | None = None
     progress_bar: bool | None = None
+    logger: str | None = None  # "tensorboard": OUT/tensorboard beside metrics.jsonl (loggers.py)
     loss: LossWeights = field(default_factory=LossWeights)
 
     @classmethod
@@ -374,6 +376,7 @@ def run_training(
     bar = tqdm(total=total, initial=start_step, desc=f"visaflow {stage}", unit="step", disable=disable,
                dynamic_ncols=True)
     metrics_path = out_dir / "metrics.jsonl"
+    logger = make_logger(train.logger, out_dir, stage) if d.main else None
     window: dict[str, float] = {}
     model.train()
     step, stopped_at = start_step, None
@@ -404,6 +407,8 @@ def run_training(
                           "time_s": round(time.time() - started, 3)}
                 with open(metrics_path, "a") as f:
                     f.write(json.dumps(record) + "\n")
+                if logger is not None:
+                    logger.log(record, step)
                 window = {}
             position = {"step": step, "epoch": epoch, "batch_in_epoch": step - epoch * steps_per_epoch}
             stop = train.stop_after is not None and step >= train.stop_after and step < total
@@ -433,6 +438,8 @@ def run_training(
             info["eval_start"] = eval_start
             info["eval_end"] = evaluate(model, eval_set, stage, train.loss, d.device, train.eval_windows,
                                         action_means=action_means)
+            if logger is not None:
+                logger.log(info["eval_end"], step, "eval_end")
             model.save_pretrained(out_dir, model_card_kwargs={"train_config": {"stage": stage, **train.to_dict()},
                                                               "results": info["eval_end"]})
         info["wall_s"] = round(time.time() - started, 3)
@@ -444,6 +451,8 @@ def run_training(
             (out_dir / "summary.md").write_text(_summary(info))
     elif d.main:
         (out_dir / "run.json").write_text(json.dumps({**info, "eval_start": eval_start}, indent=2))
+    if logger is not None:
+        logger.close()
     barrier(d)
     return info
 

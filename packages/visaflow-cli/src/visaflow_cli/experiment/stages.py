@@ -148,7 +148,8 @@ class Experiment:
 
         section = self.config[stage]
         steps = section.get("steps")
-        extra = {k: section[k] for k in ("warmup_fraction", "holdout", "weight_decay") if section.get(k) is not None}
+        extra = {k: section[k] for k in ("warmup_fraction", "holdout", "weight_decay", "logger")
+                 if section.get(k) is not None}
         return TrainConfig.for_stage(
             stage, epochs=float(section["epochs"]), max_steps=int(steps) if steps else None,
             batch_size=int(section["batch_size"]), lr=float(section["lr"]), seed=int(self.config["seed"]),
