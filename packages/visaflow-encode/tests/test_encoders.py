@@ -33,6 +33,22 @@ def test_mae_tokens_are_cls_plus_patches_in_order(tiny_mae):
     assert np.allclose(z[0], ref[0].numpy(), atol=1e-5)
 
 
+def test_mae_loads_a_pretraining_checkpoint_quietly_and_refuses_one_without_its_encoder(tiny_mae, tmp_path, recwarn):
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False)  # the decoder's keys are expected
+    assert not [w for w in recwarn if "unused" in str(w.message)]
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_mae, broken)
+    state = load_file(str(broken / "model.safetensors"))
+    save_file({k: v for k, v in state.items() if "layernorm" not in k}, str(broken / "model.safetensors"),
+              metadata={"format": "pt"})
+    with pytest.raises(ValueError, match="lacks .* weights of ViTMAEModel.*not a checkpoint of this model"):
+        registry.create("encoder", "mae", weights=str(broken), bf16=False)
+
+
 def test_mae_batching_and_bf16(tiny_mae):
     x = frames(7)
     a = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False, batch_size=7).encode(x)

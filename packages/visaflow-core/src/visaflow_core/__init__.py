@@ -19,7 +19,7 @@ from visaflow_core.contracts import (
     Tracks,
 )
 from visaflow_core.hookspecs import hookimpl, hookspec
-from visaflow_core.weights import WeightsNotFoundError, resolve_weights
+from visaflow_core.weights import WeightsNotFoundError, load_pretrained, resolve_weights
 
 try:
     __version__ = version("visaflow-core")
@@ -43,6 +43,7 @@ __all__ = [
     "WeightsNotFoundError",
     "hookimpl",
     "hookspec",
+    "load_pretrained",
     "registry",
     "resolve_weights",
 ]

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 
 class WeightsNotFoundError(FileNotFoundError):
@@ -66,3 +68,42 @@ def resolve_weights(
         raise WeightsNotFoundError(
             f"{what}: could not fetch {source!r} from the Hugging Face hub ({type(exc).__name__}). {hint}"
         ) from exc
+
+
+@contextlib.contextmanager
+def quiet_transformers() -> Iterator[None]:
+    """Silence transformers' warnings (its load report) and progress bars (loading, writing shards) meanwhile."""
+    from transformers.utils import logging as hf_logging
+
+    verbosity, bar = hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled()
+    hf_logging.set_verbosity_error()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        hf_logging.set_verbosity(verbosity)
+        if bar:
+            hf_logging.enable_progress_bar()
+
+
+def load_pretrained(model_cls: Any, path: str | os.PathLike, expected_unused: Sequence[str] = (), **kwargs: Any) -> Any:
+    """`model_cls.from_pretrained(path, **kwargs)` (a transformers class) that fails on missing weights.
+
+    A checkpoint may hold more than the class uses (ViTMAEForPreTraining's decoder for the MAE encoder, CLIP's
+    vision tower for its text model): keys starting with one of `expected_unused` are fine, any other unused
+    key is a warning and a missing one an error (the model would otherwise run on random weights).
+    transformers' own load report and progress bar are silenced meanwhile.
+    """
+    import warnings
+
+    with quiet_transformers():
+        model, info = model_cls.from_pretrained(str(path), output_loading_info=True, **kwargs)
+    missing = sorted(info.get("missing_keys") or [])
+    if missing:
+        raise ValueError(f"{path} lacks {len(missing)} weights of {model_cls.__name__} ({', '.join(missing[:3])}, ...): "
+                         "not a checkpoint of this model")
+    unused = sorted(k for k in info.get("unexpected_keys") or [] if not k.startswith(tuple(expected_unused)))
+    if unused:
+        warnings.warn(f"{path}: {len(unused)} checkpoint weights unused by {model_cls.__name__} "
+                      f"({', '.join(unused[:3])}, ...)", stacklevel=2)
+    return model

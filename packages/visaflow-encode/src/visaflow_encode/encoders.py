@@ -139,7 +139,7 @@ class MAEEncoder(FrozenEncoder):
     def __init__(self, weights: str | os.PathLike | None = EMBEDDED, backend: str = "transformers",
                  timm_model: str = "vit_base_patch16_224.mae", model_kwargs: dict[str, Any] | None = None,
                  batch_size: int = 32, bf16: bool | str = "auto", device: str = "cpu"):
-        from visaflow_core import resolve_weights
+        from visaflow_core import load_pretrained, resolve_weights
 
         self.backend = backend
         self.mean, self.std = IMAGENET_MEAN, IMAGENET_STD
@@ -151,7 +151,7 @@ class MAEEncoder(FrozenEncoder):
             if str(weights) == EMBEDDED:
                 weights = embedded_mae_path()
             path = resolve_weights(weights, what="mae encoder (ViT-MAE)", files=("config.json",))
-            self.model = ViTMAEModel.from_pretrained(str(path), mask_ratio=0.0)
+            self.model = load_pretrained(ViTMAEModel, path, expected_unused=("decoder.",), mask_ratio=0.0)
             processor = _processor_config(path)
             self.mean = tuple(processor.get("image_mean", IMAGENET_MEAN))
             self.std = tuple(processor.get("image_std", IMAGENET_STD))
@@ -193,10 +193,10 @@ class DinoEncoder(FrozenEncoder):
     def __init__(self, weights: str | os.PathLike = "facebook/dinov2-small", batch_size: int = 32,
                  bf16: bool | str = "auto", device: str = "cpu"):
         from transformers import Dinov2Model
-        from visaflow_core import resolve_weights
+        from visaflow_core import load_pretrained, resolve_weights
 
         path = resolve_weights(weights, what="dino encoder (DINOv2)", files=("config.json",))
-        self.model = Dinov2Model.from_pretrained(str(path))
+        self.model = load_pretrained(Dinov2Model, path)
         processor = _processor_config(path)
         self.mean = tuple(processor.get("image_mean", IMAGENET_MEAN))
         self.std = tuple(processor.get("image_std", IMAGENET_STD))

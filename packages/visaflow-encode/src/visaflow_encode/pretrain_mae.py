@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from visaflow_core.weights import quiet_transformers
 
 #: The small default: 128 px, 16-px patches (64 patches + CLS = 65 tokens), width 192, 4 layers.
 SMALL_CONFIG: dict[str, Any] = {
@@ -214,7 +215,8 @@ def pretrain_mae(frames: np.ndarray, out: str | Path, config: dict[str, Any] | N
         log(f"held-out loss {eval_end['loss']:.4f} (mean image {eval_end['mean_image']:.4f}, zero {eval_end['zero']:.4f})")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (model.vit if encoder_only else model).save_pretrained(out)
+    with quiet_transformers():
+        (model.vit if encoder_only else model).save_pretrained(out)
     ViTImageProcessor(size={"height": cfg.image_size, "width": cfg.image_size}, image_mean=list(IMAGENET_MEAN),
                       image_std=list(IMAGENET_STD)).save_pretrained(out)
     (out / "training.json").write_text(json.dumps({

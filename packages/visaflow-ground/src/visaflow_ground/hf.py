@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from visaflow_core import Detection, WeightsNotFoundError, resolve_weights
+from visaflow_core import Detection, WeightsNotFoundError, load_pretrained, resolve_weights
 from visaflow_core.contracts import check_image
 from visaflow_core.extras import MissingExtraError
 
@@ -42,7 +42,7 @@ def _load(model_cls: str, weights: str | os.PathLike | None, what: str):
             f"{what}: folder {path} has no processor ({' or '.join(PROCESSOR_FILES)}); save the processor there "
             "too with `save_pretrained`."
         )
-    model = getattr(transformers, model_cls).from_pretrained(path)
+    model = load_pretrained(getattr(transformers, model_cls), path)
     processor = transformers.AutoProcessor.from_pretrained(path)
     return model.eval(), processor
 
