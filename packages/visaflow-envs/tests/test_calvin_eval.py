@@ -1,8 +1,18 @@
-"""The multistep protocol on the playtable with the scripted expert: in process, over Ray, and from the CLI."""
+"""The multistep protocol on the playtable with the scripted expert: in process, over a process pool, over a Ray
+head node on 127.0.0.1, and from the CLI."""
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
 import pytest
 from visaflow_core.video import video_info
@@ -49,12 +59,80 @@ def test_expert_completes_and_outputs_are_written(local_run):
     assert res["sequence_results"][1]["video"] is None
 
 
-def test_same_seed_same_numbers_in_process_and_over_ray(local_run):
+def test_same_seed_same_numbers_in_process_and_over_a_process_pool(local_run):
     _, res = local_run
     again = evaluate_multistep(make_env, make_expert, SEQUENCES, seed=3, workers=1, videos=0, progress=False, ep_len=150, render=False)
     assert _outcome(again) == _outcome(res)
-    ray_res = evaluate_multistep(make_env, make_expert, SEQUENCES, seed=3, workers=2, videos=0, progress=False, ep_len=150, render=False)
-    assert _outcome(ray_res) == _outcome(res)
+    pooled = evaluate_multistep(make_env, make_expert, SEQUENCES, seed=3, workers=2, videos=0, progress=False, ep_len=150,
+                                render=False)
+    assert _outcome(pooled) == _outcome(res) and pooled["engine"] == "pool"
+
+
+def test_the_local_pool_does_not_import_ray():
+    code = ("import sys; from visaflow_envs.calvin.evaluate import evaluate_multistep; "
+            "from visaflow_envs.playtable import PlaytableEnv; from visaflow_envs.playtable.expert import ExpertPolicy; "
+            "r = evaluate_multistep(lambda render: PlaytableEnv(render=render), lambda env, seed: ExpertPolicy(env=env, seed=seed), "
+            "1, workers=2, videos=0, progress=False, ep_len=5, render=False); "
+            "assert r['engine'] == 'pool'; print('ray' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_same_numbers_over_a_ray_head_node_on_localhost(local_run):
+    pytest.importorskip("ray")
+    port, temp = _free_port(), tempfile.mkdtemp(prefix="vfray", dir="/tmp")  # Ray's socket paths must stay short
+    head = subprocess.Popen([str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--node-ip-address=127.0.0.1",
+                             f"--port={port}", "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={temp}",
+                             "--disable-usage-stats"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True, env={**os.environ, "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0"})
+    try:
+        import ray
+
+        deadline = time.monotonic() + 90
+        while not list(Path(temp).glob("session_*/logs/raylet.out")) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        res = evaluate_multistep(make_env, make_expert, SEQUENCES, seed=3, workers=2, videos=0, progress=False, ep_len=150,
+                                 render=False, address=f"127.0.0.1:{port}")
+        assert not ray.is_initialized()  # the driver's connection is closed again
+    finally:
+        os.killpg(head.pid, signal.SIGTERM)  # the head node and the processes it started (its own session)
+        try:
+            head.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+        shutil.rmtree(temp, ignore_errors=True)
+    assert _outcome(res) == _outcome(local_run[1]) and res["engine"] == "ray"
+
+
+def test_ray_workers_that_never_start_fail_in_bounded_time_with_the_reason():
+    from visaflow_core.engines import wait_for_ray_actors
+
+    class Stuck:  # a Ray whose actors never report ready (as when their worker processes die at start)
+        def __init__(self):
+            self.killed = []
+
+        def wait(self, refs, num_returns, timeout):
+            return [], refs
+
+        def kill(self, actor):
+            self.killed.append(actor)
+
+    class Actor:
+        class ready:
+            @staticmethod
+            def remote():
+                return object()
+
+    stuck, start = Stuck(), time.monotonic()
+    with pytest.raises(RuntimeError, match="2 of 2 Ray workers did not start within 1 s.*RAY_ENABLE_UV_RUN_RUNTIME_ENV"):
+        wait_for_ray_actors(stuck, [Actor(), Actor()], timeout_s=1)
+    assert time.monotonic() - start < 5 and len(stuck.killed) == 2
 
 
 def test_the_protocol_runs_on_envs_made_by_gymnasium(local_run):

@@ -1,9 +1,17 @@
-"""Helpers for the optional execution engines (Ray), shared by every package that starts one."""
+"""Helpers for the execution engines shared by every package that starts one: a local process pool
+(one machine, no Ray import) and Ray (a cluster given by its address)."""
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import sys
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+#: Seconds a Ray actor may take to start (imports, env construction) before the run fails with a reason.
+RAY_WORKER_START_TIMEOUT_S = 120.0
 
 
 def prepare_local_ray() -> None:
@@ -16,3 +24,52 @@ def prepare_local_ray() -> None:
     constants = sys.modules.get("ray._private.ray_constants")
     if hasattr(constants, "RAY_ENABLE_UV_RUN_RUNTIME_ENV"):
         constants.RAY_ENABLE_UV_RUN_RUNTIME_ENV = os.environ["RAY_ENABLE_UV_RUN_RUNTIME_ENV"].lower() in ("1", "true")
+
+
+def _start_pool_worker(initializer: Callable[..., Any] | None, initargs: tuple) -> None:
+    """In each pool process: one torch / OpenCV thread (the workers are the parallelism), then `initializer`."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+    cv2 = sys.modules.get("cv2")
+    if cv2 is not None:
+        cv2.setNumThreads(1)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def local_process_pool(workers: int, initializer: Callable[..., Any] | None = None,
+                       initargs: tuple = ()) -> ProcessPoolExecutor:
+    """A `concurrent.futures` pool of `workers` processes on this machine (no Ray).
+
+    Processes are forked where the platform allows it (Linux): they start in milliseconds with the parent's
+    imports, and `initializer` / `initargs` (closures, partials) are inherited, not pickled; elsewhere they
+    are spawned and must be picklable. Each process runs with 1 torch / OpenCV thread.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method),
+                               initializer=_start_pool_worker, initargs=(initializer, initargs))
+
+
+def wait_for_ray_actors(ray: Any, actors: list, timeout_s: float = RAY_WORKER_START_TIMEOUT_S) -> None:
+    """Block until every actor (with a `ready()` method) has started, or raise RuntimeError after `timeout_s`.
+
+    Without this, a worker process that dies at start (e.g. Ray's uv integration re-running it as
+    `uv run` inside a copy of the working tree where no environment exists) makes the raylet retry forever.
+    """
+    refs = [a.ready.remote() for a in actors]
+    done, pending = ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
+    for ref in done:
+        ray.get(ref)  # an actor whose constructor raised re-raises here, with its traceback
+    if pending:
+        for actor in actors:
+            ray.kill(actor)
+        uv = os.environ.get("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "unset")
+        raise RuntimeError(
+            f"{len(pending)} of {len(actors)} Ray workers did not start within {timeout_s:.0f} s. Usual causes: the "
+            "cluster's worker processes die at start (see the raylet.out / worker logs under the session's logs folder, "
+            "e.g. /tmp/ray/session_latest/logs: 'Some workers of the worker process have not registered'); under "
+            f"`uv run`, Ray >= 2.45 starts workers with `uv run` in a copy of the working tree (RAY_ENABLE_UV_RUN_RUNTIME_ENV="
+            f"{uv}; set it to 0 when the cluster's nodes share this environment); or the cluster has no free CPUs.")

@@ -1,4 +1,4 @@
-"""CALVIN's multistep evaluation protocol, in process or over Ray workers.
+"""CALVIN's multistep evaluation protocol, in process, over a local process pool or over a Ray cluster.
 
 For each of N seeded (initial symbolic state, 5 tasks) sequences (`sequences.get_sequences`): reset the
 env to a scene realising the state, then for each subtask reset the policy, give it the task's
@@ -7,7 +7,10 @@ the subtask's start after every step; the sequence stops at its first failed sub
 
 Determinism: sequence i uses seed `seed * 1_000_003 + i` for its scene layout, env reset and policy
 (a fresh policy per sequence via `policy_factory(env, seed)`), so the numbers do not depend on how
-sequences are spread over workers. Outputs in `out_dir`: results.json, results.md (the paper's table),
+sequences are spread over workers. Workers: `workers=1` runs in process; `workers > 1` runs a local
+`concurrent.futures` process pool (forked, no Ray import); `address=` sends sequences to Ray actors on a
+cluster (`ray.init(address=...)`; "local" starts one on this machine), whose workers must start within
+`visaflow_core.engines.RAY_WORKER_START_TIMEOUT_S` or the run fails saying why. Outputs in `out_dir`: results.json, results.md (the paper's table),
 success_rates.png, videos/rollout_XXX.mp4 (rgb_static of the first `videos` sequences).
 
 Resume: with an `out_dir`, every finished sequence is appended to `sequences.jsonl` (one fsync'ed line,
@@ -85,7 +88,7 @@ def base_env(env):
 
 
 class SequenceRunner:
-    """Runs sequences one at a time in one process (one per Ray worker); envs are built lazily.
+    """Runs sequences one at a time in one process (one per pool process or Ray actor); envs are built lazily.
 
     With render=False the policy gets observations without images (fast, for state-based experts);
     sequences that record a video always run on a rendering env. reuse_env=False builds a fresh env per
@@ -153,6 +156,10 @@ class SequenceRunner:
             "subtasks": subtasks, "video": None if video_path is None else str(video_path.relative_to(self.out_dir)),
         }
 
+    def ready(self) -> bool:
+        """True once this runner exists (Ray's start-up check)."""
+        return True
+
     def close(self) -> None:
         for env in self._envs.values():
             env.close()
@@ -218,6 +225,45 @@ def _run_local(runner_args, jobs, bar, on_result: Callable[[dict], None]) -> lis
     return results
 
 
+#: the SequenceRunner of a pool process (built by `_start_pool_runner`, closed at the process's exit)
+_POOL_RUNNER: SequenceRunner | None = None
+
+
+def _start_pool_runner(runner_args: tuple) -> None:
+    import atexit
+
+    global _POOL_RUNNER
+    _POOL_RUNNER = SequenceRunner(*runner_args)
+    atexit.register(_POOL_RUNNER.close)
+
+
+def _pool_run(*job) -> dict:
+    return _POOL_RUNNER.run(*job)  # type: ignore[union-attr]
+
+
+def _run_pool(runner_args, jobs, workers: int, bar, on_result: Callable[[dict], None]) -> list[dict]:
+    """Sequences over a local process pool of `workers` processes (each with its own SequenceRunner)."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    from visaflow_core.engines import local_process_pool
+
+    results: list[dict | None] = [None] * len(jobs)
+    with local_process_pool(workers, _start_pool_runner, (runner_args,)) as pool:
+        pending = {pool.submit(_pool_run, *job): k for k, job in enumerate(jobs)}
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    k = pending.pop(future)
+                    results[k] = future.result()
+                    on_result(results[k])
+                    bar.update(1)
+        finally:
+            for future in pending:
+                future.cancel()
+    return results  # type: ignore[return-value]
+
+
 def start_local_ray(ray, workers: int, attempts: int = 2) -> None:
     """ray.init for a local cluster of `workers` CPUs; Ray waits 30 s for its raylet, so a loaded machine gets a retry."""
     from visaflow_core.engines import prepare_local_ray
@@ -233,17 +279,26 @@ def start_local_ray(ray, workers: int, attempts: int = 2) -> None:
                 raise RuntimeError(f"Ray could not start a local cluster ({exc}); retry, or evaluate in process with --workers 1") from exc
 
 
-def _run_ray(runner_args, jobs, workers: int, bar, on_result: Callable[[dict], None]) -> list[dict]:
+def _run_ray(runner_args, jobs, workers: int, address: str, bar, on_result: Callable[[dict], None]) -> list[dict]:
+    """Sequences over `workers` Ray actors of the cluster at `address` ("local": a new one on this machine)."""
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - ray is an optional extra
-        raise RuntimeError("--workers > 1 needs Ray: pip install 'visaflow-envs[ray]' (or use --workers 1)") from exc
+        raise RuntimeError("address= needs Ray: pip install 'visaflow-envs[ray]' (or evaluate without an address)") from exc
+    from visaflow_core.engines import prepare_local_ray, wait_for_ray_actors
+
     started = not ray.is_initialized()
     if started:
-        start_local_ray(ray, workers)
+        if address == "local":
+            start_local_ray(ray, workers)
+        else:
+            if address.split(":")[0] in ("127.0.0.1", "localhost"):  # a cluster on this machine shares this environment
+                prepare_local_ray()
+            ray.init(address=address, log_to_driver=False, logging_level="ERROR")
     try:
         remote = ray.remote(num_cpus=1)(SequenceRunner)
         actors = [remote.remote(*runner_args) for _ in range(workers)]
+        wait_for_ray_actors(ray, actors)
         # static round-robin: actor k runs jobs k, k+W, ... in order (its calls execute in submission order)
         pending = {actors[k % workers].run.remote(*job): k for k, job in enumerate(jobs)}
         results: list[dict | None] = [None] * len(jobs)
@@ -274,6 +329,7 @@ def evaluate_multistep(
     render: bool = True,
     label: str = "policy",
     reuse_env: bool = False,
+    address: str | None = None,
 ) -> dict:
     """Run CALVIN's multistep protocol -> {"success_rates": [s1..s5], "avg_len", "ci95", "sequences", "per_task", ...}.
 
@@ -281,9 +337,10 @@ def evaluate_multistep(
     under gymnasium's wrappers: `gymnasium.make("visaflow/Playtable-v0", render=render)`);
     policy_factory(env, seed) builds a fresh policy per sequence (cache heavy weights inside it).
     `sequences`: a count (seeded CALVIN sampling) or explicit (initial state, tasks) pairs.
-    workers > 1 spreads sequences over Ray actors on this machine (ray.init is called if needed).
+    workers > 1 spreads sequences over a local process pool (no Ray); with `address` (a Ray cluster's address,
+    or "local" for a new local cluster) over `workers` Ray actors instead (ray.init is called if needed).
     reuse_env=True keeps one env per worker (saves ~1 s a sequence; results then depend slightly on the
-    order a worker ran its sequences in).
+    order a worker ran its sequences in, which the pool does not fix).
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -310,10 +367,12 @@ def evaluate_multistep(
         bar.update(len(jobs) - len(todo))
         if not todo:
             fresh = []
+        elif address is not None:
+            fresh = _run_ray(runner_args, todo, min(workers, len(todo)), address, bar, on_result)
         elif workers == 1:
             fresh = _run_local(runner_args, todo, bar, on_result)
         else:
-            fresh = _run_ray(runner_args, todo, min(workers, len(todo)), bar, on_result)
+            fresh = _run_pool(runner_args, todo, min(workers, len(todo)), bar, on_result)
     per_sequence = sorted([*done.values(), *fresh], key=lambda r: r["index"])
     per_task: dict[str, dict[str, int]] = {}
     for result in per_sequence:
@@ -322,7 +381,8 @@ def evaluate_multistep(
             counts["attempts"] += 1
             counts["success"] += int(sub["success"])
     results = metrics.summarize([r["completed"] for r in per_sequence], per_task)
-    results.update(seed=seed, ep_len=ep_len, workers=workers, reuse_env=reuse_env, label=label,
+    results.update(seed=seed, ep_len=ep_len, workers=workers, engine="ray" if address is not None else
+                   ("local" if workers == 1 else "pool"), reuse_env=reuse_env, label=label,
                    resumed_sequences=len(done), sequence_results=per_sequence)
     if out is not None:
         write_outputs(results, out, label)
