@@ -3,7 +3,9 @@
 `PlaytableEnv(scene="D")` driven by the scripted expert through `TASKS` in turn (open the drawer, turn on
 the LED, ...): each step is IK + 8 physics substeps at 240 Hz + rgb_static 200x200 with segmentation +
 rgb_gripper 84x84 (pybullet TinyRenderer, CPU). The process is pinned to one core with torch/OpenCV at
-1 thread. The same loop without rendering (`render=False`) is timed too for the breakdown.
+1 thread. The same loop without rendering (`render=False`) is timed too for the breakdown, and so are
+the render-only-what-is-consumed options side by side: no segmentation (`segmentation=False`), no
+gripper camera (`gripper_camera=False`) and a 128-px static camera (`static_size=128`, both cameras).
 """
 
 from __future__ import annotations
@@ -17,26 +19,38 @@ TASKS = ["open_drawer", "turn_on_led", "move_slider_left", "turn_on_lightbulb",
          "close_drawer", "turn_off_led", "move_slider_right", "turn_off_lightbulb"]
 
 
-def _steps_per_s(render: bool, steps: int) -> float:
+#: the render-only-what-is-consumed options, each timed side by side with the defaults
+VARIANTS = {"no_segmentation": {"segmentation": False}, "no_gripper_camera": {"gripper_camera": False},
+            "static_128_both_cameras": {"static_size": 128},
+            "static_128_no_segmentation": {"static_size": 128, "segmentation": False}}
+
+
+def _steps_per_s(configs: dict[str, dict], steps: int) -> dict[str, float]:
+    """Expert steps/s of one env per named PlaytableEnv options, stepped in turn (one step each) so the load
+    of a shared machine hits every config alike."""
     from visaflow_core.datasets.calvin_tasks import VALIDATION_INSTRUCTION
     from visaflow_envs.playtable import PlaytableEnv
     from visaflow_envs.playtable.expert import ExpertPolicy
 
-    env = PlaytableEnv(scene="D", render=render, seed=0)
+    envs = {name: PlaytableEnv(scene="D", seed=0, **options) for name, options in configs.items()}
     try:
-        obs, _ = env.reset(seed=0)
-        expert = ExpertPolicy(env=env, seed=0)
-        task, done = 0, 0
-        start = time.perf_counter()
-        while done < steps:
-            action = expert.step(obs, VALIDATION_INSTRUCTION[TASKS[task % len(TASKS)]])
-            if expert.task_done:
-                task += 1
-            obs, *_ = env.step(action)
-            done += 1
-        return steps / (time.perf_counter() - start)
+        state = {}
+        for name, env in envs.items():
+            obs, _ = env.reset(seed=0)
+            state[name] = {"obs": obs, "expert": ExpertPolicy(env=env, seed=0), "task": 0, "seconds": 0.0}
+        for _ in range(steps):
+            for name, env in envs.items():
+                st = state[name]
+                start = time.perf_counter()
+                action = st["expert"].step(st["obs"], VALIDATION_INSTRUCTION[TASKS[st["task"] % len(TASKS)]])
+                if st["expert"].task_done:
+                    st["task"] += 1
+                st["obs"], *_ = env.step(action)
+                st["seconds"] += time.perf_counter() - start
+        return {name: steps / st["seconds"] for name, st in state.items()}
     finally:
-        env.close()
+        for env in envs.values():
+            env.close()
 
 
 def _camera_ms(calls: int) -> tuple[float, float]:
@@ -62,8 +76,9 @@ def run(quick: bool = False) -> dict:
     steps = 5 if quick else 150
     cores = {min(os.sched_getaffinity(0))} if hasattr(os, "sched_getaffinity") else None
     with threads(1, cores):
-        rendered = _steps_per_s(True, steps)
-        physics = _steps_per_s(False, steps)
+        rates = _steps_per_s({"default": {}, "no_render": {"render": False}, **VARIANTS}, steps)
+        rendered, physics = rates.pop("default"), rates.pop("no_render")
+        variants = rates
         static_ms, gripper_ms = _camera_ms(3 if quick else 30)
     render_ms = 1e3 / rendered - 1e3 / physics
     return {
@@ -72,9 +87,11 @@ def run(quick: bool = False) -> dict:
         "candidate": "playtable", "candidate_value": rendered,
         "unit": "steps/s", "ratio": rendered / 30.0, "target": ">= 2x", "met": rendered / 30.0 >= 2,
         "details": {"steps_per_s_rendered": rendered, "steps_per_s_no_render": physics, "render_ms_per_step": render_ms,
-                    "render_static_ms": static_ms, "render_gripper_ms": gripper_ms},
+                    "render_static_ms": static_ms, "render_gripper_ms": gripper_ms, "variants_steps_per_s": variants},
         "notes": (f"{1e3 / rendered:.1f} ms/step = physics+IK {1e3 / physics:.1f} ms ({physics:.0f} steps/s without "
                   f"cameras) + rendering both cameras {render_ms:.1f} ms (rgb_static + segmentation {static_ms:.1f} ms, "
-                  f"rgb_gripper {gripper_ms:.1f} ms, timed alone); pinned to core {sorted(cores or [])}, 1 thread; "
+                  f"rgb_gripper {gripper_ms:.1f} ms, timed alone); options: "
+                  + ", ".join(f"{k} {v:.1f} steps/s ({v / 30:.2f}x)" for k, v in variants.items())
+                  + f"; pinned to core {sorted(cores or [])}, 1 thread; "
                   f"{load_text()}"),
     }

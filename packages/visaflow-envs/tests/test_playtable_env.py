@@ -66,6 +66,27 @@ def test_same_seed_same_observations():
     assert not np.allclose(other["scene_obs"], runs[0][2])
 
 
+def test_render_only_what_is_consumed_keeps_the_images_the_same():
+    rng = np.random.default_rng(1)
+    actions = rng.uniform(-1, 1, size=(2, 7))
+    with PlaytableEnv(scene="D") as full, PlaytableEnv(scene="D", gripper_camera=False, segmentation=False) as lean:
+        a, _ = full.reset(seed=5)
+        b, _ = lean.reset(seed=5)
+        for action in actions:
+            a, *_ = full.step(action)
+            b, *_ = lean.step(action)
+        assert set(b) == set(lean.observation_space.spaces) == {"rgb_static", "robot_obs", "scene_obs"}
+        for key in b:
+            np.testing.assert_array_equal(a[key], b[key])
+        np.testing.assert_array_equal(full.render_static(segmentation=False)["rgb_static"], a["rgb_static"])
+    with PlaytableEnv(scene="D", static_size=128, depth=True) as small:
+        obs, _ = small.reset(seed=5)
+        assert obs["rgb_static"].shape == (128, 128, 3) and obs["seg_static"].shape == obs["depth_static"].shape == (128, 128)
+        assert small.observation_space.contains(obs)
+    with pytest.raises(ValueError, match="static_size"):
+        PlaytableEnv(static_size=4)
+
+
 def test_relative_actions_move_the_tcp_in_calvin_scaling(fast_env):
     obs, _ = fast_env.reset(seed=0)
     p0 = obs["robot_obs"][:3]

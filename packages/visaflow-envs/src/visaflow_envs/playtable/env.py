@@ -2,8 +2,9 @@
 
 Control runs at 30 Hz over 240 Hz physics (8 substeps per action). Observations follow CALVIN:
 
-- ``rgb_static`` uint8 (200, 200, 3), ``rgb_gripper`` uint8 (84, 84, 3), ``seg_static`` int16 (200, 200)
-  entity ids named by ``env.entity_names``, optional ``depth_static`` float32 (200, 200) metres;
+- ``rgb_static`` uint8 (S, S, 3) (S = ``static_size``, 200 by default), ``rgb_gripper`` uint8 (84, 84, 3),
+  ``seg_static`` int16 (S, S) entity ids named by ``env.entity_names``, optional ``depth_static`` float32
+  (S, S) metres;
 - ``robot_obs`` float64 (15,): tcp xyz, tcp euler xyz, gripper width, 7 arm joints, last gripper action;
 - ``scene_obs`` float64 (24,): slider, drawer, button, switch joints, lightbulb, green LED, then the red,
   blue and pink blocks (xyz + euler xyz each).
@@ -68,14 +69,18 @@ class PlaytableEnv(gymnasium.Env):
     ``tasks.get_task_info_for_set``). ``action_mode`` "relative": deltas in (-1, 1) scaled by 1/50 m and
     1/20 rad, gripper > 0 open; "absolute": tcp xyz (m), euler xyz (rad), gripper.
     ``render`` puts the camera images into the observations; ``render_mode="rgb_array"`` makes ``render()``
-    return the static camera's frame (gymnasium's convention), with or without them.
+    return the static camera's frame (gymnasium's convention), with or without them. Rendering only what
+    is consumed (the TinyRenderer costs ~0.5 us a pixel): ``gripper_camera=False`` drops ``rgb_gripper``,
+    ``segmentation=False`` drops ``seg_static``, ``static_size`` sets the static camera's side in pixels
+    (the embedded encoder reads 128 px; the defaults give CALVIN's layout, bit-identical to earlier runs).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     def __init__(self, scene: str = "D", render: bool = True, seed: int | None = None,
                  action_mode: str = "relative", depth: bool = False, max_episode_steps: int | None = None,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, static_size: int = 200, gripper_camera: bool = True,
+                 segmentation: bool = True):
         import pybullet as p
         import pybullet_data
 
@@ -89,6 +94,9 @@ class PlaytableEnv(gymnasium.Env):
         self.render_enabled = bool(render)
         self.render_mode = render_mode
         self.depth = bool(depth)
+        if int(static_size) < 8:
+            raise ValueError(f"static_size must be >= 8 px, got {static_size}")
+        self.static_size, self.gripper_camera, self.segmentation = int(static_size), bool(gripper_camera), bool(segmentation)
         self.action_mode = action_mode
         self.max_episode_steps = max_episode_steps
         self.observation_space = self._observation_space()
@@ -112,10 +120,14 @@ class PlaytableEnv(gymnasium.Env):
         """The spaces of exactly the keys `_obs()` returns with this env's render / depth options."""
         boxes = {"robot_obs": spaces.robot_obs(), "scene_obs": _scene_obs_space()}
         if self.render_enabled:
-            boxes.update(rgb_static=spaces.rgb(200), rgb_gripper=spaces.rgb(84),
-                         seg_static=spaces.segmentation(200, ENTITY_NAMES))
+            size = self.static_size
+            boxes["rgb_static"] = spaces.rgb(size)
+            if self.gripper_camera:
+                boxes["rgb_gripper"] = spaces.rgb(84)
+            if self.segmentation:
+                boxes["seg_static"] = spaces.segmentation(size, ENTITY_NAMES)
             if self.depth:
-                boxes["depth_static"] = spaces.depth(200, STATIC_CAMERA["near"], STATIC_CAMERA["far"])
+                boxes["depth_static"] = spaces.depth(size, STATIC_CAMERA["near"], STATIC_CAMERA["far"])
         return gymnasium.spaces.Dict(boxes)
 
     def _call(self, fn, *args, **kwargs):
@@ -389,22 +401,26 @@ class PlaytableEnv(gymnasium.Env):
     def _obs(self) -> dict[str, Any]:
         obs = {"robot_obs": self.robot_obs(), "scene_obs": self.scene_obs()}
         if self.render_enabled:
-            obs.update(self.render_static())
-            obs["rgb_gripper"] = self.render_gripper()
+            obs.update(self.render_static(segmentation=self.segmentation))
+            if self.gripper_camera:
+                obs["rgb_gripper"] = self.render_gripper()
         return obs
 
-    def render_static(self) -> dict[str, np.ndarray]:
-        """rgb_static uint8 (200, 200, 3), seg_static int16 (200, 200) and optionally depth_static (200, 200)."""
-        p, cam = self._p, STATIC_CAMERA
+    def render_static(self, segmentation: bool = True) -> dict[str, np.ndarray]:
+        """rgb_static uint8 (S, S, 3), seg_static int16 (S, S) (unless segmentation=False) and, with depth,
+        depth_static float32 (S, S); S = static_size."""
+        p, cam, size = self._p, STATIC_CAMERA, self.static_size
         near, far = cam["near"], cam["far"]
         view = p.computeViewMatrix(cam["eye"], cam["target"], cam["up"])
         proj = p.computeProjectionMatrixFOV(cam["fov"], 1.0, near, far)
-        _, _, rgb, depth, seg = self._call(p.getCameraImage, 200, 200, view, proj, renderer=p.ER_TINY_RENDERER,
-                                           flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX, shadow=0)
-        out = {"rgb_static": np.asarray(rgb, dtype=np.uint8).reshape(200, 200, 4)[..., :3].copy(),
-               "seg_static": self._entity_ids(np.asarray(seg).reshape(200, 200))}
+        flags = p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else p.ER_NO_SEGMENTATION_MASK
+        _, _, rgb, depth, seg = self._call(p.getCameraImage, size, size, view, proj, renderer=p.ER_TINY_RENDERER,
+                                           flags=flags, shadow=0)
+        out = {"rgb_static": np.asarray(rgb, dtype=np.uint8).reshape(size, size, 4)[..., :3].copy()}
+        if segmentation:
+            out["seg_static"] = self._entity_ids(np.asarray(seg).reshape(size, size))
         if self.depth:
-            d = np.asarray(depth, dtype=np.float32).reshape(200, 200)
+            d = np.asarray(depth, dtype=np.float32).reshape(size, size)
             out["depth_static"] = far * near / (far - (far - near) * d)
         return out
 
@@ -433,11 +449,11 @@ class PlaytableEnv(gymnasium.Env):
         return out
 
     def render(self) -> np.ndarray | None:
-        """render_mode "rgb_array": the static camera's rgb uint8 (200, 200, 3); None without a render_mode."""
+        """render_mode "rgb_array": the static camera's rgb uint8 (S, S, 3); None without a render_mode."""
         if self.render_mode is None:
             return None
         self._show_lights()  # an env without images in its observations has not coloured them
-        return self.render_static()["rgb_static"]
+        return self.render_static(segmentation=False)["rgb_static"]
 
     def multistep_protocol(self):
         """CALVIN's multistep protocol on this env (symbolic reset, task oracle, validation instructions)."""
