@@ -1,13 +1,15 @@
 """control: closed-loop step latency of the default CPU config vs the 33.3 ms budget of 30 Hz control, on 2 cores.
 
-One step = `env.step(action)` (8 physics substeps at 240 Hz + IK + rendering rgb_static 200x200 with its
-segmentation and rgb_gripper 84x84, pybullet TinyRenderer) + `agent.step(obs, instruction)` (the
+One step = `env.step(action)` (8 physics substeps at 240 Hz + IK + rendering what the agent consumes:
+rgb_static 200x200 with its segmentation, pybullet TinyRenderer; the default agent does not read
+rgb_gripper, so the env runs with `gripper_camera=False`) + `agent.step(obs, instruction)` (the
 `visaflow` agent: StreamingFlow with sim grounding, 256 lk points, Eq. 1 + 2, the SMALL_CONFIG MAE, then
 the `tiny` policy transformer). The policy is untrained (latency does not depend on its weights) and its
 actions drive the env. Reported: the median step over 60 steps after 5 warm-up steps, and the breakdown
 (render timed by extra render calls at the same state, featurizer by a timing wrapper around it), with
-1 torch/OpenCV thread (the setting to use on 2 shared cores: see benchmarks/README.md), and the median
-of 20 steps with 2 threads for comparison.
+1 torch/OpenCV thread (the setting to use on 2 shared cores: see benchmarks/README.md), the median
+of 20 steps with 2 threads, the same loop with both cameras (what it measured before), and with a
+128-px static camera (`static_size=128`, the embedded encoder's input size) for comparison.
 """
 
 from __future__ import annotations
@@ -52,11 +54,11 @@ def _agent(env, language):
     return VisaFlowAgent(run_dir, featurizer, language=language, entity_names=env.entity_names), featurizer
 
 
-def _loop(warmup: int, steps: int) -> dict:
+def _loop(warmup: int, steps: int, **env_options) -> dict:
     """Median milliseconds of each part of a closed-loop step over `steps` steps after `warmup` steps."""
     from visaflow_envs.playtable import PlaytableEnv, SimulationError
 
-    env = PlaytableEnv(scene="D", seed=0)
+    env = PlaytableEnv(scene="D", seed=0, **{"gripper_camera": False, **env_options})
     try:
         agent, featurizer = _agent(env, language())
         obs, _ = env.reset(seed=0)
@@ -74,7 +76,8 @@ def _loop(warmup: int, steps: int) -> dict:
             action = agent.step(obs, INSTRUCTION)
             t2 = time.perf_counter()
             env.render_static()
-            env.render_gripper()
+            if env.gripper_camera:
+                env.render_gripper()
             t3 = time.perf_counter()
             if i >= warmup:
                 env_s.append(t1 - t0)
@@ -85,7 +88,7 @@ def _loop(warmup: int, steps: int) -> dict:
     flow_s = featurizer.seconds[-steps:]
     total = np.array(env_s) + np.array(agent_s)
     med = lambda xs: float(np.median(xs)) * 1e3
-    return {"step_ms": med(total), "env_step_ms": med(env_s), "render_both_cameras_ms": med(render_s),
+    return {"step_ms": med(total), "env_step_ms": med(env_s), "render_ms": med(render_s),
             "physics_ik_ms": med(env_s) - med(render_s), "agent_step_ms": med(agent_s),
             "streaming_flow_ms": med(flow_s), "policy_forward_ms": med(agent_s) - med(flow_s),
             "p90_step_ms": float(np.percentile(total, 90)) * 1e3, "resets": resets}
@@ -97,15 +100,20 @@ def run(quick: bool = False) -> dict:
         b = _loop(warmup, steps)
     with threads(2):
         two = _loop(warmup, steps // 3)
+    with threads(1):
+        both = _loop(warmup, steps // 3, gripper_camera=True)
+        small = _loop(warmup, steps // 3, static_size=128)
     return {
         "what": f"closed-loop step latency, median of {steps} steps",
         "baseline": "30 Hz budget", "baseline_value": BUDGET_MS,
         "candidate": "step", "candidate_value": b["step_ms"],
         "unit": "ms", "ratio": b["step_ms"] / BUDGET_MS, "target": "<= 1 (33.3 ms)", "met": b["step_ms"] <= BUDGET_MS,
-        "details": {"threads_1": b, "threads_2": two},
-        "notes": (f"1 torch thread: render both cameras {b['render_both_cameras_ms']:.1f} ms + physics/IK "
+        "details": {"threads_1": b, "threads_2": two, "both_cameras": both, "static_128": small},
+        "notes": (f"1 torch thread: render rgb_static + seg {b['render_ms']:.1f} ms + physics/IK "
                   f"{b['physics_ik_ms']:.1f} ms + streaming flow {b['streaming_flow_ms']:.1f} ms + policy and agent "
                   f"{b['policy_forward_ms']:.1f} ms; p90 {b['p90_step_ms']:.1f} ms; with 2 torch threads the median step "
                   f"is {two['step_ms']:.0f} ms (flow {two['streaming_flow_ms']:.0f}, policy {two['policy_forward_ms']:.0f}); "
+                  f"with both cameras {both['step_ms']:.0f} ms (render {both['render_ms']:.0f}); with a 128-px static "
+                  f"camera {small['step_ms']:.0f} ms (render {small['render_ms']:.0f}, flow {small['streaming_flow_ms']:.0f}); "
                   f"{load_text()}"),
     }
