@@ -54,6 +54,17 @@ def test_lk_occlusion_by_moving_patch(texture, queries):
     assert tapvid_metrics(gt, gt_vis, static.points, static.visible)["average_jaccard"] < m["average_jaccard"]
 
 
+def test_lk_backward_check_every_k_frames_still_follows_motion_and_occlusion(texture, queries):
+    video, gt = _motion(texture, queries, translate=(6.0, 0.0))
+    video, gt_vis = moving_occluder(video, gt, box=(40, 40), start=(-40.0, 44.0), velocity=(9.0, 0.0))
+    sparse = registry.create("tracker", "lk", fb_every=3).track(video, queries)
+    m = tapvid_metrics(gt, gt_vis, sparse.points, sparse.visible)
+    assert (~sparse.visible[~gt_vis]).mean() > 0.85  # the NCC check alone still catches the occluder
+    assert m["occlusion_accuracy"] > 0.9 and m["delta_avg"] > 0.9, m
+    with pytest.raises(ValueError, match="fb_every"):
+        registry.create("tracker", "lk", fb_every=0)
+
+
 def test_lk_object_moving_over_static_background(texture):
     obj = random_texture(40, 40, seed=7)
     video = np.stack([texture] * T)

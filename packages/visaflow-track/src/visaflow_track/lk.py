@@ -3,7 +3,9 @@
 Per frame, points visible in the previous frame are tracked forward and back (Kalal et al. 2010):
 a point stays visible when both passes converge, the round trip lands within `fb_threshold` px, it is
 inside the frame and its patch still looks like the previous one (normalised cross-correlation >=
-`ncc_threshold`). A lost point moves with the median motion of its nearest visible neighbours and is
+`ncc_threshold`). The backward pass runs only on the points the forward pass kept (LK tracks each point
+on its own, so the result is the same), and with `fb_every=k` only on every k-th frame (the NCC check
+still runs on every frame). A lost point moves with the median motion of its nearest visible neighbours and is
 re-acquired when a search around that estimate finds its last visible appearance again. With
 `reseed=True` a point lost for `reseed_after` frames is moved to a fresh corner inside the convex hull
 of its visible neighbours (the entity's last known region), so an entity keeps its point density.
@@ -90,9 +92,11 @@ class LKSession(QuerySession):
         idx = np.flatnonzero(self.visible)
         if idx.size:
             p0 = prev_pts[idx]
-            p1, ok1 = self._lk(self._prev, gray, p0)
-            p0b, ok2 = self._lk(gray, self._prev, p1)
-            ok = ok1 & ok2 & (np.linalg.norm(p0b - p0, axis=1) < cfg.fb_threshold) & self._inside(p1)
+            p1, ok = self._lk(self._prev, gray, p0)
+            ok &= self._inside(p1)
+            if ok.any() and self.t % cfg.fb_every == 0:
+                p0b, ok2 = self._lk(gray, self._prev, p1[ok])
+                ok[ok] = ok2 & (np.linalg.norm(p0b - p0[ok], axis=1) < cfg.fb_threshold)
             if ok.any():
                 s = cfg.template_size
                 ok[ok] = _ncc(_patches(self._prev, p0[ok], s), _patches(gray, p1[ok], s)) >= cfg.ncc_threshold
@@ -192,6 +196,7 @@ class LKTracker(StreamingTracker):
 
     win_size/max_level/max_iters/eps: cv2.calcOpticalFlowPyrLK settings; fb_threshold: px round-trip
     error; ncc_threshold: patch similarity (template_size px patches) to stay visible frame to frame;
+    fb_every: the forward-backward check on every k-th frame (1: every frame);
     reacquire_threshold / search_radius px / min_texture (patch std): re-acquiring lost points;
     neighbours: moves lost points and spans the re-seeding hull; reseed / reseed_after / min_distance
     px: re-seeding (off by default: a re-seeded point is a new physical point).
@@ -202,21 +207,23 @@ class LKTracker(StreamingTracker):
     def __init__(self, win_size: int = 15, max_level: int = 3, max_iters: int = 30, eps: float = 0.01,
                  fb_threshold: float = 1.0, ncc_threshold: float = 0.7, reacquire_threshold: float = 0.9,
                  template_size: int = 9, min_texture: float = 4.0, search_radius: int = 6, neighbours: int = 8,
-                 reseed: bool = False, reseed_after: int = 3, min_distance: float = 3.0):
+                 reseed: bool = False, reseed_after: int = 3, min_distance: float = 3.0, fb_every: int = 1):
         if win_size < 3 or win_size % 2 == 0:
             raise ValueError(f"win_size must be an odd number >= 3, got {win_size}")
         if template_size < 3 or template_size % 2 == 0:
             raise ValueError(f"template_size must be an odd number >= 3, got {template_size}")
         if fb_threshold <= 0 or not 0 < ncc_threshold <= 1 or not 0 < reacquire_threshold <= 1:
             raise ValueError("fb_threshold must be > 0 px; ncc_threshold and reacquire_threshold in (0, 1]")
-        if max_level < 0 or search_radius < 1 or neighbours < 1 or reseed_after < 1:
-            raise ValueError("max_level >= 0, search_radius >= 1, neighbours >= 1 and reseed_after >= 1 are required")
+        if max_level < 0 or search_radius < 1 or neighbours < 1 or reseed_after < 1 or fb_every < 1:
+            raise ValueError("max_level >= 0, search_radius >= 1, neighbours >= 1, reseed_after >= 1 and fb_every >= 1 "
+                             "are required")
         self.win_size, self.max_level, self.max_iters, self.eps = int(win_size), int(max_level), int(max_iters), float(eps)
         self.fb_threshold, self.ncc_threshold = float(fb_threshold), float(ncc_threshold)
         self.reacquire_threshold = float(reacquire_threshold)
         self.template_size, self.min_texture = int(template_size), float(min_texture)
         self.search_radius, self.neighbours = int(search_radius), int(neighbours)
         self.reseed, self.reseed_after, self.min_distance = bool(reseed), int(reseed_after), float(min_distance)
+        self.fb_every = int(fb_every)
 
     def start(self, frame: np.ndarray, queries: np.ndarray) -> LKSession:
         """First frame uint8 (H, W, 3), queries (N, 3) (t, x, y) -> a session with .step(frame)."""
