@@ -33,6 +33,20 @@ def test_mae_tokens_are_cls_plus_patches_in_order(tiny_mae):
     assert np.allclose(z[0], ref[0].numpy(), atol=1e-5)
 
 
+def test_bf16_weights_stored_once_give_the_tokens_of_autocast(tiny_mae):
+    import torch
+
+    x = frames(3)
+    fast = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=True, batch_size=2)
+    plain = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False, batch_size=2)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        ref = np.concatenate([plain._tokens(plain._preprocess(x[i: i + 2])).float().numpy() for i in (0, 2)])
+    assert np.array_equal(fast.encode(x), ref)  # bit-identical to casting the fp32 weights at every call
+    linears = [m for m in fast.model.modules() if isinstance(m, torch.nn.Linear)]
+    assert linears and all(m.weight.dtype == torch.bfloat16 for m in linears)
+    assert all(p.dtype == torch.float32 for p in plain.model.parameters())
+
+
 def test_mae_batching_and_bf16(tiny_mae):
     x = frames(7)
     a = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False, batch_size=7).encode(x)

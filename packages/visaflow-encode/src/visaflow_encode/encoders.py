@@ -85,6 +85,24 @@ class FrozenEncoder:
         with torch.no_grad():
             probe = self._tokens(torch.zeros(1, 3, self.crop_size, self.crop_size, device=self.device))
         self.n_tokens, self.dim = int(probe.shape[1]), int(probe.shape[2])
+        if self.bf16:
+            self._precast_bf16()
+
+    def _precast_bf16(self) -> None:
+        """Store the Linear / Conv2d weights and biases in bf16 once, as autocast would cast them on every call.
+
+        Autocast casts a frozen weight (requires_grad False: never cached) to bf16 at each forward; the stored
+        copy is that same cast, so tokens are bit-identical while a one-frame call (closed-loop control) skips
+        the casts. The model then only runs under `encode`'s autocast.
+        """
+        import torch
+
+        for module in self.model.modules():
+            if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d)):
+                for name in ("weight", "bias"):
+                    value = getattr(module, name)
+                    if value is not None and value.dtype == torch.float32:
+                        setattr(module, name, torch.nn.Parameter(value.detach().to(torch.bfloat16), requires_grad=False))
 
     def _preprocess(self, frames: np.ndarray):
         import torch
