@@ -77,7 +77,6 @@ def test_optional_engines_are_checked_before_any_work(monkeypatch):
     config = resolve(overrides=["eval.workers=2", "extract.engine='ray'"])
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
-    problems = check_engines(config)
-    assert len(problems) == 2 and "pip install 'visaflow-envs[ray]'" in problems[1] and "eval.workers=1" in problems[1]
-    assert "visaflow-encode[ray]" in problems[0] and check_engines(config, evaluate=False) == problems[:1]
+    problems = check_engines(config)  # eval.workers=2 is a local process pool: only extract.engine=ray needs Ray
+    assert len(problems) == 1 and "visaflow-encode[ray]" in problems[0] and "extract.engine=local" in problems[0]
     assert check_engines(resolve()) == []

@@ -116,22 +116,20 @@ def validate(config: dict[str, Any], variants: Iterable[str], *, source: bool = 
         elif env == "franka":
             problems.append("env 'franka' runs its own protocol: evaluate there with `visaflow eval --env franka`")
     problems += check_data(config, source, robot)
-    problems += check_engines(config, evaluate)
+    problems += check_engines(config)
     if problems:
         raise SetupError(problems)
     return plugins
 
 
-def check_engines(config: dict[str, Any], evaluate: bool = True) -> list[str]:
-    """Optional engines the configuration chooses (Ray for extract.engine=ray or eval.workers > 1) must import;
-    each problem names the extra that installs it and the setting that avoids it."""
+def check_engines(config: dict[str, Any]) -> list[str]:
+    """Optional engines the configuration chooses (Ray for extract.engine=ray) must import; each problem names
+    the extra that installs it and the setting that avoids it. eval.workers > 1 is a local process pool (no Ray)."""
     import importlib.util
 
     wants = []
     if config.get("extract", {}).get("engine", "local") == "ray":
         wants.append(("extract.engine=ray", "visaflow-encode[ray]", "--set extract.engine=local"))
-    if evaluate and int(config["eval"].get("workers", 1)) > 1:
-        wants.append((f"eval.workers={config['eval']['workers']}", "visaflow-envs[ray]", "--set eval.workers=1"))
     if not wants or importlib.util.find_spec("ray") is not None:
         return []
     return [f"{setting} needs Ray, which is not installed: pip install '{extra}' (or {avoid})" for setting, extra, avoid in wants]

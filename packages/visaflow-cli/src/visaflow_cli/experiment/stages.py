@@ -278,18 +278,5 @@ class Experiment:
         return self._stage(f"eval-{slug(arm)}", out, key, fn)
 
     def run_all(self) -> dict[str, dict[str, Any]]:
-        """Every arm through evaluation -> {arm: metrics}; with eval.workers > 1 one local Ray serves every arm."""
-        workers = int(self.config["eval"]["workers"])
-        started = False
-        if workers > 1 and any(self.run.done(f"eval-{slug(arm)}") is None for arm in self.arms):
-            import ray
-            from visaflow_envs.calvin.evaluate import start_local_ray
-
-            if not ray.is_initialized():
-                start_local_ray(ray, workers)
-                started = True
-        try:
-            return {arm: self.evaluate(arm) for arm in self.arms}
-        finally:
-            if started:
-                ray.shutdown()
+        """Every arm through evaluation -> {arm: metrics}; eval.workers > 1 runs each arm over a local process pool."""
+        return {arm: self.evaluate(arm) for arm in self.arms}
