@@ -72,7 +72,7 @@ def run(quick: bool = False) -> dict:
     import torch
     from visaflow_core.datasets.calvin import CalvinDataset
     from visaflow_policy import VisaFlowConfig
-    from visaflow_policy.datasets import WindowDataset, open_stores
+    from visaflow_policy.datasets import WindowDataset, collect_clips, open_stores
 
     clips, length, n_windows = (2, 8, 8) if quick else (16, 64, 512)
     lang = language()
@@ -89,7 +89,7 @@ def run(quick: bool = False) -> dict:
 
     def packed(cache_clips: int) -> float:
         start = time.perf_counter()
-        ds = WindowDataset(open_stores(store_dir), cfg, lang, "finetune", cache_clips=cache_clips)
+        ds = WindowDataset(collect_clips(open_stores(store_dir), "finetune"), cfg, lang, "finetune", cache_clips=cache_clips)
         for i in order:
             ds[int(i)]
         return time.perf_counter() - start
