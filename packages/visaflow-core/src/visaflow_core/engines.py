@@ -26,8 +26,14 @@ def prepare_local_ray() -> None:
         constants.RAY_ENABLE_UV_RUN_RUNTIME_ENV = os.environ["RAY_ENABLE_UV_RUN_RUNTIME_ENV"].lower() in ("1", "true")
 
 
-def _start_pool_worker(initializer: Callable[..., Any] | None, initargs: tuple) -> None:
-    """In each pool process: one torch / OpenCV thread (the workers are the parallelism), then `initializer`."""
+def _start_pool_worker(payload: bytes) -> None:
+    """In each pool process: 1 torch / OpenMP / OpenCV thread (the workers are the parallelism), then the
+    cloudpickled `initializer(*initargs)`."""
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[name] = "1"
+    import cloudpickle
+
+    initializer, initargs = cloudpickle.loads(payload)  # imports what the initializer needs (torch, envs, ...)
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(1)
@@ -38,19 +44,47 @@ def _start_pool_worker(initializer: Callable[..., Any] | None, initargs: tuple) 
         initializer(*initargs)
 
 
+def _by_value_where_unimportable(obj: Any, cloudpickle: Any, depth: int = 3) -> None:
+    """Let cloudpickle ship by value the modules of `obj`'s functions and classes that a fresh process could
+    not import by name (a test module pytest loaded from its path, a script's __main__)."""
+    import functools
+    import importlib.machinery
+
+    if depth < 0:
+        return
+    if isinstance(obj, tuple | list):
+        for item in obj:
+            _by_value_where_unimportable(item, cloudpickle, depth - 1)
+        return
+    if isinstance(obj, functools.partial):
+        _by_value_where_unimportable((obj.func, *obj.args, *obj.keywords.values()), cloudpickle, depth - 1)
+        return
+    name = getattr(obj, "__module__", None) if callable(obj) else type(obj).__module__
+    module = sys.modules.get(name or "")
+    if module is None or name in ("__main__", "builtins") or name.startswith("_"):
+        return
+    top = name.partition(".")[0]  # looked up on sys.path itself: find_spec would answer from sys.modules
+    if top not in sys.builtin_module_names and importlib.machinery.PathFinder.find_spec(top) is None:
+        cloudpickle.register_pickle_by_value(module)
+
+
 def local_process_pool(workers: int, initializer: Callable[..., Any] | None = None,
                        initargs: tuple = ()) -> ProcessPoolExecutor:
     """A `concurrent.futures` pool of `workers` processes on this machine (no Ray).
 
-    Processes are forked where the platform allows it (Linux): they start in milliseconds with the parent's
-    imports, and `initializer` / `initargs` (closures, partials) are inherited, not pickled; elsewhere they
-    are spawned and must be picklable. Each process runs with 1 torch / OpenCV thread.
+    The processes are never forked from this one: its threads (torch's, OpenCV's, pybullet's, a progress
+    bar's) may hold locks that a forked child would wait on forever, which hung the test suite. They start
+    from a fresh forkserver (Linux) or are spawned, and `initializer` / `initargs` travel through cloudpickle,
+    so closures and lambdas work. Each process runs with 1 torch / OpenCV thread.
     """
+    import cloudpickle
+
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    _by_value_where_unimportable((initializer, initargs), cloudpickle)
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method),
-                               initializer=_start_pool_worker, initargs=(initializer, initargs))
+                               initializer=_start_pool_worker, initargs=(cloudpickle.dumps((initializer, initargs)),))
 
 
 def wait_for_ray_actors(ray: Any, actors: list, timeout_s: float = RAY_WORKER_START_TIMEOUT_S) -> None:

@@ -8,7 +8,7 @@ the subtask's start after every step; the sequence stops at its first failed sub
 Determinism: sequence i uses seed `seed * 1_000_003 + i` for its scene layout, env reset and policy
 (a fresh policy per sequence via `policy_factory(env, seed)`), so the numbers do not depend on how
 sequences are spread over workers. Workers: `workers=1` runs in process; `workers > 1` runs a local
-`concurrent.futures` process pool (forked, no Ray import); `address=` sends sequences to Ray actors on a
+`concurrent.futures` process pool (forkserver processes, no Ray import); `address=` sends sequences to Ray actors on a
 cluster (`ray.init(address=...)`; "local" starts one on this machine), whose workers must start within
 `visaflow_core.engines.RAY_WORKER_START_TIMEOUT_S` or the run fails saying why. Outputs in `out_dir`: results.json, results.md (the paper's table),
 success_rates.png, videos/rollout_XXX.mp4 (rgb_static of the first `videos` sequences).
