@@ -20,12 +20,15 @@ def data() -> None:
 
 
 @data.command("generate")
-@click.option("--env", "env_name", type=click.Choice(["playtable"]), default="playtable", show_default=True)
-@click.option("--scenes", default="A,B,C", show_default=True, help="Training scenes (comma-separated).")
-@click.option("--per-task", default=2, show_default=True, help="Demonstrations per task and training scene.")
-@click.option("--val-scenes", default="D", show_default=True, help="Validation scenes ('' for none).")
+@click.option("--env", "env_name", type=click.Choice(["playtable", "franka"]), default="playtable", show_default=True)
+@click.option("--scenes", default="A,B,C", show_default=True, help="Training scenes (comma-separated; playtable only).")
+@click.option("--per-task", type=click.IntRange(min=1), default=None,
+              help="Demonstrations per task and training scene [playtable 2; franka the paper's 46 / 54 / 50 per setting].")
+@click.option("--val-scenes", default="D", show_default=True,
+              help="Validation scenes ('' for none); franka has one scene: any value records a validation split.")
 @click.option("--val-per-task", default=1, show_default=True, help="Demonstrations per task and validation scene.")
-@click.option("--tasks", default=None, help="Only these tasks (comma-separated; default all 34).")
+@click.option("--tasks", default=None, help="Only these tasks (comma-separated; default all 34). Franka: settings "
+              "move_container, pick_eggplant, move_container+pick_eggplant (default all three).")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--noise", default=0.05, show_default=True, help="Std of the expert's arm action noise (CALVIN units).")
 @click.option("--start-noise", "start_noise", default=0.0, show_default=True, type=click.FloatRange(min=0),
@@ -34,10 +37,24 @@ def data() -> None:
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path))
 def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, noise, start_noise, language, out) -> None:
     """Record expert demonstrations into OUT/training (train scenes) and OUT/validation; resumable."""
+    language = None if language.lower() in ("", "none") else language
+    if env_name == "franka":
+        from visaflow_envs.franka.recording import SETTINGS, check_setting, record_franka
+
+        try:
+            settings = [check_setting(s) for s in _csv(tasks) or SETTINGS]
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--tasks") from exc
+        splits = [("training", per_task)] + ([("validation", val_per_task)] if _csv(val_scenes) else [])
+        for split, k in splits:
+            summary = record_franka(out, settings, per_task=k, split=split, seed=seed, noise=noise,
+                                    start_noise_cm=start_noise, language=language)
+            click.echo(f"{split}: {summary['episodes']} episodes ({summary['windows']} annotated windows), "
+                       f"{summary['frames']} frames, {summary['failed_attempts']} failed attempts re-drawn -> {summary['path']}")
+        return
     from visaflow_envs.calvin.recording import record_split
 
-    language = None if language.lower() in ("", "none") else language
-    splits = [("training", _csv(scenes), per_task)]
+    splits = [("training", _csv(scenes), per_task or 2)]
     if _csv(val_scenes):
         splits.append(("validation", _csv(val_scenes), val_per_task))
     for split, split_scenes, k in splits:
