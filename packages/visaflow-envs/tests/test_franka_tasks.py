@@ -151,3 +151,21 @@ def test_the_expert_plugin_asks_the_env_for_its_expert(env):
 
     assert isinstance(registry.create("policy", "expert", env=env), FrankaExpert)
     assert isinstance(registry.create("policy", "expert"), ExpertPolicy)  # no env: the playtable's
+
+
+def test_evaluation_of_one_setting_writes_its_rollout_video(tmp_path):
+    from visaflow_core.video import read_video
+
+    class Still:
+        def reset(self):
+            pass
+
+        def step(self, obs, instruction):
+            return np.array([0, 0, 0, 0, 0, 0, 1.0], dtype=np.float32)
+
+    results = evaluate_franka(lambda s: Still(), tmp_path, horizon=4, progress=False, settings=[SEQUENCE_NAME],
+                              videos=True)
+    assert "move_container" not in results and results[SEQUENCE_NAME]["sequence"]["rate"] == 0.0
+    frames = read_video(results["videos"][SEQUENCE_NAME])
+    assert frames.shape[0] == 8 and frames.shape[-1] == 3  # both subtasks of the first trial, 4 steps each
+    assert (tmp_path / "franka_results.png").is_file()
