@@ -87,6 +87,10 @@ class VisaFlowAgent:
         out[h - len(history):] = np.stack(history)
         return torch.from_numpy(out)[None].to(self.device)
 
+    def goal_input(self, instruction: str) -> torch.Tensor | None:
+        """The goal z (1, z_tokens, z_dim) of a goal-conditioned model (None here; the `gr-mg` agent overrides it)."""
+        return None
+
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         """obs with rgb_static uint8 (H, W, 3) and robot_obs (15,) -> CALVIN relative action float32 (7,)."""
         cfg = self.model.config
@@ -118,7 +122,8 @@ class VisaFlowAgent:
         with torch.no_grad():
             out = self.model(self._padded(self._z), self._lang, state=self._padded(self._state), valid=valid[None],
                              z_gripper=self._padded(self._gripper) if cfg.gripper_stream else None,
-                             flow=self._padded(self._flow) if cfg.flow_tokens else None)
+                             flow=self._padded(self._flow) if cfg.flow_tokens else None,
+                             goal=self.goal_input(instruction))
         arm = out["arm"][0, -1, 0].float().cpu().numpy()
         gripper_open = bool(out["gripper_logit"][0, -1, 0] > 0)
         return ee_to_world_action(robot_obs, arm, gripper_open)

@@ -64,6 +64,8 @@ class VisaFlowConfig:
     # one token per step from where each grounded entity's tracked points are (geometry.flow_geometry)
     flow_tokens: bool = False
     flow_slots: int = 3
+    # GR-MG's goal conditioning: one token per step from the goal image's z (its CLS token; `gr-mg` baseline)
+    goal_token: bool = False
 
     def __post_init__(self) -> None:
         for name in ("z_tokens", "z_dim", "lang_dim", "state_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",
@@ -100,8 +102,10 @@ class VisaFlowConfig:
 
     @property
     def tokens_per_step(self) -> int:
-        """lang, state, CLS, resampled latents, [gripper CLS, gripper latents], [flow], [ACT], [OBS] x fwd_n, [PROG]."""
-        return 3 + self.resampler_latents + self.gripper_tokens + int(self.flow_tokens) + 1 + self.fwd_n + 1
+        """lang, state, CLS, resampled latents, [gripper CLS, gripper latents], [flow], [goal], [ACT], [OBS] x fwd_n,
+        [PROG]."""
+        return (3 + self.resampler_latents + self.gripper_tokens + int(self.flow_tokens) + int(self.goal_token) + 1
+                + self.fwd_n + 1)
 
     def replace(self, **changes: Any) -> VisaFlowConfig:
         return dataclasses.replace(self, **changes)

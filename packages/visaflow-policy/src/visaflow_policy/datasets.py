@@ -7,6 +7,7 @@ before the clip starts, as the closed-loop agent sees it); every valid step of t
   obs_mask (h, fwd_n) false past the clip's end, obs_current (h, obs_targets, z_dim) = pooled z_p (the
   copy-current-z baseline of [OBS]);
 - with config.flow_tokens: flow (h, flow_slots, 5) = `geometry.flow_geometry` of the stored tracks;
+- with config.goal_token: goal (z_tokens, z_dim) = z of the clip's last frame (GR-MG's goal image at training);
 - stage 2 with config.gripper_stream: z_gripper (h, z_tokens, z_dim) of the gripper camera;
 - stage 2 only: state (h, 10) = `geometry.state_features` (tcp xyz, sin/cos euler, gripper action);
   actions (h, chunk, 7) = a_{p..p+k-1} in the end-effector frame (GR-MG; see geometry.py) with action_mask (h, chunk);
@@ -235,6 +236,8 @@ class WindowDataset(torch.utils.data.Dataset):
         }
         if "flow" in data:
             item["flow"] = data["flow"][p] * valid[:, None, None]
+        if cfg.goal_token:
+            item["goal"] = data["z"][length - 1]
         if self.stage == "finetune":
             steps = p[:, None] + torch.arange(cfg.chunk)[None]
             item["state"] = data["state"][p] * valid[:, None]

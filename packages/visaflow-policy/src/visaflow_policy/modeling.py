@@ -178,6 +178,8 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
             self.gripper_latent_proj = nn.Linear(d, h)
         if config.flow_tokens:
             self.flow_proj = nn.Linear(config.flow_slots * FLOW_FEATURES, h)
+        if config.goal_token:
+            self.goal_proj = nn.Linear(d, h)
         self.act_query = nn.Parameter(torch.randn(h) * 0.02)
         self.obs_queries = nn.Parameter(torch.randn(config.fwd_n, h) * 0.02)
         self.prog_query = nn.Parameter(torch.randn(h) * 0.02)
@@ -194,7 +196,7 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
         """Per token of a `steps`-step sequence: time index, query flag, state flag, gripper-stream flag."""
         c = self.config
         kinds = (["lang", "state", "cls"] + ["lat"] * c.resampler_latents + ["grip"] * c.gripper_tokens
-                 + ["flow"] * int(c.flow_tokens) + ["act"] + ["obs"] * c.fwd_n + ["prog"])
+                 + ["flow"] * int(c.flow_tokens) + ["goal"] * int(c.goal_token) + ["act"] + ["obs"] * c.fwd_n + ["prog"])
         per_step = len(kinds)
         time = torch.arange(steps).repeat_interleave(per_step)
         query = torch.tensor([k in ("act", "obs", "prog") for k in kinds]).repeat(steps)
@@ -238,6 +240,7 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
         with_actions: bool = True,
         z_gripper: torch.Tensor | None = None,
         flow: torch.Tensor | None = None,
+        goal: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Run g_psi over a history window.
 
@@ -246,7 +249,8 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
         and action_mask bool (B, h, k) feed the CVAE posterior (sampled in training, its mean in eval;
         None: the prior mean, latent 0). With config.cvae False the head is a plain decoder: latent 0 always.
         z_gripper (B, h, z_tokens, z_dim) with config.gripper_stream (None: its tokens masked out, as for videos);
-        flow (B, h, flow_slots, 5) with config.flow_tokens (None: masked out).
+        flow (B, h, flow_slots, 5) with config.flow_tokens (None: masked out); goal (B, z_tokens, z_dim), the goal
+        image's z, with config.goal_token (required there).
         Returns obs (B, h, fwd_n, obs_targets, z_dim), progress (B, h) and, with `with_actions`,
         arm (B, h, k, 6), gripper_logit (B, h, k), plus mu / logvar (B, h, latent) when actions are given.
         """
@@ -279,7 +283,7 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
         flow_tokens, flow_valid = self._flow_tokens(flow, b, steps, latents.dtype)
         tokens = torch.cat([
             tok_lang, tok_state.to(latents.dtype), self.cls_proj(cls)[:, :, None], latents, *gripper_tokens,
-            *flow_tokens, queries[None, None].expand(b, steps, -1, -1),
+            *flow_tokens, *self._goal_tokens(goal, b, steps), queries[None, None].expand(b, steps, -1, -1),
         ], 2)
         tokens = tokens + self.time_emb.weight[:steps][None, :, None]
         x = tokens.reshape(b, steps * c.tokens_per_step, c.hidden)
@@ -287,7 +291,7 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
         for block in self.blocks:
             x = block(x, mask)
         x = self.norm(x).view(b, steps, c.tokens_per_step, c.hidden)
-        i_act = 3 + c.resampler_latents + c.gripper_tokens + int(c.flow_tokens)
+        i_act = 3 + c.resampler_latents + c.gripper_tokens + int(c.flow_tokens) + int(c.goal_token)
         out: dict[str, torch.Tensor] = {
             "obs": self.obs_head(x[:, :, i_act + 1:i_act + 1 + c.fwd_n]).view(
                 b, steps, c.fwd_n, c.obs_targets, c.z_dim),
@@ -307,6 +311,20 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
             arm, grip = self.action_head.decode(cond, latent)
             out["arm"], out["gripper_logit"] = arm.view(b, steps, c.chunk, -1), grip.view(b, steps, c.chunk)
         return out
+
+    def _goal_tokens(self, goal: torch.Tensor | None, b: int, steps: int) -> list[torch.Tensor]:
+        """goal z (B, z_tokens, z_dim) -> [goal token (B, steps, 1, hidden)] with config.goal_token, else []."""
+        c = self.config
+        if not c.goal_token:
+            if goal is not None:
+                raise ValueError("goal given to a model without goal_token; retrain with goal_token on")
+            return []
+        if goal is None or tuple(goal.shape) != (b, c.z_tokens, c.z_dim):
+            raise ValueError(f"a goal_token model needs goal (B, {c.z_tokens}, {c.z_dim}), got "
+                             f"{None if goal is None else tuple(goal.shape)}")
+        zn = self.z_norm(goal)
+        cls = zn[:, 0] if c.z_has_cls else zn.mean(1)
+        return [self.goal_proj(cls)[:, None, None].expand(b, steps, 1, c.hidden)]
 
     def _optional_input(self, x: torch.Tensor | None, name: str, switch: str, shape: tuple[int, ...],
                         n_tokens: int, dtype: torch.dtype) -> tuple[list[torch.Tensor], torch.Tensor | None] | None:

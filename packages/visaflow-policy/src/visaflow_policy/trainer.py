@@ -122,11 +122,12 @@ def _forward(model, batch: dict[str, torch.Tensor], stage: str, weights: LossWei
              posterior: bool = True) -> dict[str, torch.Tensor]:
     """Loss terms of one batch; posterior=False decodes actions from the CVAE prior (what the agent executes)."""
     if stage == "pretrain":
-        out = model(batch["z"], batch["lang"], valid=batch["valid"], with_actions=False, flow=batch.get("flow"))
+        out = model(batch["z"], batch["lang"], valid=batch["valid"], with_actions=False, flow=batch.get("flow"),
+                    goal=batch.get("goal"))
         return pretrain_loss(out, batch)
     out = model(batch["z"], batch["lang"], state=batch["state"], valid=batch["valid"],
                 actions=batch["actions"] if posterior else None, action_mask=batch["action_mask"],
-                z_gripper=batch.get("z_gripper"), flow=batch.get("flow"))
+                z_gripper=batch.get("z_gripper"), flow=batch.get("flow"), goal=batch.get("goal"))
     return finetune_loss(out, batch, weights)
 
 
