@@ -17,6 +17,7 @@ features and EE-frame actions are the ViSA-Flow policy's; the optimiser and sche
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -130,14 +131,14 @@ class ConditionalUnet1D(nn.Module):
         dims = [c.action_dim, *c.down_dims]
         k, g = c.kernel_size, c.n_groups
         self.down = nn.ModuleList()
-        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        for i, (a, b) in enumerate(itertools.pairwise(dims)):
             last = i == len(dims) - 2
             self.down.append(nn.ModuleList([_ResidualBlock(a, b, cond, k, g), _ResidualBlock(b, b, cond, k, g),
                                             nn.Identity() if last else nn.Conv1d(b, b, 3, 2, 1)]))
         mid = dims[-1]
         self.mid = nn.ModuleList([_ResidualBlock(mid, mid, cond, k, g), _ResidualBlock(mid, mid, cond, k, g)])
         self.up = nn.ModuleList()
-        for i, (a, b) in enumerate(reversed(list(zip(dims[1:-1], dims[2:])))):
+        for a, b in reversed(list(itertools.pairwise(dims[1:]))):
             self.up.append(nn.ModuleList([_ResidualBlock(2 * b, a, cond, k, g), _ResidualBlock(a, a, cond, k, g),
                                           nn.ConvTranspose1d(a, a, 4, 2, 1)]))
         self.final = nn.Sequential(_Conv1dBlock(dims[1], dims[1], k, g), nn.Conv1d(dims[1], c.action_dim, 1))
