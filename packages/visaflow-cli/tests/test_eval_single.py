@@ -32,9 +32,17 @@ def test_unknown_task_lists_the_valid_names():
     assert "unknown task(s) open_fridge" in result.output and "move_slider_left" in result.output
 
 
-def test_franka_with_tasks_is_a_usage_error():
+def test_franka_tasks_name_its_settings():
     result = CliRunner().invoke(cli, ["eval", "--env", "franka", "--policy", "expert", "--tasks", "open_drawer"])
-    assert result.exit_code == 2 and "--tasks evaluates CALVIN tasks on playtable or calvin" in result.output
+    assert result.exit_code == 2 and "move_container+pick_eggplant" in result.output
+
+
+def test_franka_expert_on_one_setting(tmp_path):
+    result = CliRunner().invoke(cli, ["eval", "--env", "franka", "--policy", "expert", "--tasks", "pick_eggplant",
+                                      "--ep-len", "2", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    saved = json.loads((tmp_path / "franka_results.json").read_text())
+    assert "pick_eggplant" in saved and "move_container" not in saved and len(saved["pick_eggplant"]["success"]) == 12
 
 
 @pytest.fixture

@@ -92,6 +92,46 @@ DEMO_QUICK: dict[str, Any] = {
 }
 
 
+#: `visaflow realworld`: the paper's real-world experiment on the MuJoCo Franka scene, at the paper's demo counts.
+REALWORLD: dict[str, Any] = {
+    "realworld": {
+        "videos": 100, "video_size": 200, "video_frames": [24, 32],
+        "demos": {"move_container": 46, "pick_eggplant": 54, "move_container->pick_eggplant": 50},
+        "noise": 0.05, "start_noise": 0.0,
+        # the paper fine-tunes 30 epochs on the single-stage tasks, 50 on the long-horizon one
+        "epochs": {"single": 30, "sequence": 50},
+        "mae": {"epochs": 4, "batch_size": 64, "max_frames": 3000, "lr": 1.5e-3,
+                "config": {"image_size": 96, "hidden_size": 128, "num_hidden_layers": 3, "num_attention_heads": 4,
+                           "intermediate_size": 512}},
+    },
+    "diffusion": {"overrides": {}},  # DiffusionConfig fields of the `diffusion` arm
+    "threads": 1,
+    "flow": {"points": 128},
+    "data": {"percent": 100},
+    "pretrain": {"steps": 400, "batch_size": 32},
+    "finetune": {"batch_size": 32},
+    "eval": {"env": "franka", "scene": "D", "videos": 1, "ep_len": 360},
+}
+
+#: `visaflow realworld --quick`: the same path at toy size (well under 3 minutes on 2 cores; run by the tests).
+REALWORLD_QUICK: dict[str, Any] = {
+    "realworld": {
+        "videos": 4, "video_size": 200, "video_frames": [12, 14],
+        "demos": {"move_container": 1, "pick_eggplant": 1, "move_container->pick_eggplant": 1},
+        "mae": {"epochs": 1, "batch_size": 32, "max_frames": 128,
+                "config": {"image_size": 64, "hidden_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
+                           "intermediate_size": 256, "decoder_hidden_size": 64, "decoder_num_hidden_layers": 1,
+                           "decoder_intermediate_size": 128}},
+    },
+    "diffusion": {"overrides": {"pred_horizon": 8, "action_horizon": 8, "down_dims": [16, 32], "cond_dim": 32,
+                                "step_embed_dim": 16, "inference_steps": 3}},
+    "flow": {"points": 16},
+    "pretrain": {"steps": 4, "batch_size": 8},
+    "finetune": {"steps": 4, "batch_size": 8},
+    "eval": {"ep_len": 2},
+}
+
+
 class ConfigError(ValueError):
     """A configuration file or override is malformed."""
 

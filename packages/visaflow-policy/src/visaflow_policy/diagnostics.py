@@ -36,7 +36,7 @@ def predict_clip_actions(model: VisaFlowModel, dataset: WindowDataset, clip: int
         items = [dataset[i] for i in windows[start:start + batch_size]]
         batch = {k: v.to(device) for k, v in torch.utils.data.default_collate(items).items()}
         out = model(batch["z"], batch["lang"], state=batch["state"], valid=batch["valid"],
-                    z_gripper=batch.get("z_gripper"), flow=batch.get("flow"))
+                    z_gripper=batch.get("z_gripper"), flow=batch.get("flow"), goal=batch.get("goal"))
         predicted.append(torch.cat([out["arm"][:, -1, 0], torch.sigmoid(out["gripper_logit"][:, -1, :1])], -1).cpu())
         target = batch["actions"][:, -1, 0].cpu().clone()
         target[:, 6] = (target[:, 6] > 0).float()

@@ -89,8 +89,13 @@ def _config_for_spec(spec: dict[str, Any], language: dict[str, Any]) -> dict[str
     return config
 
 
-def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str | None, **flow: Any):
-    """policy_factory(env, seed) of the `visaflow` agent over a StreamingFlow.
+#: registered policies that run over a flow featurizer built from their model folder's flow.json
+FEATURIZED = ("visaflow", "gr-mg", "diffusion")
+
+
+def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str | None, policy: str = "visaflow",
+                            **flow: Any):
+    """policy_factory(env, seed) of the `visaflow` agent (or a FEATURIZED baseline) over a StreamingFlow.
 
     The flow settings come from RUN_DIR/flow.json (written by `visaflow finetune`); flow flags that disagree
     with it are an error, raised before anything is built. Without flow.json they are built from the flags
@@ -102,10 +107,8 @@ def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str
     from visaflow_cli.experiment.checks import SetupError, validate
     from visaflow_cli.experiment.factories import AgentFactory
 
-    if env_name == "franka":
-        raise click.UsageError("--policy visaflow is evaluated on playtable or calvin (CALVIN's protocol)")
     if "run_dir" not in options:
-        raise click.UsageError("--policy visaflow needs -o run_dir=DIR (a `visaflow finetune` / `visaflow run` "
+        raise click.UsageError(f"--policy {policy} needs -o run_dir=DIR (a `visaflow finetune` / `visaflow run` "
                                "model folder, e.g. RUN/train/finetune-visa-flow)")
     run_dir = Path(str(options["run_dir"]))
     saved = run_dir / "flow.json"
@@ -122,7 +125,7 @@ def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str
         validate(config, ["full"] if saved.is_file() else [variant or "full"], source=False, robot=False, evaluate=False)
     except SetupError as exc:
         raise click.ClickException(str(exc)) from exc
-    return AgentFactory(str(run_dir), spec, language, str(options.get("device", "cpu")))
+    return AgentFactory(str(run_dir), spec, language, str(options.get("device", "cpu")), policy=policy)
 
 
 def franka_policy_factory(name: str, options: dict[str, Any], seed: int) -> Callable[[str], Any]:
@@ -152,15 +155,20 @@ def run_evaluation(
     render: bool = True,
     label: str = "policy",
     ep_len: int | None = None,
+    settings: list[str] | None = None,
 ) -> dict:
     """Dispatch to the env's protocol -> results dict (the CLI engineer calls this with a prebuilt policy_factory).
 
-    playtable / calvin: policy_factory(env, seed) per sequence; franka: policy_factory(setting) (evaluate_franka).
+    playtable / calvin: policy_factory(env, seed) per sequence; franka: policy_factory(setting) (evaluate_franka,
+    on `settings`, default all three; videos > 0: the first trial of each as an MP4).
     """
+    from visaflow_envs.franka.tasks import EPISODE_LENGTH
+
     if env_name == "franka":
         from visaflow_envs.franka.evaluate import evaluate_franka
 
-        return evaluate_franka(policy_factory, out_dir, seed, progress)
+        return evaluate_franka(policy_factory, out_dir, seed, progress, horizon=ep_len or EPISODE_LENGTH,
+                               render=render, settings=settings, videos=videos > 0)
     from functools import partial
 
     from visaflow_envs.calvin.evaluate import EP_LEN, evaluate_multistep
@@ -197,7 +205,7 @@ def parse_tasks(text: str) -> list[str]:
              "plugins (STAGE.KEY=VALUE, e.g. -o encoder.weights=runs/demo/mae); repeatable, values parse as TOML.")
 @click.option("--sequences", default=1000, show_default=True, help="Number of 5-task sequences (CALVIN: 1000).")
 @click.option("--tasks", "task_list", default=None, metavar="T1,T2",
-              help="Single-task evaluation of these tasks (then --sequences is ignored).")
+              help="Single-task evaluation of these tasks (then --sequences is ignored); --env franka: these settings.")
 @click.option("--episodes", default=30, show_default=True, help="--tasks: episodes per task.")
 @click.option("--start-noise", default=0.0, show_default=True, metavar="CM",
               help="--tasks: move the start tcp this many cm in a random (seeded) direction.")
@@ -233,22 +241,31 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
 
     registry.get("env", env_name)  # an unknown name fails here, listing the registered ones, before any output
     registry.get("policy", policy_name)
-    tasks = None
-    if task_list is not None:
-        if env_name == "franka":
-            raise click.UsageError("--tasks evaluates CALVIN tasks on playtable or calvin; franka runs its own protocol "
-                                   "(drop --tasks)")
+    tasks, settings = None, None
+    if task_list is not None and env_name == "franka":
+        from visaflow_envs.franka.recording import check_setting
+
+        try:
+            settings = [check_setting(t) for t in task_list.split(",") if t.strip()]
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--tasks") from exc
+    elif task_list is not None:
         if workers != 1:
             raise click.UsageError("--tasks runs in process: drop --workers")
         tasks = parse_tasks(task_list)
     options = split_options(plugin_options, (*STAGES, "policy"), default="policy")["policy"]  # checks every -o
     flow_options = tuple(t for t in plugin_options if stage_of(t) is not None)
-    if flow_options and policy_name != "visaflow":
-        raise click.UsageError(f"{', '.join(flow_options)}: flow-plugin options apply to --policy visaflow only")
-    if policy_name == "visaflow":
-        factory = visaflow_policy_factory(env_name, options, variant, grounder=grounder, segmenter=segmenter,
-                                          tracker=tracker, encoder=encoder, language=language,
+    if flow_options and policy_name not in FEATURIZED:
+        raise click.UsageError(f"{', '.join(flow_options)}: flow-plugin options apply to --policy "
+                               f"{' / '.join(FEATURIZED)} only")
+    if policy_name in FEATURIZED:
+        factory = visaflow_policy_factory(env_name, options, variant, policy=policy_name, grounder=grounder,
+                                          segmenter=segmenter, tracker=tracker, encoder=encoder, language=language,
                                           stage_options=flow_options)
+        if env_name == "franka":
+            from visaflow_cli.experiment.franka import SettingFactory
+
+            factory = SettingFactory(factory, seed)
     elif env_name == "franka":
         factory = franka_policy_factory(policy_name, options, seed)
     else:
@@ -266,8 +283,11 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
                                   out_dir=out_dir, videos=videos, progress=True, render=render, label=policy_name)
         click.echo(single_table(results), nl=False)
     else:
+        if env_name == "franka" and out_dir is None:
+            raise click.UsageError("--env franka writes its results, chart and videos into a folder: pass --out DIR")
         results = run_evaluation(env_name, scene, factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
-                                 videos=videos, progress=True, render=render, label=policy_name, ep_len=ep_len)
+                                 videos=videos, progress=True, render=render, label=policy_name, ep_len=ep_len,
+                                 settings=settings)
     if "success_rates" in results and "avg_len" in results:
         click.echo(markdown_table({policy_name: results}), nl=False)
         lo, hi = results["ci95"]["avg_len"]

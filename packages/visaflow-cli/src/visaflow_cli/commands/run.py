@@ -98,6 +98,35 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
                f"success_rates.png, training_curves.png, fig5_*.png, videos/)")
 
 
+def finish_franka(exp, experiment: str, rows: dict[str, dict], started: float, notes: Sequence[str] = ()) -> str:
+    """A Franka run's results (per setting and arm, the paper's real-world format), its videos under RUN/videos."""
+    import shutil
+
+    from visaflow_cli.experiment.catalogue import slug
+    from visaflow_cli.experiment.franka import franka_row, write_results
+
+    table: dict[str, dict] = {}
+    videos: dict[str, dict[str, str]] = {}
+    for arm, results in rows.items():
+        for setting in (s for s in results if s in ("move_container", "pick_eggplant", "move_container->pick_eggplant")):
+            table.setdefault(setting, {})[arm] = franka_row(results, setting)
+            source = results.get("videos", {}).get(setting)
+            if source:
+                target = exp.run.path("videos", f"{setting.replace('->', '-then-')}-{slug(arm)}.mp4")
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(source, target)
+                videos.setdefault(setting, {})[arm] = str(target)
+    extra = {"videos": videos, "wall_s": round(time.time() - started, 1),
+             "stage_seconds": {p.stem: json.loads(p.read_text()).get("seconds")
+                               for p in sorted(exp.run.path("stages").glob("*.json"))}}
+    text = write_results(exp.run.root, experiment, table, extra, notes)
+    click.echo("")
+    click.echo(text, nl=False)
+    click.echo(f"\n{experiment}: {extra['wall_s'] / 60:.1f} min; run folder {exp.run.root} (results.md, results.json, "
+               "real_world.png, videos/)")
+    return text
+
+
 def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=None, notes: Sequence[str] = ()) -> None:
     from visaflow_cli.experiment.checks import validate
     from visaflow_cli.experiment.stages import Experiment
@@ -110,7 +139,7 @@ def _experiment(name: str, arms: dict[str, dict], kwargs: dict[str, Any], base=N
     run = Run(kwargs["out"] or Path("runs") / name, config, force=kwargs["force"])
     exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
     rows = exp.run_all()
-    finish(exp, name, rows, started, notes)
+    (finish_franka if config["eval"]["env"] == "franka" else finish)(exp, name, rows, started, notes)
 
 
 @click.command("pretrain")
@@ -137,7 +166,7 @@ def pretrain_cmd(variant: str, **kwargs) -> None:
               help="Stage-1 model folder (from `visaflow pretrain`); omitted: from scratch.")
 @click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default="full",
               show_default=True, help="Flow variant of the features (use the stage-1 model's).")
-@click.option("--evaluate/--no-evaluate", default=False, show_default=True, help="Run CALVIN's protocol afterwards.")
+@click.option("--evaluate/--no-evaluate", default=False, show_default=True, help="Evaluate afterwards (CALVIN's protocol; --env franka: its 12 fixed starts).")
 def finetune_cmd(init: Path | None, variant: str, evaluate: bool, **kwargs) -> None:
     """Stage 2 (Eq. 4): extract the robot demos' features and fine-tune g_psi (optionally evaluate it)."""
     from visaflow_cli.experiment.checks import validate
@@ -153,7 +182,8 @@ def finetune_cmd(init: Path | None, variant: str, evaluate: bool, **kwargs) -> N
     exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
     arm = next(iter(arms))
     if evaluate:
-        finish(exp, "finetune", {arm: exp.evaluate(arm)}, started)
+        (finish_franka if config["eval"]["env"] == "franka" else finish)(exp, "finetune", {arm: exp.evaluate(arm)},
+                                                                          started)
     else:
         click.echo(f"stage-2 model: {exp.finetune(arm)}")
 

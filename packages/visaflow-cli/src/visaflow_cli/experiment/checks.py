@@ -113,8 +113,6 @@ def validate(config: dict[str, Any], variants: Iterable[str], *, source: bool = 
         env = config["eval"]["env"]
         if env not in registry.names("env"):
             problems.append(f"unknown env {env!r}; available: {', '.join(registry.names('env'))}")
-        elif env == "franka":
-            problems.append("env 'franka' runs its own protocol: evaluate there with `visaflow eval --env franka`")
     problems += check_data(config, source, robot)
     problems += check_engines(config, evaluate)
     if problems:

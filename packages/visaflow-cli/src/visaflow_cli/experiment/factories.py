@@ -53,15 +53,17 @@ def robot_roots(config: dict[str, Any]) -> list[Path]:
 
 
 class AgentFactory:
-    """policy_factory(env, seed) for `evaluate_multistep`: the `visaflow` agent over a streaming featurizer.
+    """policy_factory(env, seed) for `evaluate_multistep`: a registered closed-loop agent (`policy`: `visaflow`, or a
+    baseline such as `gr-mg` / `diffusion`) over a streaming featurizer.
 
     Picklable (Ray workers build their own copy); the pipeline and agent are built once per process.
     overlay=True wraps the agent so each step also records a flow-overlay frame (see report.py).
     """
 
     def __init__(self, run_dir: str, spec: dict[str, Any], language: dict[str, Any], device: str = "cpu",
-                 overlay: bool = False):
+                 overlay: bool = False, policy: str = "visaflow"):
         self.run_dir, self.spec, self.language, self.device, self.overlay = run_dir, spec, language, device, overlay
+        self.policy = policy
         self._agent = None
 
     def __call__(self, env, seed: int):
@@ -73,7 +75,7 @@ class AgentFactory:
 
             featurizer = StreamingFlow(build_pipeline(self.spec), domain="robot")
             language = registry.create("language", self.language["name"], **self.language.get("options", {}))
-            agent = registry.create("policy", "visaflow", run_dir=self.run_dir, featurizer=featurizer,
+            agent = registry.create("policy", self.policy, run_dir=self.run_dir, featurizer=featurizer,
                                     language=language, device=self.device)
             self._agent = OverlayAgent(agent, featurizer) if self.overlay else agent
         self._agent.entity_names = getattr(env, "entity_names", None)

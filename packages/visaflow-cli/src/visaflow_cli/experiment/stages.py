@@ -82,6 +82,8 @@ class Experiment:
     def robot_percent(self) -> float | None:
         """The robot clips to extract: the largest percentage any arm uses (None: every annotation)."""
         percents = [a["percent"] for a in self.arms.values() if a.get("percent") is not None]
+        if not percents and self.config["eval"]["env"] == "franka":
+            return None  # the first-K-per-task rule is CALVIN's: a Franka run keeps every demo (46 / 54 / 50)
         return max(percents) if percents else self.config["data"].get("percent")
 
     def _clips(self, domain: str) -> tuple[Iterator, int]:
@@ -194,12 +196,14 @@ class Experiment:
 
     def finetune(self, arm: str) -> Path:
         """Stage 2 (Eq. 4) of `arm` on the robot features of its variant: from the arm's 'init' folder, else
-        from its variant's stage 1 when 'pretrain' is on, else from scratch."""
+        from its variant's stage 1 when 'pretrain' is on, else from scratch. The arm's 'policy' picks the model:
+        `visaflow` (default), `gr-mg` (the same trainer with a goal-image token, then its goal bank) or
+        `diffusion` (Diffusion Policy, its own loss over the same windows; config section `diffusion.overrides`)."""
         from visaflow_core.datasets.calvin import per_task_for_percent
         from visaflow_policy.trainer import finetune
 
         spec = self.arms[arm]
-        variant = spec["variant"]
+        variant, policy = spec["variant"], spec.get("policy", "visaflow")
         init = spec.get("init")
         if init is None and spec.get("pretrain"):
             init = self.pretrain(variant)
@@ -207,10 +211,21 @@ class Experiment:
         out = self.run.path("train", f"finetune-{slug(arm)}")
         train = self._train_config("finetune")
         per_task = per_task_for_percent(spec["percent"]) if spec.get("percent") is not None else None
+        diffusion = self.config.get("diffusion", {}).get("overrides", {})
 
         def fn():
-            info = finetune([store], out, init=init, config=self._model_config(), train=train, language=self.language,
+            if policy == "diffusion":
+                return self._train_diffusion(arm, store, out, train, per_task, variant)
+            config = self._model_config()
+            if policy == "gr-mg":
+                config = config.replace(goal_token=True)
+            info = finetune([store], out, init=init, config=config, train=train, language=self.language,
                             per_task=per_task)
+            if policy == "gr-mg":
+                from visaflow_policy.baselines.grmg import write_goal_bank
+                from visaflow_policy.datasets import open_stores
+
+                write_goal_bank(out, open_stores([store]), per_task)
             self._write_flow(out, variant)
             end = info["eval_end"]
             self.echo(f"stage 2 ({arm}): {info['steps']} steps ({info['epochs']:.0f} epochs) on {info['clips']} clips "
@@ -227,8 +242,25 @@ class Experiment:
                "init_key": self.run.done(f"pretrain-{variant}")["key"] if spec.get("init") is None and spec.get("pretrain") else None,
                "train": train.to_dict(), "per_task": per_task, "policy": self.config["policy"],
                "language": self.config["language"]}
+        if policy != "visaflow":
+            key["arm_policy"] = policy
+        if policy == "diffusion":
+            key["diffusion"] = diffusion
         self._stage(f"finetune-{slug(arm)}", out, key, fn)
         return out
+
+    def _train_diffusion(self, arm: str, store: Path, out: Path, train, per_task: int | None, variant: str) -> dict:
+        """The `diffusion` arm: Diffusion Policy on the robot features of `variant`, with the stage-2 schedule."""
+        from visaflow_policy.baselines.diffusion import DiffusionConfig, train_diffusion
+
+        overrides = self.config.get("diffusion", {}).get("overrides", {})
+        info = train_diffusion([store], out, config=DiffusionConfig(**overrides), train=train, language=self.language,
+                               per_task=per_task)
+        self._write_flow(out, variant)
+        self.echo(f"diffusion policy ({arm}): {info['steps']} steps ({info['epochs']:.0f} epochs) on {info['clips']} "
+                  f"clips / {info['windows']} windows; noise MSE {info['loss_start']:.4f} -> {info['loss_end']:.4f}")
+        return {"path": str(out), "steps": info["steps"], "clips": info["clips"], "loss_end": info["loss_end"],
+                "init": None, "wall_s": info["wall_s"]}
 
     def _plot_actions(self, model_dir: Path, store: Path, info: dict[str, Any]) -> None:
         """MODEL_DIR/action_predictions.png (+ .json R^2) on up to 3 held-out clips (else training clips, so named)."""
@@ -251,7 +283,8 @@ class Experiment:
     def agent_factory(self, arm: str, overlay: bool = False) -> AgentFactory:
         model = self.run.path("train", f"finetune-{slug(arm)}")
         return AgentFactory(str(model), flow_spec(self.config, self.arms[arm]["variant"]), self.config["language"],
-                            self.config.get("device", "cpu"), overlay=overlay)
+                            self.config.get("device", "cpu"), overlay=overlay,
+                            policy=self.arms[arm].get("policy", "visaflow"))
 
     def evaluate(self, arm: str) -> dict[str, Any]:
         """CALVIN's multistep protocol for the finetuned `arm` -> compact metrics dict."""
@@ -262,6 +295,8 @@ class Experiment:
         out = self.run.path("eval", slug(arm))
 
         def fn():
+            if ev["env"] == "franka":
+                return self._evaluate_franka(arm, out)
             # out_dir: the protocol's results.md / success_rates.png, and its sequences.jsonl journal, so a killed
             # evaluation resumes at its next sequence; results.json is rewritten below without the sequences
             results = evaluate_multistep(functools.partial(make_env, ev["env"], ev["scene"]), self.agent_factory(arm),
@@ -276,6 +311,18 @@ class Experiment:
         key = {"model": self.run.done(f"finetune-{slug(arm)}")["key"], "eval": ev, "seed": self.config["seed"],
                "path": str(model)}
         return self._stage(f"eval-{slug(arm)}", out, key, fn)
+
+    def _evaluate_franka(self, arm: str, out: Path) -> dict[str, Any]:
+        """evaluate_franka on the settings the robot demos were recorded for (12 fixed starts each), the first trial
+        of each setting as an MP4 when eval.videos > 0 -> its results (JSON-able)."""
+        from visaflow_envs.franka.evaluate import evaluate_franka
+
+        from visaflow_cli.experiment.franka import SettingFactory, settings_of
+
+        ev, seed = self.config["eval"], int(self.config["seed"])
+        settings = settings_of(robot_roots(self.config), self.config["data"].get("robot_split", "training"))
+        return evaluate_franka(SettingFactory(self.agent_factory(arm), seed), out, seed=seed, progress=True,
+                               horizon=int(ev["ep_len"]), settings=settings, videos=int(ev["videos"]) > 0)
 
     def run_all(self) -> dict[str, dict[str, Any]]:
         """Every arm through evaluation -> {arm: metrics}; with eval.workers > 1 one local Ray serves every arm."""

@@ -1,0 +1,146 @@
+"""`visaflow realworld [--quick]`: the paper's real-world experiment (its Fig. 7) on the MuJoCo Franka scene, end to end.
+
+Records the scripted experts for MoveContainer, PickEggplant and the two-stage MoveContainer -> PickEggplant (46 / 54
+/ 50 demos), generates hand videos, pre-trains a small MAE on both domains' frames, runs stage 1 on the hand videos,
+then per setting trains three arms on that setting's demos (one policy per setting, as the paper does):
+
+- ViSA-Flow: the full flow, stage 1 then stage 2;
+- GR-MG: the no-flow features (raw frames through the same frozen encoder), stage 1 on the videos' no-flow features
+  (GR-MG pre-trains on video too), stage 2 with a goal-image token (`gr-mg` policy plugin);
+- Diffusion Policy: the no-flow features, 1-D conditional U-Net, DDPM / DDIM (`diffusion` policy plugin).
+
+Each is evaluated on the setting's 12 fixed initial positions. RUN/results.json {"settings": {SETTING: {ARM:
+{"successes", "trials", "subtasks"}}}}, results.md, real_world.png (the paper's chart) and one MP4 per arm and
+setting in RUN/videos. Per-setting run folders: RUN/settings/<setting>/ (resumable like every run).
+"""
+
+from __future__ import annotations
+
+import copy
+import shutil
+import time
+from pathlib import Path
+
+import click
+
+from visaflow_cli.commands.run import common_options
+from visaflow_cli.config import build_config
+
+#: the arms, the flow variant they train on and their policy plugin
+ARMS = {
+    "ViSA-Flow": {"variant": "full", "stage1": True, "policy": "visaflow"},
+    "GR-MG": {"variant": "no_flow", "stage1": True, "policy": "gr-mg"},
+    "Diffusion Policy": {"variant": "no_flow", "stage1": False, "policy": "diffusion"},
+}
+
+
+def _slug(setting: str) -> str:
+    return setting.replace("->", "-then-")
+
+
+@click.command("realworld")
+@click.option("--quick", is_flag=True, help="Toy size (well under 3 minutes on 2 cores): 1 demo per setting, a few "
+                                            "training steps, 2-step episodes; the same path and outputs.")
+@common_options
+def realworld_cmd(quick: bool, **kwargs) -> None:
+    """The paper's real-world experiment on the MuJoCo Franka scene: ViSA-Flow vs GR-MG vs Diffusion Policy on
+    MoveContainer, PickEggplant and MoveContainer -> PickEggplant, 12 trials each."""
+    from visaflow_cli.config import DEFAULTS, REALWORLD, REALWORLD_QUICK, deep_merge
+    from visaflow_cli.experiment.catalogue import slug
+    from visaflow_cli.experiment.checks import validate
+    from visaflow_cli.experiment.franka import franka_row, write_results
+    from visaflow_cli.experiment.stages import Experiment
+    from visaflow_cli.runs import Run
+
+    started = time.time()
+    out = (kwargs["out"] or Path("runs") / ("realworld-quick" if quick else "realworld")).resolve()
+    base = deep_merge(DEFAULTS, deep_merge(REALWORLD, REALWORLD_QUICK) if quick else REALWORLD)
+    base["data"]["source"] = str(out / "data" / "hand")
+    base["flow"]["encoder_options"] = {"weights": str(out / "mae")}
+    config = build_config(base, **kwargs)
+    r, seed = config["realworld"], int(config["seed"])
+    if config["eval"]["env"] != "franka":
+        raise click.UsageError("visaflow realworld runs on the franka env (drop --env)")
+    own_mae = config["flow"]["encoder"] == "mae" and config["flow"]["encoder_options"].get("weights") == str(out / "mae")
+    variants = list(dict.fromkeys(a["variant"] for a in ARMS.values()))
+    plugins = validate(config, variants, source=False, robot=False, evaluate=True, defer_encoder=own_mae)
+    run = Run(out, config, force=kwargs["force"])
+    settings = [s for s, n in r["demos"].items() if int(n) > 0]
+    roots = {s: out / "data" / f"franka-{_slug(s)}" for s in settings}
+
+    def videos():
+        from visaflow_envs.videos import generate_videos
+
+        size = int(r["video_size"])
+        s = generate_videos(out / "data" / "hand", int(r["videos"]), seed=seed, size=(size, size),
+                            frames=tuple(r["video_frames"]), progress=None)
+        click.echo(f"hand videos: {s['n']} clips in {s['seconds']:.1f} s")
+        return {"n": s["n"], "seconds": s["seconds"]}
+
+    def robot():
+        from visaflow_envs.franka.recording import record_franka
+
+        done = {}
+        for setting in settings:
+            s = record_franka(roots[setting], {setting: int(r["demos"][setting])}, seed=seed, noise=float(r["noise"]),
+                              start_noise_cm=float(r["start_noise"]), language=config["language"]["name"])
+            click.echo(f"franka demos {setting}: {s['episodes']} episodes, {s['windows']} windows, {s['frames']} frames")
+            done[setting] = s
+        return done
+
+    def mae():
+        import numpy as np
+        from visaflow_encode.pretrain_mae import load_frames, pretrain_mae
+
+        m = r["mae"]
+        sources = [out / "data" / "hand", *roots.values()]
+        cap = int(m["max_frames"]) // len(sources)
+        frames = np.concatenate([load_frames(s, max_frames=cap, seed=seed) for s in sources])
+        pretrain_mae(frames, out / "mae", m.get("config", {}), epochs=int(m["epochs"]), batch_size=int(m["batch_size"]),
+                     lr=float(m.get("lr", 1e-3)), seed=seed, log=click.echo)
+        return {"frames": len(frames)}
+
+    run.stage("realworld-videos", videos, key={k: r[k] for k in ("videos", "video_size", "video_frames")} | {"seed": seed})
+    run.stage("realworld-robot", robot, key={"demos": r["demos"], "noise": r["noise"], "start_noise": r["start_noise"],
+                                             "seed": seed})
+    if own_mae:
+        run.stage("realworld-mae", mae, key={"mae": r["mae"], "seed": seed, "videos": run.done("realworld-videos")["key"],
+                                             "robot": run.done("realworld-robot")["key"]})
+    plugins.update(validate(config, variants, source=True, robot=False, evaluate=False))
+    stage1 = Experiment(run, config, {}, echo=click.echo, plugins=plugins)
+    init = {v: stage1.pretrain(v) for v in dict.fromkeys(a["variant"] for a in ARMS.values() if a["stage1"])}
+
+    table: dict[str, dict] = {}
+    videos_out: dict[str, dict[str, str]] = {}
+    for setting in settings:
+        sub = copy.deepcopy(config)
+        sub["data"]["robot"] = [str(roots[setting])]
+        sub["finetune"]["epochs"] = float(r["epochs"]["sequence" if "->" in setting else "single"])
+        arms = {name: {"variant": a["variant"], "policy": a["policy"], "pretrain": False,
+                       "init": str(init[a["variant"]]) if a["stage1"] else None} for name, a in ARMS.items()}
+        sub_run = Run(out / "settings" / _slug(setting), sub, force=kwargs["force"])
+        exp = Experiment(sub_run, sub, arms, echo=click.echo, plugins=plugins)
+        click.echo(f"\n== {setting}: {', '.join(arms)} ==")
+        for arm in arms:
+            results = exp.evaluate(arm)
+            table.setdefault(setting, {})[arm] = row = franka_row(results, setting)
+            click.echo(f"{setting} / {arm}: {row['successes']}/{row['trials']}")
+            source = results.get("videos", {}).get(setting)
+            if source:
+                target = run.path("videos", f"{_slug(setting)}-{slug(arm)}.mp4")
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(source, target)
+                videos_out.setdefault(setting, {})[arm] = str(target)
+    wall = round(time.time() - started, 1)
+    notes = [(f"Data: {', '.join(f'{s} {int(n)}' for s, n in r['demos'].items())} scripted-expert demos (action noise "
+             f"{r['noise']}), {r['videos']} generated hand videos for stage 1; the MAE encoder is pre-trained here on both "
+             "domains' frames. GR-MG's goal image at evaluation: the mean final-frame feature of the setting's training "
+             "demos (no goal-image generator is trained here). Measured, not tuned."), f"Wall time: {wall / 60:.1f} min."]
+    text = write_results(out, "realworld-quick" if quick else "realworld", table,
+                         {"videos": videos_out, "wall_s": wall, "seed": seed}, notes)
+    click.echo("")
+    click.echo(text, nl=False)
+    click.echo(f"\nrealworld: {wall / 60:.1f} min; run folder {out} (results.md, results.json, real_world.png, videos/)")
+
+
+COMMANDS = [realworld_cmd]
