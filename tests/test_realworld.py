@@ -40,3 +40,12 @@ def test_realworld_quick_writes_results_chart_and_one_video_per_arm_and_setting(
         model = out / "settings" / slug / "train"
         assert {p.name for p in model.iterdir()} >= {"finetune-visa-flow", "finetune-gr-mg", "finetune-diffusion-policy"}
     assert (out / "settings" / "pick_eggplant" / "train" / "finetune-gr-mg" / "goals.safetensors").is_file()
+
+    # a trained baseline is evaluated by `visaflow eval` too, its flow settings from the model's flow.json
+    model = out / "settings" / "pick_eggplant" / "train" / "finetune-diffusion-policy"
+    evaluated = subprocess.run([str(exe), "eval", "--env", "franka", "--policy", "diffusion", "-o", f"run_dir={model}",
+                                "--tasks", "pick_eggplant", "--ep-len", "2", "--out", str(tmp_path / "eval")],
+                               check=False, capture_output=True, text=True, timeout=300)
+    assert evaluated.returncode == 0, evaluated.stdout[-3000:] + evaluated.stderr[-3000:]
+    assert "| pick_eggplant | diffusion | " in evaluated.stdout
+    assert (tmp_path / "eval" / "videos" / "pick_eggplant.mp4").is_file()

@@ -288,6 +288,12 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
         results = run_evaluation(env_name, scene, factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
                                  videos=videos, progress=True, render=render, label=policy_name, ep_len=ep_len,
                                  settings=settings)
+    if env_name == "franka":
+        from visaflow_cli.experiment.franka import franka_row, markdown
+
+        table = {s: {policy_name: franka_row(results, s)} for s in ("move_container", "pick_eggplant",
+                                                                      "move_container->pick_eggplant") if s in results}
+        click.echo(markdown(table), nl=False)
     if "success_rates" in results and "avg_len" in results:
         click.echo(markdown_table({policy_name: results}), nl=False)
         lo, hi = results["ci95"]["avg_len"]
