@@ -17,7 +17,6 @@ setting in RUN/videos. Per-setting run folders: RUN/settings/<setting>/ (resumab
 from __future__ import annotations
 
 import copy
-import shutil
 import time
 from pathlib import Path
 
@@ -46,9 +45,8 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
     """The paper's real-world experiment on the MuJoCo Franka scene: ViSA-Flow vs GR-MG vs Diffusion Policy on
     MoveContainer, PickEggplant and MoveContainer -> PickEggplant, 12 trials each."""
     from visaflow_cli.config import DEFAULTS, REALWORLD, REALWORLD_QUICK, deep_merge
-    from visaflow_cli.experiment.catalogue import slug
     from visaflow_cli.experiment.checks import validate
-    from visaflow_cli.experiment.franka import franka_row, write_results
+    from visaflow_cli.experiment.franka import collect, write_results
     from visaflow_cli.experiment.stages import Experiment
     from visaflow_cli.runs import Run
 
@@ -121,16 +119,10 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
         sub_run = Run(out / "settings" / _slug(setting), sub, force=kwargs["force"])
         exp = Experiment(sub_run, sub, arms, echo=click.echo, plugins=plugins)
         click.echo(f"\n== {setting}: {', '.join(arms)} ==")
-        for arm in arms:
-            results = exp.evaluate(arm)
-            table.setdefault(setting, {})[arm] = row = franka_row(results, setting)
-            click.echo(f"{setting} / {arm}: {row['successes']}/{row['trials']}")
-            source = results.get("videos", {}).get(setting)
-            if source:
-                target = run.path("videos", f"{_slug(setting)}-{slug(arm)}.mp4")
-                target.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(source, target)
-                videos_out.setdefault(setting, {})[arm] = str(target)
+        rows, videos = collect({arm: exp.evaluate(arm) for arm in arms}, run.path("videos"))
+        table[setting] = rows[setting]
+        videos_out[setting] = videos.get(setting, {})
+        click.echo(", ".join(f"{arm} {row['successes']}/{row['trials']}" for arm, row in table[setting].items()))
     wall = round(time.time() - started, 1)
     notes = [(f"Data: {', '.join(f'{s} {int(n)}' for s, n in r['demos'].items())} scripted-expert demos (action noise "
              f"{r['noise']}), {r['videos']} generated hand videos for stage 1; the MAE encoder is pre-trained here on both "

@@ -100,22 +100,9 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
 
 def finish_franka(exp, experiment: str, rows: dict[str, dict], started: float, notes: Sequence[str] = ()) -> str:
     """A Franka run's results (per setting and arm, the paper's real-world format), its videos under RUN/videos."""
-    import shutil
+    from visaflow_cli.experiment.franka import collect, write_results
 
-    from visaflow_cli.experiment.catalogue import slug
-    from visaflow_cli.experiment.franka import franka_row, write_results
-
-    table: dict[str, dict] = {}
-    videos: dict[str, dict[str, str]] = {}
-    for arm, results in rows.items():
-        for setting in (s for s in results if s in ("move_container", "pick_eggplant", "move_container->pick_eggplant")):
-            table.setdefault(setting, {})[arm] = franka_row(results, setting)
-            source = results.get("videos", {}).get(setting)
-            if source:
-                target = exp.run.path("videos", f"{setting.replace('->', '-then-')}-{slug(arm)}.mp4")
-                target.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(source, target)
-                videos.setdefault(setting, {})[arm] = str(target)
+    table, videos = collect(rows, exp.run.path("videos"))
     extra = {"videos": videos, "wall_s": round(time.time() - started, 1),
              "stage_seconds": {p.stem: json.loads(p.read_text()).get("seconds")
                                for p in sorted(exp.run.path("stages").glob("*.json"))}}

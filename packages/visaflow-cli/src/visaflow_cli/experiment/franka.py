@@ -54,6 +54,29 @@ def franka_row(results: dict[str, Any], setting: str) -> dict[str, Any]:
             "subtasks": {setting: {"successes": k, "rate": r["rate"]}}}
 
 
+def collect(rows: dict[str, dict[str, Any]], videos_dir: Path) -> tuple[dict[str, dict], dict[str, dict[str, str]]]:
+    """{arm: evaluate_franka results} -> ({setting: {arm: franka_row}}, {setting: {arm: video}}); each arm's first-
+    trial MP4 of a setting is copied to videos_dir/<setting>-<arm>.mp4."""
+    import shutil
+
+    from visaflow_envs.franka.tasks import SEQUENCE_NAME, TASKS
+
+    from visaflow_cli.experiment.catalogue import slug
+
+    table: dict[str, dict] = {}
+    videos: dict[str, dict[str, str]] = {}
+    for arm, results in rows.items():
+        for setting in (s for s in (*TASKS, SEQUENCE_NAME) if s in results):
+            table.setdefault(setting, {})[arm] = franka_row(results, setting)
+            source = results.get("videos", {}).get(setting)
+            if source:
+                target = Path(videos_dir) / f"{setting.replace('->', '-then-')}-{slug(arm)}.mp4"
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(source, target)
+                videos.setdefault(setting, {})[arm] = str(target)
+    return table, videos
+
+
 def markdown(table: dict[str, dict[str, dict[str, Any]]]) -> str:
     """{setting: {arm: row}} -> a Markdown table (successes / trials; the two-stage setting also per subtask)."""
     lines = ["| setting | arm | successes | subtasks | whole sequence (product) |", "|---|---|---|---|---|"]

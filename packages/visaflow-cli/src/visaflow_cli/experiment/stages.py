@@ -215,7 +215,7 @@ class Experiment:
 
         def fn():
             if policy == "diffusion":
-                return self._train_diffusion(arm, store, out, train, per_task, variant)
+                return self._train_diffusion(arm, store, out, train, per_task, variant, diffusion)
             config = self._model_config()
             if policy == "gr-mg":
                 config = config.replace(goal_token=True)
@@ -249,11 +249,12 @@ class Experiment:
         self._stage(f"finetune-{slug(arm)}", out, key, fn)
         return out
 
-    def _train_diffusion(self, arm: str, store: Path, out: Path, train, per_task: int | None, variant: str) -> dict:
-        """The `diffusion` arm: Diffusion Policy on the robot features of `variant`, with the stage-2 schedule."""
+    def _train_diffusion(self, arm: str, store: Path, out: Path, train, per_task: int | None, variant: str,
+                         overrides: dict[str, Any]) -> dict:
+        """The `diffusion` arm: Diffusion Policy (DiffusionConfig `overrides`) on the robot features of `variant`,
+        with the stage-2 schedule."""
         from visaflow_policy.baselines.diffusion import DiffusionConfig, train_diffusion
 
-        overrides = self.config.get("diffusion", {}).get("overrides", {})
         info = train_diffusion([store], out, config=DiffusionConfig(**overrides), train=train, language=self.language,
                                per_task=per_task)
         self._write_flow(out, variant)
