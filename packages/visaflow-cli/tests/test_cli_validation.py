@@ -52,7 +52,7 @@ def test_scale_rejects_bad_fractions():
 
 
 @pytest.mark.parametrize("args, message", [
-    (["eval", "--policy", "nosuch", "--sequences", "1"], "Unknown policy 'nosuch'. Available policies: expert"),
+    (["eval", "--policy", "nosuch", "--sequences", "1"], "Unknown policy 'nosuch'. Available policies: diffusion, expert"),
     (["eval", "--policy", "expert", "--env", "nosuchenv", "--sequences", "1"], "Unknown env 'nosuchenv'. Available envs: calvin"),
     (["demo", "--quick", "--set", "finetun.steps=5"], "unknown configuration key 'finetun': did you mean finetune?"),
     (["demo", "--quick", "--set", "flow.points=abc"], "flow.points must be an integer, got 'abc'"),
