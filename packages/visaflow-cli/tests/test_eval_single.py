@@ -92,3 +92,16 @@ def test_without_flow_json_the_flags_are_assumed_with_a_warning(tmp_path, monkey
     factory = eval_cmd.visaflow_policy_factory("playtable", {"run_dir": str(tmp_path)}, "no_seg", tracker="static")
     assert "not checked against the model" in capsys.readouterr().err
     assert factory.spec["tracker"] == "static" and factory.spec["use_segmentation"] is False
+
+
+@pytest.mark.slow
+def test_eval_workers_go_to_a_ray_cluster_only_with_an_address(tmp_path):
+    pytest.importorskip("ray")
+    args = ["eval", "--policy", "expert", "--sequences", "2", "--workers", "2", "--videos", "0", "--ep-len", "60"]
+    pool = CliRunner().invoke(cli, [*args, "--json", str(tmp_path / "pool.json"), "--out", str(tmp_path / "pool")])
+    ray = CliRunner().invoke(cli, [*args, "--address", "local", "--json", str(tmp_path / "ray.json"),
+                                   "--out", str(tmp_path / "ray")])
+    assert pool.exit_code == 0 and ray.exit_code == 0, (pool.output, ray.output)
+    pooled, rayed = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("pool", "ray"))
+    assert (pooled["engine"], rayed["engine"]) == ("pool", "ray")
+    assert pooled["success_rates"] == rayed["success_rates"]

@@ -156,11 +156,13 @@ def run_evaluation(
     label: str = "policy",
     ep_len: int | None = None,
     settings: list[str] | None = None,
+    address: str | None = None,
 ) -> dict:
     """Dispatch to the env's protocol -> results dict (the CLI engineer calls this with a prebuilt policy_factory).
 
     playtable / calvin: policy_factory(env, seed) per sequence; franka: policy_factory(setting) (evaluate_franka,
-    on `settings`, default all three; videos > 0: the first trial of each as an MP4).
+    on `settings`, default all three; videos > 0: the first trial of each as an MP4). `address`: a Ray cluster
+    for the multistep protocol's workers (None: a local process pool when workers > 1).
     """
     from visaflow_envs.franka.tasks import EPISODE_LENGTH
 
@@ -175,7 +177,8 @@ def run_evaluation(
 
     env_factory = partial(_make_env, env_name, scene)
     return evaluate_multistep(env_factory, policy_factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
-                              videos=videos, progress=progress, ep_len=ep_len or EP_LEN, render=render, label=label)
+                              videos=videos, progress=progress, ep_len=ep_len or EP_LEN, render=render, label=label,
+                              address=address)
 
 
 def _make_env(env_name: str, scene: str, render: bool = True):
@@ -212,7 +215,10 @@ def parse_tasks(text: str) -> list[str]:
 @click.option("--action-noise", default=0.0, show_default=True, metavar="STD",
               help="--tasks: Gaussian std added to the 6 arm dims of every executed (relative) action.")
 @click.option("--seed", default=0, show_default=True, help="Sequence sampling / layout seed (0 = CALVIN's sequence list).")
-@click.option("--workers", default=1, show_default=True, help="Parallel Ray workers on this machine (1: in process).")
+@click.option("--workers", default=1, show_default=True,
+              help="Parallel workers: a local process pool, or Ray actors with --address (1: in process).")
+@click.option("--address", default=None, metavar="HOST:PORT",
+              help="A Ray cluster for the workers (ray.init(address=...); 'local' starts one here); needs visaflow-envs[ray].")
 @click.option("--videos", default=3, show_default=True, help="MP4s of the first N rollouts (per task with --tasks) in RUN_DIR/videos.")
 @click.option("--ep-len", default=None, type=int, help="Steps per subtask (default CALVIN's 360).")
 @click.option("--render/--no-render", default=None, help="Render observations (default: on, off for the state-based expert).")
@@ -226,8 +232,8 @@ def parse_tasks(text: str) -> list[str]:
 @click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default=None,
               help="--policy visaflow: flow variant (the one it was trained on) [full].")
 def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_list, episodes, start_noise, action_noise,
-                 seed, workers, videos, ep_len, render, json_out, out_dir, grounder, segmenter, tracker, encoder, language,
-                 variant) -> None:
+                 seed, workers, address, videos, ep_len, render, json_out, out_dir, grounder, segmenter, tracker, encoder,
+                 language, variant) -> None:
     """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs;
     with --tasks, N one-subtask episodes per task: success rate per task with Wilson 95% CIs.
 
@@ -287,7 +293,7 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
             raise click.UsageError("--env franka writes its results, chart and videos into a folder: pass --out DIR")
         results = run_evaluation(env_name, scene, factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
                                  videos=videos, progress=True, render=render, label=policy_name, ep_len=ep_len,
-                                 settings=settings)
+                                 settings=settings, address=address)
     if env_name == "franka":
         from visaflow_cli.experiment.franka import franka_row, markdown
 
