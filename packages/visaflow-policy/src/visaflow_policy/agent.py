@@ -24,6 +24,16 @@ from visaflow_policy.language import create_language_encoder
 from visaflow_policy.modeling import VisaFlowModel
 
 
+def segmentation_context(obs: dict[str, Any], entity_names: Any = None) -> dict[str, Any]:
+    """The featurizer's `segmentation=` (for `sim` grounding) from an observation's seg_static, if it has one."""
+    names = obs.get("entity_names", entity_names)
+    if names is None or "seg_static" not in obs:
+        return {}
+    from visaflow_core import EntitySegmentation
+
+    return {"segmentation": EntitySegmentation(obs["seg_static"], names)}
+
+
 class VisaFlowAgent:
     """Closed-loop agent over a trained run folder (or checkpoint folder) and a `visaflow_core.Featurizer`.
 
@@ -72,14 +82,6 @@ class VisaFlowAgent:
         self._flow.clear()
         self._instruction = None
 
-    def _context(self, obs: dict[str, Any]) -> dict[str, Any]:
-        names = obs.get("entity_names", self.entity_names)
-        if names is None or "seg_static" not in obs:
-            return {}
-        from visaflow_core import EntitySegmentation
-
-        return {"segmentation": EntitySegmentation(obs["seg_static"], names)}
-
     def _padded(self, history: deque[np.ndarray]) -> torch.Tensor:
         """The last `history` items (each (...)), left-padded with zeros to the model's history -> (1, h, ...)."""
         h = self.model.config.history
@@ -100,11 +102,11 @@ class VisaFlowAgent:
         frame, robot_obs = np.asarray(obs["rgb_static"]), np.asarray(obs["robot_obs"], np.float64)
         if instruction != self._instruction:
             self.reset()
-            z = self.featurizer.reset(frame, instruction, **self._context(obs))
+            z = self.featurizer.reset(frame, instruction, **segmentation_context(obs, self.entity_names))
             self._instruction = instruction
             self._lang = torch.from_numpy(np.asarray(self.language.encode([instruction]), np.float32)).to(self.device)
         else:
-            z = self.featurizer.step(frame, **self._context(obs))
+            z = self.featurizer.step(frame, **segmentation_context(obs, self.entity_names))
         z = np.asarray(z, np.float32)
         if z.shape != (cfg.z_tokens, cfg.z_dim):
             raise ValueError(f"featurizer returned z of shape {z.shape}; the policy in {self.run_dir} was trained on "

@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from visaflow_policy.agent import segmentation_context
 from visaflow_policy.geometry import STATE_DIM, ee_to_world_action, state_features
 
 CONFIG_NAME = "diffusion_config.json"
@@ -356,14 +357,6 @@ class DiffusionAgent:
         self._queue.clear()
         self._instruction = None
 
-    def _context(self, obs: dict[str, Any]) -> dict[str, Any]:
-        names = obs.get("entity_names", self.entity_names)
-        if names is None or "seg_static" not in obs:
-            return {}
-        from visaflow_core import EntitySegmentation
-
-        return {"segmentation": EntitySegmentation(obs["seg_static"], names)}
-
     def _stacked(self, history: deque[np.ndarray]) -> torch.Tensor:
         items = [history[0]] * (self.model.config.obs_horizon - len(history)) + list(history)
         return torch.from_numpy(np.stack(items).astype(np.float32))[None].to(self.device)
@@ -373,11 +366,11 @@ class DiffusionAgent:
         frame, robot_obs = np.asarray(obs["rgb_static"]), np.asarray(obs["robot_obs"], np.float64)
         if instruction != self._instruction:
             self.reset()
-            z = self.featurizer.reset(frame, instruction, **self._context(obs))
+            z = self.featurizer.reset(frame, instruction, **segmentation_context(obs, self.entity_names))
             self._instruction = instruction
             self._lang = torch.from_numpy(np.asarray(self.language.encode([instruction]), np.float32)).to(self.device)
         else:
-            z = self.featurizer.step(frame, **self._context(obs))
+            z = self.featurizer.step(frame, **segmentation_context(obs, self.entity_names))
         cfg = self.model.config
         z = np.asarray(z, np.float32)
         if z.shape != (cfg.z_tokens, cfg.z_dim):
