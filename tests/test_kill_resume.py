@@ -102,6 +102,7 @@ def test_videos_generate_killed_then_resumed_equals_uninterrupted(tmp_path):
     killed = tmp_path / "killed"
     _kill_when([*args, str(killed)], lambda: len(list(killed.rglob(f"*{clips[0].suffix}"))) >= stop)
     assert all(len(read_video(p)) >= 12 for p in killed.rglob(f"*{clips[0].suffix}"))  # every clip there is whole
+    complete = len(list(killed.rglob("*.seg.npz")))  # a clip is done once its sidecar follows its video
     _run([*args, str(killed)])
     _no_partial_files(killed)
     for clip in clips:
@@ -110,7 +111,7 @@ def test_videos_generate_killed_then_resumed_equals_uninterrupted(tmp_path):
     for index in ("labels.json", "train.json", "validation.json"):  # generator.json holds timings
         assert json.loads((tmp_path / "clean" / index).read_text()) == json.loads((killed / index).read_text()), index
     _assert_same_arrays(tmp_path / "clean", killed)
-    assert json.loads((killed / "generator.json").read_text())["reused"] >= stop  # it did resume
+    assert json.loads((killed / "generator.json").read_text())["reused"] >= max(complete, 1)  # it did resume
 
 
 def test_finetune_killed_then_resumed_ends_with_the_same_weights(tmp_path):
