@@ -116,6 +116,15 @@ def _epoch_batches(n: int, batch: int, world: int, rank: int, seed: int, epoch: 
     return [perm[s * per_step:(s + 1) * per_step][rank::world] for s in range(steps)]
 
 
+def schedule_steps(train: TrainConfig, windows: int, world: int = 1, rank: int = 0) -> tuple[int, int, int]:
+    """(steps per epoch, total steps, warm-up steps) of `train` over `windows` training windows: the schedule is
+    sized in epochs, `max_steps` caps it, warm-up is `warmup_fraction` of all steps (at least 1)."""
+    steps_per_epoch = len(_epoch_batches(windows, train.batch_size, world, rank, train.seed, 0))
+    total = max(1, math.ceil(train.epochs * steps_per_epoch))
+    total = min(total, train.max_steps) if train.max_steps else total
+    return steps_per_epoch, total, min(total, max(1, round(train.warmup_fraction * total)))
+
+
 def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -338,10 +347,7 @@ def run_training(
     torch.manual_seed(train.seed + 7919 * (d.rank + 1))  # per-rank dropout / CVAE noise streams
 
     action_means = task_mean_actions(dataset) if stage == "finetune" else None
-    steps_per_epoch = len(_epoch_batches(len(dataset), train.batch_size, d.world, d.rank, train.seed, 0))
-    total = max(1, math.ceil(train.epochs * steps_per_epoch))
-    total = min(total, train.max_steps) if train.max_steps else total
-    warmup = min(total, max(1, round(train.warmup_fraction * total)))
+    steps_per_epoch, total, warmup = schedule_steps(train, len(dataset), d.world, d.rank)
 
     decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "emb" not in n]
     no_decay = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "emb" not in n)]
