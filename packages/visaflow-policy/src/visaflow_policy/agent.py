@@ -34,7 +34,33 @@ def segmentation_context(obs: dict[str, Any], entity_names: Any = None) -> dict[
     return {"segmentation": EntitySegmentation(obs["seg_static"], names)}
 
 
-class VisaFlowAgent:
+class FeaturizedAgent:
+    """What every agent over a featurizer shares: `_observe` steps the featurizer on each frame, and a new
+    instruction resets the agent, re-grounds and encodes the language once (into `self._lang`).
+
+    Subclasses set featurizer, entity_names, language, device, run_dir, model (config.z_tokens / z_dim) and
+    `_instruction`, and define reset().
+    """
+
+    def _observe(self, frame: np.ndarray, obs: dict[str, Any], instruction: str) -> np.ndarray:
+        """frame (H, W, 3) of obs -> z (z_tokens, z_dim) float32, checked against the model's input shape."""
+        context = segmentation_context(obs, self.entity_names)
+        if instruction != self._instruction:
+            self.reset()
+            z = self.featurizer.reset(frame, instruction, **context)
+            self._instruction = instruction
+            self._lang = torch.from_numpy(np.asarray(self.language.encode([instruction]), np.float32)).to(self.device)
+        else:
+            z = self.featurizer.step(frame, **context)
+        cfg = self.model.config
+        z = np.asarray(z, np.float32)
+        if z.shape != (cfg.z_tokens, cfg.z_dim):
+            raise ValueError(f"featurizer returned z of shape {z.shape}; the policy in {self.run_dir} was trained on "
+                             f"({cfg.z_tokens}, {cfg.z_dim}): use the encoder the features were extracted with")
+        return z
+
+
+class VisaFlowAgent(FeaturizedAgent):
     """Closed-loop agent over a trained run folder (or checkpoint folder) and a `visaflow_core.Featurizer`.
 
     entity_names ({id: name}) lets the agent hand `segmentation=EntitySegmentation(obs["seg_static"], ...)`
@@ -100,18 +126,7 @@ class VisaFlowAgent:
             if key not in obs:
                 raise KeyError(f"VisaFlowAgent.step needs obs[{key!r}]; got keys {sorted(obs)}")
         frame, robot_obs = np.asarray(obs["rgb_static"]), np.asarray(obs["robot_obs"], np.float64)
-        if instruction != self._instruction:
-            self.reset()
-            z = self.featurizer.reset(frame, instruction, **segmentation_context(obs, self.entity_names))
-            self._instruction = instruction
-            self._lang = torch.from_numpy(np.asarray(self.language.encode([instruction]), np.float32)).to(self.device)
-        else:
-            z = self.featurizer.step(frame, **segmentation_context(obs, self.entity_names))
-        z = np.asarray(z, np.float32)
-        if z.shape != (cfg.z_tokens, cfg.z_dim):
-            raise ValueError(f"featurizer returned z of shape {z.shape}; the policy in {self.run_dir} was trained on "
-                             f"({cfg.z_tokens}, {cfg.z_dim}): use the encoder the features were extracted with")
-        self._z.append(z)
+        self._z.append(self._observe(frame, obs, instruction))
         self._state.append(state_features(robot_obs))
         if cfg.gripper_stream:
             self._gripper.append(np.asarray(self.featurizer.encode_gripper(np.asarray(obs["rgb_gripper"])), np.float32))

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from visaflow_policy.agent import segmentation_context
+from visaflow_policy.agent import FeaturizedAgent
 from visaflow_policy.geometry import STATE_DIM, ee_to_world_action, state_features
 
 CONFIG_NAME = "diffusion_config.json"
@@ -260,7 +260,13 @@ def train_diffusion(store_dirs, out_dir: str | os.PathLike, config: DiffusionCon
     from visaflow_policy.configuration import VisaFlowConfig
     from visaflow_policy.datasets import WindowDataset, collect_clips, open_stores, z_shape
     from visaflow_policy.language import create_language_encoder
-    from visaflow_policy.trainer import TrainConfig, _epoch_batches, _lr_lambda, state_statistics
+    from visaflow_policy.trainer import (
+        TrainConfig,
+        _epoch_batches,
+        _lr_lambda,
+        schedule_steps,
+        state_statistics,
+    )
 
     train = train or TrainConfig.for_stage("finetune")
     config = config or DiffusionConfig()
@@ -279,10 +285,7 @@ def train_diffusion(store_dirs, out_dir: str | os.PathLike, config: DiffusionCon
                                  language=getattr(language, "name", config.language), **state_statistics(dataset))
     model = DiffusionPolicy(config)
     scheduler = ddpm_scheduler(config)
-    steps_per_epoch = len(_epoch_batches(len(dataset), train.batch_size, 1, 0, train.seed, 0))
-    total = max(1, math.ceil(train.epochs * steps_per_epoch))
-    total = min(total, train.max_steps) if train.max_steps else total
-    warmup = min(total, max(1, round(train.warmup_fraction * total)))
+    steps_per_epoch, total, warmup = schedule_steps(train, len(dataset))
     optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=train.weight_decay)
     lr = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(warmup, total, train.min_lr_ratio))
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -318,7 +321,7 @@ def train_diffusion(store_dirs, out_dir: str | os.PathLike, config: DiffusionCon
 
 
 # ----- closed loop ---------------------------------------------------------------------------------------------------
-class DiffusionAgent:
+class DiffusionAgent(FeaturizedAgent):
     """Closed-loop Diffusion Policy over a featurizer (the no-flow StreamingFlow: z of the raw frame).
 
     step(obs, instruction): a new instruction re-grounds and clears the history and the action queue; the
@@ -364,19 +367,8 @@ class DiffusionAgent:
     def step(self, obs: dict[str, Any], instruction: str) -> np.ndarray:
         """obs with rgb_static uint8 (H, W, 3) and robot_obs (15,) -> CALVIN relative action float32 (7,)."""
         frame, robot_obs = np.asarray(obs["rgb_static"]), np.asarray(obs["robot_obs"], np.float64)
-        if instruction != self._instruction:
-            self.reset()
-            z = self.featurizer.reset(frame, instruction, **segmentation_context(obs, self.entity_names))
-            self._instruction = instruction
-            self._lang = torch.from_numpy(np.asarray(self.language.encode([instruction]), np.float32)).to(self.device)
-        else:
-            z = self.featurizer.step(frame, **segmentation_context(obs, self.entity_names))
         cfg = self.model.config
-        z = np.asarray(z, np.float32)
-        if z.shape != (cfg.z_tokens, cfg.z_dim):
-            raise ValueError(f"featurizer returned z of shape {z.shape}; the policy in {self.run_dir} was trained on "
-                             f"({cfg.z_tokens}, {cfg.z_dim}): use the encoder the features were extracted with")
-        self._z.append(z)
+        self._z.append(self._observe(frame, obs, instruction))
         self._state.append(state_features(robot_obs))
         if not self._queue:
             chunk = self.model.sample(self._stacked(self._z), self._stacked(self._state), self._lang, self.scheduler,
