@@ -50,3 +50,15 @@ def test_summary_carries_calvins_own_keys():
     assert res["chain_sr"] == {"1": 2 / 3, "2": 2 / 3, "3": 2 / 3, "4": 2 / 3, "5": 1 / 3}
     assert list(res["chain_sr"].values()) == res["success_rates"]
     assert res["task_info"] == {"open_drawer": {"success": 2, "total": 3}, "turn_on_led": {"success": 1, "total": 1}}
+
+
+def test_avg_len_interval_is_a_seeded_bootstrap_and_never_a_point():
+    lengths = [0, 1, 0, 2, 3, 1, 0, 1]
+    lo, hi = metrics.ci95(lengths)["avg_len"]
+    assert (lo, hi) == metrics.bootstrap_interval(lengths)  # reproducible: the resampling is seeded
+    assert lo < np.mean(lengths) < hi
+    # identical lengths: a bootstrap collapses; the interval is the sum of the rates' Wilson bounds instead
+    lo, hi = metrics.ci95([0] * 6)["avg_len"]
+    assert lo == 0.0 and hi == pytest.approx(5 * metrics.wilson_interval(0, 6)[1])
+    lo, hi = metrics.ci95([2] * 20)["avg_len"]
+    assert lo < 2.0 < hi

@@ -161,3 +161,29 @@ def test_start_noise_varies_the_first_robot_pose(recorded, tmp_path):
     with pytest.raises(RecordingError, match="start noise 4 cm"):
         record_split(noisy, "training", scenes=("A",), per_task=2, tasks=["turn_on_led"], language=None, progress=False)
     assert 0.0 < np.linalg.norm(start_offset(np.random.default_rng(0), 4.0)) <= 0.04
+
+
+def test_record_chains_writes_one_annotated_episode_per_chained_task(tmp_path):
+    from visaflow_envs.calvin.recording import CHAIN_SEED_OFFSET, record_chains
+    from visaflow_envs.calvin.sequences import get_sequences, is_valid_sequence
+
+    tasks = ["open_drawer", "turn_on_led", "turn_off_led", "close_drawer"]
+    options = {"static_size": 64, "gripper_camera": False}
+    first = record_chains(tmp_path / "c", 2, tasks, 2, language=None, env_options=options, progress=False,
+                          shard=(0, 2))
+    assert first["chains"] == 1 and first["episodes"] == 2 and first["failed_attempts"] <= 2
+    ds = CalvinDataset(tmp_path / "c", "training")
+    assert len(ds) == 2 and {a.task for a in ds.annotations} <= set(tasks)
+    a, b = ds.clip(ds.annotations[0]), ds.clip(ds.annotations[1])
+    assert a.frames.shape[1:] == (64, 64, 3) and "rgb_gripper" not in a.extras
+    # the second task starts where the first ended: same robot pose and scene
+    np.testing.assert_allclose(b.extras["robot_obs"][0], a.extras["robot_obs"][-1])
+    np.testing.assert_allclose(b.extras["scene_obs"][0], a.extras["scene_obs"][-1])
+    manifest = json.loads((tmp_path / "c" / "training" / "recording.json").read_text())
+    assert [e["position"] for e in manifest["episodes"]] == [0, 1]
+    state, seq = get_sequences(2, CHAIN_SEED_OFFSET, 2, tasks)[0]
+    assert [e["task"] for e in manifest["episodes"]] == list(seq) and is_valid_sequence(state, seq)
+    again = record_chains(tmp_path / "c", 2, tasks, 2, language=None, env_options=options, progress=False, shard=(0, 2))
+    assert again["episodes"] == 2 and again["frames"] == first["frames"]  # resumed: nothing recorded twice
+    with pytest.raises(RecordingError, match="other settings"):
+        record_chains(tmp_path / "c", 3, tasks, 2, language=None, env_options=options, progress=False, shard=(0, 2))

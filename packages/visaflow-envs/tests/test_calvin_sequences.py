@@ -71,3 +71,23 @@ def test_plan_to_prepares_preconditions():
     for task in plan:
         s = apply_task(s, task)
     assert len(next_states(s, "unstack_block")) == 1
+
+
+ARTICULATED = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_led", "turn_off_led",
+               "turn_on_lightbulb", "turn_off_lightbulb"]
+
+
+def test_sequences_of_a_task_subset():
+    from visaflow_envs.calvin.sequences import get_sequences, is_valid_sequence, max_sequence_length
+
+    assert max_sequence_length(ARTICULATED) == 3  # drawer, sliding door, lights: three categories
+    pairs = get_sequences(30, seed=1, length=3, tasks=ARTICULATED)
+    assert len(pairs) == 30 and pairs == get_sequences(30, seed=1, length=3, tasks=list(reversed(ARTICULATED)))
+    for state, seq in pairs:
+        assert len(seq) == 3 and set(seq) <= set(ARTICULATED) and is_valid_sequence(state, seq)
+    assert len({seq[0] for _, seq in pairs}) >= 4  # a short list still covers varied states and first tasks
+    assert get_sequences(30, seed=2, length=3, tasks=ARTICULATED) != pairs
+    with pytest.raises(ValueError, match="length <= 3"):
+        get_sequences(5, length=4, tasks=ARTICULATED)
+    with pytest.raises(ValueError, match="unknown tasks"):
+        get_sequences(5, length=1, tasks=["open_drawer", "fly"])

@@ -330,13 +330,16 @@ def evaluate_multistep(
     label: str = "policy",
     reuse_env: bool = False,
     address: str | None = None,
+    tasks: Sequence[str] | None = None,
+    length: int = 5,
 ) -> dict:
     """Run CALVIN's multistep protocol -> {"success_rates": [s1..s5], "avg_len", "ci95", "sequences", "per_task", ...}.
 
     env_factory(render=bool) builds an env (playtable, calvin, or any env with `multistep_protocol()`, also
     under gymnasium's wrappers: `gymnasium.make("visaflow/Playtable-v0", render=render)`);
     policy_factory(env, seed) builds a fresh policy per sequence (cache heavy weights inside it).
-    `sequences`: a count (seeded CALVIN sampling) or explicit (initial state, tasks) pairs.
+    `sequences`: a count (seeded CALVIN sampling; `tasks` / `length`: of a task subset, `length` tasks long,
+    see `sequences.get_sequences`) or explicit (initial state, tasks) pairs.
     workers > 1 spreads sequences over a local process pool (no Ray); with `address` (a Ray cluster's address,
     or "local" for a new local cluster) over `workers` Ray actors instead (ray.init is called if needed).
     reuse_env=True keeps one env per worker (saves ~1 s a sequence; results then depend slightly on the
@@ -346,7 +349,7 @@ def evaluate_multistep(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if ep_len < 1:
         raise ValueError(f"ep_len must be >= 1, got {ep_len}")
-    pairs = get_sequences(int(sequences), seed) if isinstance(sequences, (int, np.integer)) else [(dict(s), tuple(t)) for s, t in sequences]
+    pairs = get_sequences(int(sequences), seed, length, tasks) if isinstance(sequences, (int, np.integer)) else [(dict(s), tuple(t)) for s, t in sequences]
     if not pairs:
         raise ValueError("no sequences to evaluate")
     out = None if out_dir is None else Path(out_dir)

@@ -2,8 +2,11 @@
 
 `lengths` is the number of subtasks each sequence completed before its first failure (0..5).
 The summary carries CALVIN's own keys beside ours (`calvin_keys`), so CALVIN's scripts read our results.json.
-Intervals: Wilson score for each success rate (a binomial proportion, well behaved at 0 and 1);
-normal approximation (1.96 standard errors of the mean, clipped to [0, 5]) for Avg. Len.
+Intervals: Wilson score for each success rate (a binomial proportion, well behaved at 0 and 1); a
+percentile bootstrap over the sequences (10,000 seeded resamples) for Avg. Len. A bootstrap of identical
+lengths (six failed sequences) collapses to a point, which says nothing at small n: then the interval is
+[sum of the rates' Wilson lower bounds, sum of their upper bounds] (Avg. Len. is the sum of the 1..5 rates),
+e.g. 0.00-1.95 for six zeros.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import numpy as np
 
 Z95 = 1.959963984540054
 SEQUENCE_LENGTH = 5
+BOOTSTRAP_RESAMPLES = 10_000
 
 
 def _lengths(lengths: Sequence[int], horizon: int = SEQUENCE_LENGTH) -> np.ndarray:
@@ -50,14 +54,26 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return lo, hi
 
 
+def bootstrap_interval(values: Sequence[float], resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0,
+                       level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of `values` (seeded, so a results file is reproducible)."""
+    arr = np.asarray(values, dtype=np.float64).reshape(-1)
+    means = np.random.default_rng(seed).choice(arr, size=(resamples, arr.size), replace=True).mean(axis=1)
+    tail = (1 - level) / 2 * 100
+    lo, hi = np.percentile(means, [tail, 100 - tail])
+    return float(lo), float(hi)
+
+
 def ci95(lengths: Sequence[int], horizon: int = SEQUENCE_LENGTH) -> dict[str, list]:
-    """{"success_rates": [[lo, hi]] * horizon, "avg_len": [lo, hi]} 95% intervals."""
+    """{"success_rates": [[lo, hi]] * horizon (Wilson), "avg_len": [lo, hi] (bootstrap; see the module)}."""
     arr = _lengths(lengths, horizon)
     n = len(arr)
     rates = [list(wilson_interval(int(np.sum(arr >= i)), n)) for i in range(1, horizon + 1)]
-    sem = float(np.std(arr, ddof=1) / math.sqrt(n)) if n > 1 else float(horizon)
-    mean = float(arr.mean())
-    return {"success_rates": rates, "avg_len": [max(0.0, mean - Z95 * sem), min(float(horizon), mean + Z95 * sem)]}
+    if np.all(arr == arr[0]):
+        avg = [float(sum(lo for lo, _ in rates)), float(sum(hi for _, hi in rates))]
+    else:
+        avg = list(bootstrap_interval(arr))
+    return {"success_rates": rates, "avg_len": avg}
 
 
 def calvin_keys(lengths: Sequence[int], per_task: Mapping[str, Mapping[str, int]] | None = None) -> dict:

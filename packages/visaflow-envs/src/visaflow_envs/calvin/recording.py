@@ -95,12 +95,14 @@ def _absolute_action(robot_obs: np.ndarray, rel: np.ndarray) -> np.ndarray:
 def _frame(obs: dict, rel: np.ndarray) -> dict[str, np.ndarray]:
     rel = np.clip(np.asarray(rel, dtype=np.float64), -1.0, 1.0)
     robot_obs = np.asarray(obs["robot_obs"], dtype=np.float64)
-    return {
-        "rgb_static": obs["rgb_static"], "rgb_gripper": obs["rgb_gripper"],
-        "actions": _absolute_action(robot_obs, rel), "rel_actions": rel,
+    frame = {
+        "rgb_static": obs["rgb_static"], "actions": _absolute_action(robot_obs, rel), "rel_actions": rel,
         "robot_obs": robot_obs, "scene_obs": np.asarray(obs["scene_obs"], dtype=np.float64),
         "seg_static": np.asarray(obs["seg_static"], dtype=np.int16),
     }
+    if "rgb_gripper" in obs:  # an env made with gripper_camera=False has none
+        frame["rgb_gripper"] = obs["rgb_gripper"]
+    return frame
 
 
 def move_tcp(env, obs: dict, offset: np.ndarray) -> tuple[dict, np.ndarray]:
@@ -291,3 +293,129 @@ def record_split(
         if env is not None:
             env.close()
     return {"split": split, "episodes": len(manifest["episodes"]), "frames": next_frame, "failed_attempts": failed, "path": str(split_dir)}
+
+
+#: training chains are drawn with this offset on the seed, so they never coincide with an evaluation's sequences
+CHAIN_SEED_OFFSET = 7_919
+
+
+def record_chain(env, tasks: Sequence[str], state: dict, seed: int, noise: float) -> list[list[dict]] | None:
+    """The noisy expert runs `tasks` one after another from a layout of symbolic `state`, as CALVIN's
+    multistep evaluation chains them -> one frame list per task (each ending with the result and a hold
+    action; task k+1 starts where task k ended), or None when a task failed."""
+    from visaflow_envs.calvin.evaluate import protocol_for
+    from visaflow_envs.playtable.expert import ExpertPolicy
+
+    proto = protocol_for(env)
+    obs, _ = proto.reset(state, seed)
+    expert = ExpertPolicy(env=env, noise=noise, seed=seed)
+    segments: list[list[dict]] = []
+    for task in tasks:
+        instruction = proto.instruction(task)
+        expert.reset()
+        start_info, frames = proto.info(), []
+        for _ in range(MAX_SUBTASK_STEPS):
+            action = expert.step(obs, instruction)
+            frames.append(_frame(obs, action))
+            obs, *_ = env.step(action)
+            if proto.success(start_info, proto.info(), task):
+                break
+        else:
+            return None
+        hold = np.zeros(7)
+        hold[6] = frames[-1]["rel_actions"][6]
+        segments.append([*frames, _frame(obs, hold)])
+    return segments
+
+
+def record_chains(
+    out: str | os.PathLike,
+    chains: int,
+    tasks: Sequence[str],
+    length: int,
+    split: str = "training",
+    scene: str = "D",
+    seed: int = 0,
+    noise: float = 0.05,
+    language: str | None = "minilm",
+    env_name: str = "playtable",
+    env_options: dict | None = None,
+    max_attempts: int = 6,
+    progress: bool = True,
+    shard: tuple[int, int] = (0, 1),
+) -> dict:
+    """Record `chains` expert runs of CALVIN-style sequences (`length` tasks of the subset `tasks`, drawn by
+    `sequences.get_sequences` with seed `seed + CHAIN_SEED_OFFSET`) in one scene into `out/<split>/`: the
+    analogue of CALVIN's language-annotated play data, where every task starts where the previous one ended
+    (the robot pose and scene a chained evaluation subtask starts from). Each task of a chain is one
+    annotated episode; a chain is written only once all its tasks succeeded (retried with new seeds up to
+    `max_attempts` times), so rerunning resumes at the next chain. env_options go to the env (e.g.
+    static_size, gripper_camera=False). shard=(k, n): only the chains c with c % n == k (n folders recorded by
+    n processes hold the same chains as one).
+
+    Returns {"split", "episodes", "chains", "frames", "failed_attempts", "path"}.
+    """
+    from tqdm.auto import tqdm
+    from visaflow_core import registry
+
+    from visaflow_envs.calvin.sequences import get_sequences
+
+    if chains < 1:
+        raise ValueError(f"chains must be >= 1, got {chains}")
+    pairs = get_sequences(chains, seed + CHAIN_SEED_OFFSET, length, tasks)
+    split_dir = Path(out) / split
+    split_dir.mkdir(parents=True, exist_ok=True)
+    manifest_path = split_dir / MANIFEST
+    settings = {"chains": {"tasks": sorted(tasks), "length": int(length), "scene": scene, "seed": int(seed),
+                           "noise": float(noise), "env_options": dict(env_options or {}), "count": int(chains),
+                           "shard": list(shard)}}
+    manifest = (json.loads(manifest_path.read_text()) if manifest_path.is_file()
+                else {"version": FORMAT_VERSION, "start_noise_cm": 0.0, "episodes": [], **settings})
+    if manifest.get("chains") != settings["chains"]:
+        raise RecordingError(f"{split_dir} holds a recording of other settings ({manifest.get('chains')}); "
+                             "use another --out")
+    done = {e["chain"] for e in manifest["episodes"]}
+    next_frame = max((e["end"] + 1 for e in manifest["episodes"]), default=0)
+    counts: dict[str, int] = {}
+    for e in manifest["episodes"]:
+        counts[e["task"]] = counts.get(e["task"], 0) + 1
+    k_shard, n_shards = shard
+    if not 0 <= k_shard < n_shards:
+        raise ValueError(f"shard must be (k, n) with 0 <= k < n, got {shard}")
+    todo = [c for c in range(k_shard, chains, n_shards) if c not in done]
+    embed = _Embedder(language)
+    failed = 0
+    env = registry.create("env", env_name, scene=scene, render=True, **(env_options or {}))
+    bar = tqdm(total=len(todo), desc=f"record {split} chains", unit="chain", disable=None if progress else True)
+    try:
+        for c in todo:
+            state, sequence = pairs[c]
+            for attempt in range(max_attempts):
+                ep_seed = int(np.random.SeedSequence([seed, sum(map(ord, split)), ord(scene[0]), c, attempt, 99]).generate_state(1)[0])
+                segments = record_chain(env, sequence, state, ep_seed, noise)
+                if segments is not None:
+                    break
+                failed += 1
+            else:
+                raise RecordingError(f"the expert failed chain {c} ({', '.join(sequence)}) in scene {scene} "
+                                     f"{max_attempts} times; lower --noise")
+            for position, (task, frames) in enumerate(zip(sequence, segments)):
+                for i, fr in enumerate(frames):
+                    calvin_format.write_frame(split_dir, next_frame + i, fr)
+                k = counts.get(task, 0)
+                counts[task] = k + 1
+                manifest["episodes"].append({
+                    "scene": scene, "task": task, "rep": k, "chain": c, "position": position, "seed": ep_seed,
+                    "start": next_frame, "end": next_frame + len(frames) - 1, "ann_start": next_frame,
+                    "instruction": _paraphrase(seed, split, task, k),
+                })
+                next_frame += len(frames)
+            _write_index(split_dir, manifest, embed, env.entity_names)
+            bar.update(1)
+        if not todo:
+            _write_index(split_dir, manifest, embed, env.entity_names)
+    finally:
+        bar.close()
+        env.close()
+    return {"split": split, "episodes": len(manifest["episodes"]), "chains": len(done) + len(todo), "frames": next_frame,
+            "failed_attempts": failed, "path": str(split_dir)}

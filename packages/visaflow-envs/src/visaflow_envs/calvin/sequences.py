@@ -163,39 +163,81 @@ def is_valid_sequence(state: dict, sequence) -> bool:
     return len(set(categories)) == len(categories)
 
 
-def _sample_for_state(state: dict, count: int, rng: np.random.RandomState, length: int) -> list[tuple[str, ...]]:
+def _sample_for_state(state: dict, count: int, rng: np.random.RandomState, length: int,
+                      names: tuple[str, ...] = TASK_NAMES) -> list[tuple[str, ...]]:
     # rng.permutation(n)[:k] is the draw legacy RandomState.choice(names, k, replace=False) makes, 4x cheaper
     out = []
     while len(out) < count:
-        seq = tuple(TASK_NAMES[j] for j in rng.permutation(len(TASK_NAMES))[:length])
+        seq = tuple(names[j] for j in rng.permutation(len(names))[:length])
         if is_valid_sequence(state, seq):
             out.append(seq)
     return out
 
 
+def max_sequence_length(tasks) -> int:
+    """The longest valid sequence a task subset allows: one task per category, at most 5."""
+    return min(5, len({TASK_CATEGORIES[t] for t in tasks}))
+
+
+def _has_sequence(state: dict, names: tuple[str, ...], length: int) -> bool:
+    """Whether some valid `length`-task sequence of `names` starts at `state` (depth-first)."""
+    def search(current: dict, used: frozenset, depth: int) -> bool:
+        if depth == length:
+            return True
+        for task in names:
+            if TASK_CATEGORIES[task] in used:
+                continue
+            succ = next_states(current, task)
+            if len(succ) == 1 and search(succ[0], used | {TASK_CATEGORIES[task]}, depth + 1):
+                return True
+        return False
+
+    return search(state, frozenset(), 0)
+
+
 @functools.lru_cache(maxsize=8)
-def _cached_sequences(num_sequences: int, seed: int, length: int) -> tuple:
+def _cached_sequences(num_sequences: int, seed: int, length: int, tasks: tuple[str, ...] | None = None) -> tuple:
     states = initial_states()
+    names = TASK_NAMES
+    if tasks is not None:
+        names = tasks
+        # a seeded order of the states, so that fewer sequences than states still cover varied states
+        states = [s for s in states if _has_sequence(s, names, length)]
+        states = [states[i] for i in np.random.RandomState(seed).permutation(len(states))]
     counts = [len(c) for c in np.array_split(np.arange(num_sequences), len(states))]
     pairs = []
     for i, (state, count) in enumerate(zip(states, counts)):
         if count:
             rng = np.random.RandomState(i + seed * len(states))
-            pairs.extend((state, seq) for seq in _sample_for_state(state, count, rng, length))
+            pairs.extend((state, seq) for seq in _sample_for_state(state, count, rng, length, names))
     np.random.RandomState(seed).shuffle(pairs)
     return tuple(pairs)
 
 
-def get_sequences(num_sequences: int = 1000, seed: int = 0, length: int = 5) -> list[tuple[dict, tuple[str, ...]]]:
+def get_sequences(num_sequences: int = 1000, seed: int = 0, length: int = 5,
+                  tasks=None) -> list[tuple[dict, tuple[str, ...]]]:
     """`num_sequences` (initial symbolic state, `length` task names) pairs, seeded (seed 0 = CALVIN's list).
 
+    `tasks`: draw the sequences from this subset of tasks only (e.g. the articulated ones), over a seeded
+    order of the initial states from which such a sequence exists (CALVIN's fixed order would give a short
+    list only the first states); `length` must then be <= `max_sequence_length(tasks)`.
     1000 sequences take ~30 s on one core (rejection sampling, as CALVIN); results are cached per process.
     """
     if num_sequences < 1:
         raise ValueError(f"num_sequences must be >= 1, got {num_sequences}")
     if not 1 <= length <= 5:
         raise ValueError(f"sequence length must be 1..5, got {length}")
-    return [(dict(state), seq) for state, seq in _cached_sequences(int(num_sequences), int(seed), int(length))]
+    subset = None
+    if tasks is not None:
+        unknown = sorted(set(tasks) - set(TASK_NAMES))
+        if unknown:
+            raise ValueError(f"unknown tasks {unknown}; tasks: {', '.join(TASK_NAMES)}")
+        subset = tuple(t for t in TASK_NAMES if t in set(tasks))  # CALVIN's order, whatever order was given
+        if length > max_sequence_length(subset):
+            raise ValueError(f"tasks {', '.join(subset)} span {max_sequence_length(subset)} task categories, so no "
+                             f"sequence of {length} distinct-category tasks exists; use length <= "
+                             f"{max_sequence_length(subset)}")
+    return [(dict(state), seq) for state, seq in _cached_sequences(int(num_sequences), int(seed), int(length), subset)]
 
 
 def plan_to(state: dict, task: str, max_depth: int = 4) -> list[str] | None:
