@@ -21,7 +21,8 @@ from visaflow_policy.losses import finetune_loss
 GOLDEN = Path(__file__).parent / "golden" / "tiny-policy"
 CONFIG = {"z_tokens": 5, "z_dim": 8, "lang_dim": 8, "hidden": 32, "heads": 2, "layers": 1, "cvae_dim": 16,
           "cvae_heads": 2, "resampler_dim_head": 16, "state_mean": [0.1 * i for i in range(9)],
-          "state_std": [1.0 + 0.1 * i for i in range(9)]}
+          "state_std": [1.0 + 0.1 * i for i in range(9)],
+          "obs_residual": False}  # the recorded files are of version 0.1's [OBS] head (test_obs_residual: the new one)
 OUTPUTS = ("obs", "arm", "gripper_logit", "progress")
 
 

@@ -37,6 +37,17 @@ def test_output_shapes_and_presets():
         model(torch.zeros(1, 2, 5, 32), torch.zeros(1, 16))
 
 
+def test_residual_obs_head_starts_at_the_copy_current_z_baseline():
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
+    assert cfg.obs_residual and not VisaFlowConfig().obs_residual  # presets on; 0.1 checkpoints load as before
+    inputs = _inputs(cfg)
+    out = VisaFlowModel(cfg).eval()(**inputs)
+    current = pool_obs_targets(inputs["z"], cfg)[:, :, None].expand_as(out["obs"])
+    torch.testing.assert_close(out["obs"], current)  # z^_{t+j} = pooled z_t until the head has learned a change
+    old = VisaFlowModel(cfg.replace(obs_residual=False)).eval()(**inputs)
+    assert not torch.allclose(old["obs"], current)
+
+
 def test_attention_is_causal_and_queries_are_not_attended():
     torch.manual_seed(0)
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)

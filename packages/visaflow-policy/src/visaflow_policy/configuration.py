@@ -48,6 +48,9 @@ class VisaFlowConfig:
     fwd_n: int = 3
     obs_grid: int = 2
     obs_target_norm: bool = True
+    # [OBS] predicts the change of the pooled target from the current step (z^_{t+j} = pool(z_t) + head);
+    # the presets turn it on, False is the model of version 0.1 (checkpoints without the key load as before)
+    obs_residual: bool = False
     cvae: bool = True
     cvae_latent: int = 8
     cvae_dim: int = 64
@@ -145,8 +148,9 @@ class VisaFlowConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": {},
+    "tiny": {"obs_residual": True},
     "gr1": {
+        "obs_residual": True,
         "hidden": 384, "layers": 12, "heads": 12, "history": 10, "dropout": 0.1,
         "resampler_depth": 3, "resampler_heads": 4, "resampler_dim_head": 128, "resampler_latents": 9,
         "chunk": 5, "fwd_n": 3, "obs_grid": 3, "cvae_latent": 32, "cvae_dim": 128, "cvae_layers": 4, "cvae_heads": 4,

@@ -187,6 +187,9 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
         self.blocks = nn.ModuleList(Block(h, config.heads, config.mlp_ratio, config.dropout) for _ in range(config.layers))
         self.norm = nn.LayerNorm(h)
         self.obs_head = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, config.obs_targets * d))
+        if config.obs_residual:  # predicts z_{t+j} - z_t: starts exactly at the copy-current-z baseline
+            nn.init.zeros_(self.obs_head[-1].weight)
+            nn.init.zeros_(self.obs_head[-1].bias)
         self.prog_head = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 1))
         self.action_head = ActionCVAE(config)
         self._layout = self._token_layout(config.history)
@@ -292,9 +295,11 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
             x = block(x, mask)
         x = self.norm(x).view(b, steps, c.tokens_per_step, c.hidden)
         i_act = 3 + c.resampler_latents + c.gripper_tokens + int(c.flow_tokens) + int(c.goal_token)
+        obs = self.obs_head(x[:, :, i_act + 1:i_act + 1 + c.fwd_n]).view(b, steps, c.fwd_n, c.obs_targets, c.z_dim)
+        if c.obs_residual:
+            obs = obs + pool_obs_targets(z, c)[:, :, None].to(obs.dtype)
         out: dict[str, torch.Tensor] = {
-            "obs": self.obs_head(x[:, :, i_act + 1:i_act + 1 + c.fwd_n]).view(
-                b, steps, c.fwd_n, c.obs_targets, c.z_dim),
+            "obs": obs,
             "progress": torch.sigmoid(self.prog_head(x[:, :, -1]).squeeze(-1)),
         }
         if with_actions:
