@@ -35,6 +35,9 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
         assert metrics["avg_len"] == pytest.approx(sum(rates))  # Avg. Len. = sum_i P(len >= i)
         assert metrics["sequences"] == results["eval"]["sequences"] == 2
         assert metrics["ep_len"] == 12
+    assert results["eval"]["tasks"] == ["open_drawer", "turn_on_led"] and results["eval"]["length"] == 2
+    amp = results["amplification"]  # Eq. 1/2 visibly changes z: amplified vs raw features of the same frames
+    assert amp["clips"] > 0 and amp["relative_to_norm"] > 0 and amp["relative_to_clip_spread"] > 0
     fig5 = results["fig5"]["ViSA-Flow"]
     assert fig5["steps"] > 0 and 0.0 <= fig5["within_2_frames"] <= 1.0
 
@@ -68,13 +71,14 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     assert "Traceback" not in other.stderr and (out / "results.json").read_bytes() == before
 
     # the trained agent is also evaluated by `visaflow eval`, which takes the flow settings from the model's
-    # flow.json (the demo's own MAE, 32 points); a flag that agrees is accepted, one that disagrees is refused
+    # flow.json (the embedded MAE, 32 points); a flag that agrees is accepted, one that disagrees is refused
     model = out / "train" / "finetune-visa-flow"
     assert json.loads((model / "flow.json").read_text())["spec"]["num_points"] == 32
     wrong = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "-o", "tracker.win_size=15",
                       "--sequences", "1", "--ep-len", "3", "--videos", "0")
     assert wrong.returncode != 0 and "tracker_options.win_size" in wrong.stderr
-    ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "-o", f"encoder.weights={out / 'mae'}",
+    ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "--chain-tasks", "open_drawer,turn_on_led",
+                   "--length", "2", "--env-option", "static_size=128", "--env-option", "gripper_camera=false",
                    "--sequences", "1", "--ep-len", "3", "--videos", "0", "--json", str(tmp_path / "eval.json"))
     assert ev.returncode == 0, ev.stderr[-3000:]
     assert len(json.loads((tmp_path / "eval.json").read_text())["success_rates"]) == 5

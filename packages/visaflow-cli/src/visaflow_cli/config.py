@@ -20,6 +20,7 @@ DEFAULTS: dict[str, Any] = {
     "seed": 0,
     "device": "cpu",
     "threads": None,  # torch intra-op threads of this process (None: torch's default)
+    "train_workers": 1,  # > 1: train the arms' models in that many processes at once (Experiment.run_all)
     "flow": {
         "grounder": "sim",
         "segmenter": "sim",
@@ -53,41 +54,41 @@ DEFAULTS: dict[str, Any] = {
     # schedules in epochs over the training windows (`steps` caps them); see visaflow-policy's README
     "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4, "logger": None},
     "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3, "logger": None},
-    "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360},
+    # tasks / length: sequences of a task subset, `length` tasks long (None / 5: CALVIN's 34 tasks, 5 long)
+    "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360,
+             "tasks": None, "length": 5, "env_options": {}},
     "report": {"fig5_clips": 4, "fig5_rows": 4, "overlay_arms": 1},
 }
 
+#: The playtable's articulated tasks: drawer, sliding door, LED and lightbulb (3 task categories, so 3-task chains).
+ARTICULATED_TASKS = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_led",
+                     "turn_off_led", "turn_on_lightbulb", "turn_off_lightbulb"]
+#: The playtable at the embedded MAE's 128 px and without the unused gripper camera (+71% steps a second).
+FAST_PLAYTABLE = {"static_size": 128, "gripper_camera": False}
+
 #: `visaflow demo`: everything generated here, sized for <= 30 minutes on a 2-core CPU (see the README).
 DEMO: dict[str, Any] = {
-    "demo": {
-        "videos": 100, "video_size": 200, "video_frames": [24, 32],
-        "scenes": ["A", "B", "C"], "per_task": 1, "tasks": None, "noise": 0.05, "record_workers": 3,
-        "mae": {"epochs": 4, "batch_size": 64, "max_frames": 3000, "lr": 1.5e-3,
-                "config": {"image_size": 96, "hidden_size": 128, "num_hidden_layers": 3, "num_attention_heads": 4,
-                           "intermediate_size": 512}},
-    },
+    "demo": {"videos": 200, "video_kind": "playtable", "video_size": 128, "video_frames": [24, 32], "chains": 48,
+             "noise": 0.05, "record_workers": 2},
     "threads": 1,
+    "train_workers": 2,
     "flow": {"points": 128},
-    "pretrain": {"steps": 400, "batch_size": 32},
-    "finetune": {"steps": 800, "batch_size": 32},
-    "eval": {"sequences": 6, "workers": 2, "videos": 1, "ep_len": 360},
+    "pretrain": {"steps": 1000, "batch_size": 32},
+    "finetune": {"steps": 1500, "batch_size": 32},
+    "eval": {"scene": "D", "sequences": 20, "workers": 2, "videos": 1, "ep_len": 360, "tasks": ARTICULATED_TASKS,
+             "length": 3, "env_options": FAST_PLAYTABLE},
 }
 
 #: `visaflow demo --quick`: the same path at toy size (< 5 minutes on 2 cores; run by the tests).
 DEMO_QUICK: dict[str, Any] = {
-    "demo": {
-        "videos": 6, "video_size": 200, "video_frames": [12, 16],
-        "scenes": ["A", "B", "C"], "per_task": 1, "tasks": ["open_drawer", "turn_on_led"], "record_workers": 1,
-        "mae": {"epochs": 1, "batch_size": 32, "max_frames": 256,
-                "config": {"image_size": 64, "hidden_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
-                           "intermediate_size": 256, "decoder_hidden_size": 64, "decoder_num_hidden_layers": 1,
-                           "decoder_intermediate_size": 128}},
-    },
+    "demo": {"videos": 4, "video_kind": "playtable", "video_size": 64, "video_frames": [12, 16], "chains": 2,
+             "noise": 0.05, "record_workers": 1},
     "threads": 1,
     "flow": {"points": 32},
     "pretrain": {"steps": 20, "batch_size": 8},
     "finetune": {"steps": 30, "batch_size": 8},
-    "eval": {"sequences": 2, "workers": 1, "videos": 1, "ep_len": 12},
+    "eval": {"scene": "D", "sequences": 2, "workers": 1, "videos": 1, "ep_len": 12,
+             "tasks": ["open_drawer", "turn_on_led"], "length": 2, "env_options": FAST_PLAYTABLE},
     "report": {"fig5_clips": 2, "fig5_rows": 3},
 }
 
@@ -138,14 +139,14 @@ class ConfigError(ValueError):
 
 #: Sections whose keys are free (plugin options, policy config overrides, the demo MAE's ViTMAEConfig).
 FREE_SECTIONS = ("grounder_options", "segmenter_options", "tracker_options", "encoder_options", "options",
-                 "overrides", "config")
+                 "overrides", "config", "env_options")
 
 #: Types of the keys whose default is None (anything else takes the type of its default).
 OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
     "threads": (int,), "flow.radius": (int, float), "flow.alpha": (int, float), "flow.points": (int,),
     "data.source": (str,), "data.robot": (str, list), "data.source_max_frames": (int,), "data.source_size": (int,),
     "data.per_task": (int,), "pretrain.steps": (int,), "finetune.steps": (int,),
-    "pretrain.logger": (str,), "finetune.logger": (str,), "demo.tasks": (list,),
+    "pretrain.logger": (str,), "finetune.logger": (str,), "demo.tasks": (list,), "eval.tasks": (list,),
 }
 
 _TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",

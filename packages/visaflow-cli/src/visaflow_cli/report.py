@@ -52,9 +52,10 @@ class OverlayAgent:
 
 
 def overlay_rollouts(env_factory, factory, sequences: int, seed: int, ep_len: int, out_dir: str | os.PathLike,
-                     label: str) -> list[str]:
+                     label: str, tasks: Sequence[str] | None = None, length: int = 5) -> list[str]:
     """Re-run the first `sequences` evaluation sequences (same states, tasks and seeds) in process and write
-    videos/overlay_<label>_<i>.mp4 of [camera | ViSA-Flow overlay]; returns the paths (relative to out_dir)."""
+    videos/overlay_<label>_<i>.mp4 of [camera | ViSA-Flow overlay]; returns the paths (relative to out_dir).
+    tasks / length: the evaluation's task subset and sequence length (`get_sequences`)."""
     from visaflow_core.video import write_video
     from visaflow_envs.calvin.evaluate import SEED_STRIDE, SequenceRunner
     from visaflow_envs.calvin.sequences import get_sequences
@@ -63,13 +64,13 @@ def overlay_rollouts(env_factory, factory, sequences: int, seed: int, ep_len: in
     paths = []
     runner = SequenceRunner(env_factory, factory, ep_len, True, None)
     try:
-        for i, (state, tasks) in enumerate(get_sequences(sequences, seed)[:sequences]):
-            result = runner.run(i, state, tasks, seed * SEED_STRIDE + i, False)
+        for i, (state, chain) in enumerate(get_sequences(sequences, seed, length, tasks)[:sequences]):
+            result = runner.run(i, state, chain, seed * SEED_STRIDE + i, False)
             agent = factory._agent
             if agent.frames:
                 rel = Path("videos") / f"overlay_{label}_{i:03d}.mp4"
                 write_video(out / rel, np.stack(agent.frames), fps=30)
-                paths.append({"video": str(rel), "tasks": list(tasks), "completed": result["completed"]})
+                paths.append({"video": str(rel), "tasks": list(chain), "completed": result["completed"]})
             agent.frames = []
     finally:
         runner.close()
@@ -213,6 +214,31 @@ def training_curves(train_dirs: dict[str, Path], path: str | os.PathLike) -> Non
     plt.close(fig)
 
 
+def amplification_distance(amplified_store: str | os.PathLike, raw_store: str | os.PathLike,
+                           max_clips: int = 64) -> dict[str, float]:
+    """How much Eq. 1/2's amplification changes z: over the clips both stores hold (the same frames encoded
+    amplified and raw), the mean per-frame distance ||z_amp - z_raw|| relative to ||z_raw|| and relative to
+    the clip's own spread (mean ||z_raw,t - mean_t z_raw||: > 1 means the mask moves z more than the clip's
+    motion does)."""
+    from visaflow_core.featurestore import FeatureStore
+
+    amp, raw = FeatureStore(amplified_store), FeatureStore(raw_store)
+    held = set(raw.clip_ids)
+    common = [c for c in amp.clip_ids if c in held][:max_clips]
+    if not common:
+        raise ValueError(f"{amplified_store} and {raw_store} share no clips")
+    rel_norm, rel_spread = [], []
+    for clip in common:
+        za = amp.load(clip, ["z"])["z"].astype(np.float64)
+        zr = raw.load(clip, ["z"])["z"].astype(np.float64)
+        dist = np.linalg.norm((za - zr).reshape(len(zr), -1), axis=1)
+        rel_norm.append(float(np.mean(dist / np.linalg.norm(zr.reshape(len(zr), -1), axis=1))))
+        spread = np.linalg.norm((zr - zr.mean(axis=0)).reshape(len(zr), -1), axis=1).mean()
+        rel_spread.append(float(dist.mean() / spread))
+    return {"clips": len(common), "relative_to_norm": float(np.mean(rel_norm)),
+            "relative_to_clip_spread": float(np.mean(rel_spread))}
+
+
 def write_results(root: str | os.PathLike, experiment: str, rows: dict[str, dict[str, Any]],
                   config: dict[str, Any], extra: dict[str, Any] | None = None, notes: Sequence[str] = ()) -> str:
     """results.json, results.md and success_rates.png in `root`; returns the Markdown table."""
@@ -225,12 +251,15 @@ def write_results(root: str | os.PathLike, experiment: str, rows: dict[str, dict
     tmp.write_text(json.dumps(payload, indent=2, default=_default))
     tmp.replace(root / "results.json")
     ev = config["eval"]
+    subset = f" of the tasks {', '.join(ev['tasks'])}" if ev.get("tasks") else ""
     protocol = (f"CALVIN multistep protocol on {ev['env']} scene {ev['scene']}: {ev['sequences']} sequences of "
-                f"5 subtasks, EP_LEN {ev['ep_len']}, seed {config['seed']}.")
+                f"{ev.get('length', 5)} subtasks{subset}, EP_LEN {ev['ep_len']}, seed {config['seed']}.")
     lines = [f"# {experiment}", "", table, protocol, ""]
     for arm, m in rows.items():
         lo, hi = m["ci95"]["avg_len"]
-        lines.append(f"- {arm}: Avg. Len. {m['avg_len']:.2f} (95% CI {lo:.2f}-{hi:.2f})")
+        lines.append(f"- {arm}: Avg. Len. {m['avg_len']:.2f} (95% bootstrap CI {lo:.2f}-{hi:.2f}); first subtask "
+                     f"{100 * m['success_rates'][0]:.1f}% (Wilson 95% {100 * m['ci95']['success_rates'][0][0]:.1f}-"
+                     f"{100 * m['ci95']['success_rates'][0][1]:.1f}%)")
     lines += [""] + list(notes)
     (root / "results.md").write_text("\n".join(lines).rstrip() + "\n")
     plot_success_rates(rows, root / "success_rates.png")

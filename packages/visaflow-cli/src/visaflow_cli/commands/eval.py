@@ -157,12 +157,16 @@ def run_evaluation(
     ep_len: int | None = None,
     settings: list[str] | None = None,
     address: str | None = None,
+    chain_tasks: list[str] | None = None,
+    length: int = 5,
+    env_options: dict[str, Any] | None = None,
 ) -> dict:
     """Dispatch to the env's protocol -> results dict (the CLI engineer calls this with a prebuilt policy_factory).
 
     playtable / calvin: policy_factory(env, seed) per sequence; franka: policy_factory(setting) (evaluate_franka,
     on `settings`, default all three; videos > 0: the first trial of each as an MP4). `address`: a Ray cluster
-    for the multistep protocol's workers (None: a local process pool when workers > 1).
+    for the multistep protocol's workers (None: a local process pool when workers > 1). chain_tasks / length:
+    sequences of that task subset, `length` long; env_options: keyword arguments of the env.
     """
     from visaflow_envs.franka.tasks import EPISODE_LENGTH
 
@@ -175,16 +179,16 @@ def run_evaluation(
 
     from visaflow_envs.calvin.evaluate import EP_LEN, evaluate_multistep
 
-    env_factory = partial(_make_env, env_name, scene)
+    env_factory = partial(_make_env, env_name, scene, options=env_options)
     return evaluate_multistep(env_factory, policy_factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
                               videos=videos, progress=progress, ep_len=ep_len or EP_LEN, render=render, label=label,
-                              address=address)
+                              address=address, tasks=chain_tasks, length=length)
 
 
-def _make_env(env_name: str, scene: str, render: bool = True):
+def _make_env(env_name: str, scene: str, render: bool = True, options: dict[str, Any] | None = None):
     from visaflow_core import registry
 
-    return registry.create("env", env_name, scene=scene, render=render)
+    return registry.create("env", env_name, scene=scene, render=render, **(options or {}))
 
 
 def parse_tasks(text: str) -> list[str]:
@@ -210,6 +214,12 @@ def parse_tasks(text: str) -> list[str]:
 @click.option("--tasks", "task_list", default=None, metavar="T1,T2",
               help="Single-task evaluation of these tasks (then --sequences is ignored); --env franka: these settings.")
 @click.option("--episodes", default=30, show_default=True, help="--tasks: episodes per task.")
+@click.option("--chain-tasks", default=None, metavar="T1,T2",
+              help="Multistep sequences drawn from these tasks only (e.g. the demo's articulated tasks).")
+@click.option("--length", default=5, show_default=True, type=click.IntRange(1, 5),
+              help="Tasks per multistep sequence (<= the number of task categories in --chain-tasks).")
+@click.option("--env-option", "env_option_list", multiple=True, metavar="KEY=VALUE",
+              help="Keyword argument of the env, e.g. static_size=128 gripper_camera=false (the demo's); repeatable.")
 @click.option("--start-noise", default=0.0, show_default=True, metavar="CM",
               help="--tasks: move the start tcp this many cm in a random (seeded) direction.")
 @click.option("--action-noise", default=0.0, show_default=True, metavar="STD",
@@ -231,9 +241,9 @@ def parse_tasks(text: str) -> list[str]:
 @click.option("--language", default=None, help="--policy visaflow: language encoder [minilm].")
 @click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default=None,
               help="--policy visaflow: flow variant (the one it was trained on) [full].")
-def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_list, episodes, start_noise, action_noise,
-                 seed, workers, address, videos, ep_len, render, json_out, out_dir, grounder, segmenter, tracker, encoder,
-                 language, variant) -> None:
+def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_list, episodes, chain_tasks, length,
+                 env_option_list, start_noise, action_noise, seed, workers, address, videos, ep_len, render, json_out,
+                 out_dir, grounder, segmenter, tracker, encoder, language, variant) -> None:
     """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs;
     with --tasks, N one-subtask episodes per task: success rate per task with Wilson 95% CIs.
 
@@ -259,6 +269,8 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
         if workers != 1:
             raise click.UsageError("--tasks runs in process: drop --workers")
         tasks = parse_tasks(task_list)
+    chain = parse_tasks(chain_tasks) if chain_tasks is not None else None
+    env_options = split_options(tuple(f"env.{t}" for t in env_option_list), ("env",))["env"] if env_option_list else {}
     options = split_options(plugin_options, (*STAGES, "policy"), default="policy")["policy"]  # checks every -o
     flow_options = tuple(t for t in plugin_options if stage_of(t) is not None)
     if flow_options and policy_name not in FEATURIZED:
@@ -284,7 +296,7 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
         from visaflow_envs.calvin.single import evaluate_single
         from visaflow_envs.calvin.single import markdown_table as single_table
 
-        results = evaluate_single(partial(_make_env, env_name, scene), factory, tasks, episodes=episodes, seed=seed,
+        results = evaluate_single(partial(_make_env, env_name, scene, options=env_options), factory, tasks, episodes=episodes, seed=seed,
                                   ep_len=ep_len or EP_LEN, start_noise_cm=start_noise, action_noise=action_noise,
                                   out_dir=out_dir, videos=videos, progress=True, render=render, label=policy_name)
         click.echo(single_table(results), nl=False)
@@ -293,7 +305,8 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
             raise click.UsageError("--env franka writes its results, chart and videos into a folder: pass --out DIR")
         results = run_evaluation(env_name, scene, factory, sequences=sequences, seed=seed, workers=workers, out_dir=out_dir,
                                  videos=videos, progress=True, render=render, label=policy_name, ep_len=ep_len,
-                                 settings=settings, address=address)
+                                 settings=settings, address=address, chain_tasks=chain, length=length,
+                                 env_options=env_options)
     if env_name == "franka":
         from visaflow_cli.experiment.franka import franka_row, markdown
 

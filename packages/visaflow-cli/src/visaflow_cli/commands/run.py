@@ -58,7 +58,7 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
     """Training curves, Fig. 5, overlay rollouts, results.json/md, and the table on stdout."""
     from visaflow_cli.experiment.catalogue import slug
     from visaflow_cli.experiment.factories import make_env, robot_roots
-    from visaflow_cli.report import fig5, overlay_rollouts, training_curves, write_results
+    from visaflow_cli.report import amplification_distance, fig5, overlay_rollouts, training_curves, write_results
 
     run, config, rep, ev = exp.run, exp.config, exp.config.get("report", {}), exp.config["eval"]
     training_curves({p.name: p for p in sorted(run.path("train").glob("*")) if p.is_dir()},
@@ -75,14 +75,21 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
                         bank, exp.language, run.path(f"fig5_{name}.png"), rows=int(rep.get("fig5_rows", 4)))
 
         extra["fig5"][first] = run.stage(f"fig5-{name}", retrieval, key=run.done(f"finetune-{name}")["key"])
-    env_factory = functools.partial(make_env, ev["env"], ev["scene"])
+    env_factory = functools.partial(make_env, ev["env"], ev["scene"], options=ev.get("env_options"))
     for arm in list(exp.arms)[: int(rep.get("overlay_arms", 1))] if int(ev["videos"]) > 0 else []:
         def rollouts(arm=arm):
             return {"videos": overlay_rollouts(env_factory, exp.agent_factory(arm, overlay=True), int(ev["videos"]),
-                                               int(config["seed"]), int(ev["ep_len"]), run.root, slug(arm))}
+                                               int(config["seed"]), int(ev["ep_len"]), run.root, slug(arm),
+                                               tasks=ev.get("tasks"), length=int(ev.get("length", 5)))}
 
         extra["videos"][arm] = run.stage(f"overlay-{slug(arm)}", rollouts,
                                          key=run.done(f"eval-{slug(arm)}")["key"])["videos"]
+    amplified, raw = run.path("features", "robot-full"), run.path("features", "robot-no_flow")
+    if (amplified / "index.json").is_file() and (raw / "index.json").is_file():
+        extra["amplification"] = amplification_distance(amplified, raw)
+        a = extra["amplification"]
+        notes = [*notes, f"Eq. 1/2's amplification moves z by {100 * a['relative_to_norm']:.1f}% of its norm, "
+                 f"{a['relative_to_clip_spread']:.2f}x a clip's own spread of z (robot clips, amplified vs raw)."]
     extra["stage_seconds"] = {p.stem: json.loads(p.read_text()).get("seconds")
                               for p in sorted(run.path("stages").glob("*.json"))}
     extra["wall_s"] = round(time.time() - started, 1)
@@ -217,22 +224,23 @@ def scale_cmd(fractions: str, **kwargs) -> None:
     _experiment("scale", scale_arms(values), kwargs)
 
 
-def _record_scene(args: tuple) -> dict:
-    """One training scene's expert demonstrations (a process of its own)."""
-    out, scene, per_task, tasks, seed, noise = args
-    from visaflow_envs.calvin.recording import record_split
+def _record_chains(args: tuple) -> dict:
+    """One shard of the demo's expert chains (a process of its own)."""
+    out, chains, ev, seed, noise, shard = args
+    from visaflow_envs.calvin.recording import record_chains
 
-    return record_split(out, split="training", scenes=[scene], per_task=per_task, tasks=tasks, seed=seed, noise=noise,
-                        language=None, progress=False)
+    return record_chains(out, chains, ev["tasks"], int(ev["length"]), scene=ev["scene"], seed=seed, noise=noise,
+                         language=None, env_options=ev.get("env_options"), progress=False, shard=shard)
 
 
 @click.command("demo")
 @click.option("--quick", is_flag=True, help="Toy size (< 5 minutes on 2 cores): 2 tasks, 2 sequences, EP_LEN 12.")
 @common_options
 def demo_cmd(quick: bool, **kwargs) -> None:
-    """The whole method on CPU with nothing to download: hand videos, playtable demos of scenes A, B, C, a small
-    MAE pre-trained here, sim grounding + LK tracking, stage 1, stage 2, and CALVIN's protocol on scene D for
-    ViSA-Flow, w/o pre and a no-flow (GR-1-style) baseline."""
+    """The whole method on CPU with nothing to download, on CALVIN's D->D split restricted to the playtable's
+    articulated tasks: hand videos of those tasks, expert chains in scene D, the embedded MAE, sim grounding
+    + LK tracking, stage 1, stage 2, and CALVIN's protocol (3-task chains) on scene D for ViSA-Flow, w/o pre
+    and a no-flow (GR-1-style) baseline."""
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
@@ -248,15 +256,13 @@ def demo_cmd(quick: bool, **kwargs) -> None:
     started = time.time()
     out = (kwargs["out"] or Path("runs") / ("demo-quick" if quick else "demo")).resolve()
     base = deep_merge(DEFAULTS, DEMO_QUICK if quick else DEMO)
-    d = base["demo"]
+    workers = int(base["demo"]["record_workers"])
     base["data"]["source"] = str(out / "data" / "hand")
-    base["data"]["robot"] = [str(out / "data" / f"robot-{s}") for s in d["scenes"]]
-    base["flow"]["encoder_options"] = {"weights": str(out / "mae")}
+    base["data"]["robot"] = [str(out / "data" / f"robot-{base['eval']['scene']}-{k}") for k in range(workers)]
     config = build_config(base, **kwargs)
-    d = config["demo"]
-    own_mae = config["flow"]["encoder"] == "mae" and config["flow"]["encoder_options"].get("weights") == str(out / "mae")
+    d, ev = config["demo"], config["eval"]
     arms = {a: ARMS[a] for a in EXPERIMENTS["demo"]}
-    plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False, defer_encoder=own_mae)
+    plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False)
     run = Run(out, config, force=kwargs["force"])
     apply_threads(config)
     seed = int(config["seed"])
@@ -266,53 +272,39 @@ def demo_cmd(quick: bool, **kwargs) -> None:
 
         size = int(d["video_size"])
         s = generate_videos(out / "data" / "hand", int(d["videos"]), seed=seed, size=(size, size),
-                            frames=tuple(d["video_frames"]), progress=None)
-        click.echo(f"hand videos: {s['n']} clips in {s['seconds']:.1f} s")
+                            kind=d["video_kind"], tasks=ev["tasks"], workers=workers, progress=None,
+                            **({"frames": tuple(d["video_frames"])} if d["video_kind"] == "sthv2" else {}))
+        click.echo(f"hand videos ({d['video_kind']}): {s['n']} clips in {s['seconds']:.1f} s")
         return {"n": s["n"], "seconds": s["seconds"]}
 
     def robot():
-        jobs = [(str(out / "data" / f"robot-{s}"), s, int(d["per_task"]), d.get("tasks"), seed, float(d.get("noise", 0.05)))
-                for s in d["scenes"]]
-        workers = max(1, min(int(d.get("record_workers", 1)), len(jobs)))
+        roots = config["data"]["robot"]
+        jobs = [(root, int(d["chains"]), ev, seed, float(d["noise"]), (k, len(roots))) for k, root in enumerate(roots)]
         results = []
-        with tqdm(total=len(jobs), desc="record scenes", unit="scene", disable=None) as bar:
-            if workers == 1:
-                for job in jobs:
-                    results.append(_record_scene(job))
-                    bar.update(1)
+        with tqdm(total=len(jobs), desc="record expert chains", unit="shard", disable=None) as bar:
+            if len(jobs) == 1:
+                results.append(_record_chains(jobs[0]))
+                bar.update(1)
             else:
-                with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                    for r in pool.map(_record_scene, jobs):
+                with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
+                    for r in pool.map(_record_chains, jobs):
                         results.append(r)
                         bar.update(1)
-        click.echo("robot demos: " + ", ".join(f"{s}: {r['episodes']} episodes / {r['frames']} frames"
-                                               for s, r in zip(d["scenes"], results)))
-        return {"scenes": {s: r for s, r in zip(d["scenes"], results)}}
+        click.echo(f"robot demos: {sum(r['chains'] for r in results)} expert chains in scene {ev['scene']}, "
+                   f"{sum(r['episodes'] for r in results)} annotated episodes / {sum(r['frames'] for r in results)} frames")
+        return {"shards": results}
 
-    def mae():
-        import numpy as np
-        from visaflow_encode.pretrain_mae import load_frames, pretrain_mae
-
-        m = d["mae"]
-        cap = int(m["max_frames"])
-        roots = [out / "data" / "hand"] + [out / "data" / f"robot-{s}" for s in d["scenes"]]
-        frames = np.concatenate([load_frames(r, max_frames=cap // len(roots), seed=seed) for r in roots])
-        pretrain_mae(frames, out / "mae", m.get("config", {}), epochs=int(m["epochs"]), batch_size=int(m["batch_size"]),
-                     lr=float(m.get("lr", 1e-3)), seed=seed, log=click.echo)
-        return {"frames": len(frames)}
-
-    run.stage("demo-videos", videos, key={k: d[k] for k in ("videos", "video_size", "video_frames")} | {"seed": seed})
-    run.stage("demo-robot", robot, key={k: d.get(k) for k in ("scenes", "per_task", "tasks", "noise")} | {"seed": seed})
-    if own_mae:
-        run.stage("demo-mae", mae, key={"mae": d["mae"], "seed": seed, "videos": run.done("demo-videos")["key"],
-                                        "robot": run.done("demo-robot")["key"]})
+    run.stage("demo-videos", videos, key={k: d[k] for k in ("videos", "video_kind", "video_size", "video_frames")}
+              | {"seed": seed, "tasks": ev["tasks"]})
+    run.stage("demo-robot", robot, key={"chains": d["chains"], "noise": d["noise"], "seed": seed, "shards": workers,
+                                        **{k: ev[k] for k in ("tasks", "length", "scene", "env_options")}})
     plugins.update(validate(config, [a["variant"] for a in arms.values()], evaluate=False))
     exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
     rows = exp.run_all()
-    tasks = ", ".join(d["tasks"]) if d.get("tasks") else "all 34"
-    notes = [(f"Demo data: {d['videos']} generated hand videos; {d['per_task']} expert demo(s) per task and scene "
-              f"({', '.join(d['scenes'])}; tasks: {tasks}); the 10% rule (first 52 per task) keeps all of them at "
-              "this size; the MAE encoder is pre-trained here on both domains' frames.")]
+    notes = [(f"Demo data (CALVIN D->D on the tasks {', '.join(ev['tasks'])}): {d['videos']} generated hand videos "
+              f"({d['video_kind']}); {d['chains']} expert chains of {ev['length']} tasks in scene {ev['scene']}, "
+              "each task one annotated demo starting where the previous one ended (as CALVIN's play data); "
+              "the embedded MAE is the frozen encoder of every arm.")]
     finish(exp, "demo-quick" if quick else "demo", rows, started, notes)
 
 

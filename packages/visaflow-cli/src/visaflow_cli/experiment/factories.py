@@ -84,11 +84,12 @@ class AgentFactory:
         return self._agent
 
 
-def make_env(env_name: str, scene: str, render: bool = True):
-    """env_factory(render=...) for `evaluate_multistep`."""
+def make_env(env_name: str, scene: str, render: bool = True, options: dict[str, Any] | None = None):
+    """env_factory(render=...) for `evaluate_multistep`; `options` go to the env (eval.env_options, e.g. the
+    playtable's static_size / gripper_camera)."""
     from visaflow_core import registry
 
-    return registry.create("env", env_name, scene=scene, render=render)
+    return registry.create("env", env_name, scene=scene, render=render, **(options or {}))
 
 
 def apply_threads(config: dict[str, Any]) -> None:

@@ -301,10 +301,12 @@ class Experiment:
                 return self._evaluate_franka(arm, out)
             # out_dir: the protocol's results.md / success_rates.png, and its sequences.jsonl journal, so a killed
             # evaluation resumes at its next sequence; results.json is rewritten below without the sequences
-            results = evaluate_multistep(functools.partial(make_env, ev["env"], ev["scene"]), self.agent_factory(arm),
+            results = evaluate_multistep(functools.partial(make_env, ev["env"], ev["scene"], options=ev.get("env_options")),
+                                         self.agent_factory(arm),
                                          sequences=int(ev["sequences"]), seed=int(self.config["seed"]),
                                          workers=int(ev["workers"]), out_dir=out, videos=0, progress=True,
-                                         ep_len=int(ev["ep_len"]), render=True, label=arm)
+                                         ep_len=int(ev["ep_len"]), render=True, label=arm, tasks=ev.get("tasks"),
+                                         length=int(ev.get("length", 5)))
             (out / "sequences.json").write_text(json.dumps(results["sequence_results"], indent=1, default=str))
             compact = {k: v for k, v in results.items() if k != "sequence_results"}
             (out / "results.json").write_text(json.dumps(compact, indent=2, default=str))
@@ -327,5 +329,40 @@ class Experiment:
                                horizon=int(ev["ep_len"]), settings=settings, videos=int(ev["videos"]) > 0)
 
     def run_all(self) -> dict[str, dict[str, Any]]:
-        """Every arm through evaluation -> {arm: metrics}; eval.workers > 1 runs each arm over a local process pool."""
+        """Every arm through evaluation -> {arm: metrics}; eval.workers > 1 runs each arm over a local process pool.
+
+        train_workers > 1: the features are extracted here first, then the stage-1 models and then the stage-2
+        models train in that many processes at once (each single-threaded trainer leaves the other cores idle)."""
+        workers = int(self.config.get("train_workers", 1))
+        if workers > 1:
+            self._train_in_parallel(workers)
         return {arm: self.evaluate(arm) for arm in self.arms}
+
+    def _train_in_parallel(self, workers: int) -> None:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        variants = list(dict.fromkeys(a["variant"] for a in self.arms.values()))
+        staged = [v for v in variants if any(a["variant"] == v and a.get("pretrain") and a.get("init") is None
+                                             for a in self.arms.values())]
+        for variant in variants:
+            if variant in staged:
+                self.features("human", variant)
+            self.features("robot", variant)
+        args = (str(self.run.root), self.config, self.arms)
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            for _ in pool.map(_train_stage, [(*args, "pretrain", v) for v in staged]):
+                pass
+            for _ in pool.map(_train_stage, [(*args, "finetune", a) for a in self.arms]):
+                pass
+
+
+def _train_stage(args: tuple) -> None:
+    """One stage-1 (`pretrain`, a variant) or stage-2 (`finetune`, an arm) training in a process of its own."""
+    import click
+
+    from visaflow_cli.runs import Run
+
+    root, config, arms, stage, name = args
+    experiment = Experiment(Run(root, config), config, arms, echo=click.echo)
+    experiment.pretrain(name) if stage == "pretrain" else experiment.finetune(name)
