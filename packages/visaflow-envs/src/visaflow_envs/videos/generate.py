@@ -1,10 +1,13 @@
 """Render hand-object interaction clips with pybullet's TinyRenderer and write them in SthV2's layout.
 
+Two kinds: "sthv2" (this module: scripted hand-object interactions in SthV2-like scenes) and
+"playtable" (`videos.playtable`: a hand doing the playtable's tasks); both go through `generate_videos`.
+
 Output folder (what Something-Something-V2 ships, plus one sidecar per clip):
 
     <out>/<id>.webm              VP9, `fps` frames per second, H x W RGB
     <out>/<id>.seg.npz           ids int16 (T, H, W) entity ids (0 = background), names = JSON {id: name}
-    <out>/train.json             [{"id", "label", "template", "placeholders"}, ...]
+    <out>/train.json             [{"id", "label", "template", "placeholders"}, ...] (+ "task" for playtable)
     <out>/validation.json        same schema
     <out>/labels.json            {template without brackets: "class index"}
     <out>/generator.json         settings, counts and timings of the run
@@ -21,6 +24,7 @@ import os
 import tempfile
 import time
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -395,13 +399,17 @@ def _existing(out: Path, index: int, config: GeneratorConfig) -> dict | None:
 
 
 def generate_videos(out: str | os.PathLike, n: int, seed: int = 0, val_fraction: float = 0.1,
-                    size: tuple[int, int] = (200, 200), fps: float = 12.0, frames: tuple[int, int] = (24, 32),
-                    workers: int = 1, progress: bool | None = None) -> dict:
+                    size: tuple[int, int] = (200, 200), fps: float | None = None, frames: tuple[int, int] | None = None,
+                    workers: int = 1, progress: bool | None = None, kind: str = "sthv2",
+                    tasks: Sequence[str] | None = None, stride: int = 1, max_frames: int = 120) -> dict:
     """Generate `n` clips into `out` in SthV2's layout; returns the run summary written to generator.json.
 
-    val_fraction of the clips (rounded, chosen by the seed) go to validation.json, the rest to
-    train.json. workers > 1 renders in that many processes; the output is identical either way.
-    progress: None shows a bar only on a terminal.
+    kind "sthv2": SthV2-like scenes (`fps`, default 12, and the clip length range `frames`, default
+    (24, 32)). kind "playtable": a hand doing the playtable's tasks (`videos.playtable`): `tasks`
+    (default its 8 articulated ones), every `stride`-th control step at 30 / stride fps, clips as long
+    as the task takes up to `max_frames`. val_fraction of the clips (rounded, chosen by the seed) go to
+    validation.json, the rest to train.json. workers > 1 renders in that many processes; the output is
+    identical either way. progress: None shows a bar only on a terminal.
     """
     from tqdm import tqdm
 
@@ -411,7 +419,25 @@ def generate_videos(out: str | os.PathLike, n: int, seed: int = 0, val_fraction:
         raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    config = GeneratorConfig(seed=seed, size=tuple(size), fps=fps, frames=tuple(frames))
+    if kind == "sthv2":
+        if tasks is not None or stride != 1 or max_frames != 120:
+            raise ValueError("tasks, stride and max_frames are options of kind 'playtable'; "
+                             "kind 'sthv2' takes fps and frames=(min, max)")
+        config = GeneratorConfig(seed=seed, size=tuple(size), fps=12.0 if fps is None else fps,
+                                 frames=(24, 32) if frames is None else tuple(frames))
+        init, write, templates, desc = _init_worker, _write_clip, list(TEMPLATES), "hand videos"
+    elif kind == "playtable":
+        from visaflow_envs.videos import playtable
+
+        if fps is not None or frames is not None:
+            raise ValueError("kind 'playtable' runs at CALVIN's 30 Hz / stride and as long as the task takes: "
+                             "give stride and max_frames, not fps or frames")
+        config = playtable.PlaytableConfig(seed=seed, size=tuple(size), stride=stride, max_frames=max_frames,
+                                           tasks=playtable.DEFAULT_TASKS if tasks is None else tuple(tasks))
+        init, write, templates, desc = playtable.init_worker, playtable.write_clip, list(playtable.TEMPLATE_ORDER), \
+            "playtable hand videos"
+    else:
+        raise ValueError(f"kind must be 'sthv2' or 'playtable', got {kind!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -425,22 +451,23 @@ def generate_videos(out: str | os.PathLike, n: int, seed: int = 0, val_fraction:
         else:
             entries[index] = entry
     stats = []
-    bar = tqdm(total=n, initial=n - len(todo), desc="hand videos", unit="clip",
+    bar = tqdm(total=n, initial=n - len(todo), desc=desc, unit="clip",
                disable=(not progress) if progress is not None else None)
     jobs = [(i, str(out)) for i in todo]
     if workers == 1 or len(todo) <= 1:
-        _init_worker(config)
+        init(config)
         try:
             for job in jobs:
-                stats.append(_write_clip(job))
+                stats.append(write(job))
                 bar.update()
         finally:
-            _worker.close()
+            if kind == "sthv2":
+                _worker.close()
     else:
         import multiprocessing
 
-        with multiprocessing.get_context("spawn").Pool(min(workers, len(todo)), _init_worker, (config,)) as pool:
-            for result in pool.imap(_write_clip, jobs):
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(todo)), init, (config,)) as pool:
+            for result in pool.imap(write, jobs):
                 stats.append(result)
                 bar.update()
     bar.close()
@@ -452,7 +479,7 @@ def generate_videos(out: str | os.PathLike, n: int, seed: int = 0, val_fraction:
     val = set(order[:n_val].tolist())
     splits = {"train": [entries[i] for i in range(n) if i not in val],
               "validation": [entries[i] for i in range(n) if i in val]}
-    write_index(out, splits, list(TEMPLATES))
+    write_index(out, splits, templates)
 
     elapsed = time.perf_counter() - start
     summary = {
@@ -462,7 +489,10 @@ def generate_videos(out: str | os.PathLike, n: int, seed: int = 0, val_fraction:
         "seconds_per_clip": round(elapsed / max(len(stats), 1), 3) if stats else None,
         "render_s_per_frame": round(sum(s["render_s"] for s in stats) / max(sum(s["frames"] for s in stats), 1), 4),
         "retried_clips": sum(1 for s in stats if s["attempt"] > 0),
-        "templates": {t: sum(e["template"] == t for e in entries.values()) for t in TEMPLATES},
+        "templates": {t: sum(e["template"] == t for e in entries.values()) for t in templates},
     }
+    if kind == "playtable":
+        summary["task_counts"] = {t: sum(e["task"] == t for e in entries.values()) for t in config.tasks}
+        summary["frames_per_clip"] = round(sum(s["frames"] for s in stats) / len(stats), 1) if stats else None
     (out / "generator.json").write_text(json.dumps(summary, indent=1))
     return summary
