@@ -199,7 +199,7 @@ class Renderer:
     def __init__(self, env, look: Look, size: tuple[int, int], rng: np.random.Generator):
         import pybullet as p
 
-        self.p, self.env, self.look, self.size = p, env, look, size
+        self.p, self.env, self.size = p, env, size
         c = env._cid
         hide_robot(env)
         for body, tex in ((env.desk, look.desk), (env.floor, look.floor)):
