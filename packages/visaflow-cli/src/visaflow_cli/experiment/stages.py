@@ -79,14 +79,16 @@ class Experiment:
             return self.run.stage(name, wrapped, key)
         return self.run.stage(name, fn, key)
 
-    def robot_percent(self) -> float | None:
-        """The robot clips to extract: the largest percentage any arm uses (None: every annotation)."""
-        percents = [a["percent"] for a in self.arms.values() if a.get("percent") is not None]
+    def robot_percent(self, variant: str | None = None) -> float | None:
+        """The robot clips to extract: the largest percentage any arm (of `variant`, when given) uses (None: every
+        annotation), so an ablation at 10% does not extract the 50% scale arm's demos."""
+        percents = [a["percent"] for a in self.arms.values()
+                    if a.get("percent") is not None and variant in (None, a["variant"])]
         if not percents and self.config["eval"]["env"] == "franka":
             return None  # the first-K-per-task rule is CALVIN's: a Franka run keeps every demo (46 / 54 / 50)
         return max(percents) if percents else self.config["data"].get("percent")
 
-    def _clips(self, domain: str) -> tuple[Iterator, int]:
+    def _clips(self, domain: str, variant: str | None = None) -> tuple[Iterator, int]:
         data = self.config["data"]
         if domain == "human":
             from visaflow_core.datasets.sthv2 import SthV2Dataset
@@ -98,7 +100,7 @@ class Experiment:
 
         chosen = []
         per_task = data.get("per_task")
-        percent = None if per_task else self.robot_percent()
+        percent = None if per_task else self.robot_percent(variant)
         for root in robot_roots(self.config):
             ds = CalvinDataset(root, data.get("robot_split", "training"))
             chosen += [(root.name, ds, a) for a in select_split(ds.annotations, percent=percent, per_task=per_task)]
@@ -120,13 +122,13 @@ class Experiment:
         data = self.config["data"]
         source = ([data["source"], data.get("source_split"), data.get("source_stride"), data.get("source_max_frames"),
                    data.get("source_size")] if domain == "human"
-                  else [[str(r) for r in robot_roots(self.config)], data.get("robot_split"), self.robot_percent(),
+                  else [[str(r) for r in robot_roots(self.config)], data.get("robot_split"), self.robot_percent(variant),
                         data.get("per_task")])
         out = self.run.path("features", f"{domain}-{variant}")
         ex = self.config.get("extract", {})
 
         def fn():
-            clips, total = self._clips(domain)
+            clips, total = self._clips(domain, variant)
             engine = ex.get("engine", "local")
             if engine == "ray":
                 from visaflow_ground import entities
