@@ -131,6 +131,35 @@ REALWORLD_QUICK: dict[str, Any] = {
     "eval": {"ep_len": 2},
 }
 
+#: `visaflow reproduce`: the paper's Tables I-III analogue at CALVIN's sizes (all 34 tasks, the first-K-per-task rule,
+#: 1000 sequences of EP_LEN 360), sized for a GPU or a long CPU run (the estimate is in the README).
+REPRODUCE: dict[str, Any] = {
+    "reproduce": {
+        "videos": 2000, "video_size": 200, "video_frames": [24, 32],
+        "tasks": None,  # None: all 34 CALVIN tasks
+        "noise": 0.05,
+        "workers": 2,  # processes that record demos (one task group each) and render hand videos
+        "max_per_task": None,  # cap on the demos recorded per task (None: what the largest fraction needs)
+        "setting": "abc-d", "fraction": 10.0,  # set by --setting / --fraction
+    },
+    "threads": 1,
+    "flow": {"points": 128},
+    "pretrain": {"steps": 20000},
+    "finetune": {"steps": 30000},
+    "eval": {"sequences": 1000, "workers": 2, "videos": 1, "ep_len": 360},
+}
+
+#: `visaflow reproduce --quick`: the same path at toy size (2 tasks, 1 demo a task, 1 sequence; run by the tests).
+REPRODUCE_QUICK: dict[str, Any] = {
+    "reproduce": {"videos": 4, "video_frames": [12, 14], "tasks": ["open_drawer", "turn_on_led"], "workers": 1,
+                  "max_per_task": 1},
+    "flow": {"points": 16},
+    "pretrain": {"steps": 4, "batch_size": 8},
+    "finetune": {"steps": 4, "batch_size": 8},
+    "eval": {"sequences": 1, "workers": 1, "videos": 0, "ep_len": 4},
+    "report": {"fig5_clips": 2, "fig5_rows": 2},
+}
+
 
 class ConfigError(ValueError):
     """A configuration file or override is malformed."""
@@ -146,6 +175,7 @@ OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
     "data.source": (str,), "data.robot": (str, list), "data.source_max_frames": (int,), "data.source_size": (int,),
     "data.per_task": (int,), "pretrain.steps": (int,), "finetune.steps": (int,),
     "pretrain.logger": (str,), "finetune.logger": (str,), "demo.tasks": (list,),
+    "reproduce.tasks": (list,), "reproduce.max_per_task": (int,),
 }
 
 _TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list",
