@@ -221,6 +221,10 @@ def reproduce_cmd(setting: str, fraction: float, n_videos: int | None, sequences
     text = format_tables(tables, setting)
     demos = (f"{per_task} demo(s) per task recorded here in scene(s) {', '.join(SETTINGS[setting])}" if own_robot
              else f"robot demos from {', '.join(config['data']['robot'])}")
+    needed = per_task_to_record(fraction, None)
+    if own_robot and per_task < needed:
+        demos += (f" (capped by reproduce.max_per_task: every arm whose fraction asks for more than {per_task} a task, up "
+                  f"to {needed}, trains on the same {per_task})")
     notes = [(f"Setting {setting}: {demos}; {'generated' if own_videos else 'given'} hand videos "
               f"({config['data']['source']}); the paper's rows are CALVIN ABC->D (1000 sequences)."), "", text]
     finish(exp, name, rows, started, notes)
