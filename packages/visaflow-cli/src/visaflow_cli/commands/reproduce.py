@@ -67,9 +67,7 @@ def per_task_to_record(fraction: float, max_per_task: int | None) -> int:
     """Demos per task the run needs: the largest fraction's first-K-per-task count (capped by `max_per_task`)."""
     from visaflow_core.datasets.calvin import per_task_for_percent
 
-    needed = per_task_for_percent(max(float(fraction), *SCALE_FRACTIONS))
-    if needed is None:
-        raise click.BadParameter("--fraction 100 keeps every demo: give a percentage below 100", param_hint="--fraction")
+    needed = per_task_for_percent(max(float(fraction), *SCALE_FRACTIONS))  # an int: --fraction is below 100
     return min(needed, max_per_task) if max_per_task else needed
 
 
