@@ -68,13 +68,13 @@ FAST_PLAYTABLE = {"static_size": 128, "gripper_camera": False}
 
 #: `visaflow demo`: everything generated here, sized for <= 30 minutes on a 2-core CPU (see the README).
 DEMO: dict[str, Any] = {
-    "demo": {"videos": 200, "video_kind": "playtable", "video_size": 128, "video_frames": [24, 32], "chains": 48,
+    "demo": {"videos": 200, "video_kind": "playtable", "video_size": 128, "video_frames": [24, 32], "chains": 64,
              "noise": 0.05, "record_workers": 2},
     "threads": 1,
     "train_workers": 2,
     "flow": {"points": 128},
-    "pretrain": {"steps": 1000, "batch_size": 32},
-    "finetune": {"steps": 1500, "batch_size": 32},
+    "pretrain": {"steps": 1500, "batch_size": 32},
+    "finetune": {"steps": 2500, "batch_size": 32},
     "eval": {"scene": "D", "sequences": 20, "workers": 2, "videos": 1, "ep_len": 360, "tasks": ARTICULATED_TASKS,
              "length": 3, "env_options": FAST_PLAYTABLE},
 }

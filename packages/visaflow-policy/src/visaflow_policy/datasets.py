@@ -127,6 +127,14 @@ def split_holdout(clips: list, fraction: float, min_clips: int = 10) -> tuple[li
     return [c for i, c in enumerate(clips) if i not in held], [c for i, c in enumerate(clips) if i in held]
 
 
+#: the clips a WindowDataset keeps decoded (LRU, per process): a byte budget, so short and long clips both fit
+CACHE_BYTES = 2 << 30
+
+
+def _nbytes(data: dict[str, torch.Tensor]) -> int:
+    return sum(t.numel() * t.element_size() for t in data.values())
+
+
 class WindowDataset(torch.utils.data.Dataset):
     """Windows over `clips` (from `collect_clips`) for `stage` ("pretrain": [OBS] only; "finetune": all targets).
 
@@ -136,14 +144,14 @@ class WindowDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, clips: list[tuple[Any, str, dict]], config: VisaFlowConfig, language, stage: str,
-                 window_stride: int = 1, cache_clips: int = 64, sample_language: bool = False):
+                 window_stride: int = 1, cache_bytes: int = CACHE_BYTES, sample_language: bool = False):
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
         if window_stride < 1:
             raise ValueError(f"window_stride must be >= 1, got {window_stride}")
         if not clips:
             raise ValueError("WindowDataset needs at least one clip")
-        self.config, self.stage, self.cache_clips = config, stage, cache_clips
+        self.config, self.stage, self.cache_bytes = config, stage, int(cache_bytes)
         self.clips, self.sample_language = list(clips), sample_language
         self.tasks = dict(Counter(clip_task(info) for _, _, info in self.clips))
         self.paraphrases = [sorted({info["instruction"], *info.get("instructions", [])}) for _, _, info in self.clips]
@@ -155,6 +163,7 @@ class WindowDataset(torch.utils.data.Dataset):
         self.index = [(c, t) for c, (_, _, info) in enumerate(self.clips)
                       for t in range(0, int(info["length"]), window_stride)]
         self._cache: OrderedDict[int, dict[str, torch.Tensor]] = OrderedDict()
+        self._cached_bytes = 0
 
     def __len__(self) -> int:
         return len(self.index)
@@ -208,8 +217,9 @@ class WindowDataset(torch.utils.data.Dataset):
             robot_obs, data["actions"] = self._ee_actions(arrays)
             data["state"] = torch.from_numpy(state_features(robot_obs))
         self._cache[c] = data
-        while len(self._cache) > self.cache_clips:
-            self._cache.popitem(last=False)
+        self._cached_bytes += _nbytes(data)
+        while self._cached_bytes > self.cache_bytes and len(self._cache) > 1:
+            self._cached_bytes -= _nbytes(self._cache.popitem(last=False)[1])
         return data
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
