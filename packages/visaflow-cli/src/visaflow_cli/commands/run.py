@@ -58,7 +58,13 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
     """Training curves, Fig. 5, overlay rollouts, results.json/md, and the table on stdout."""
     from visaflow_cli.experiment.catalogue import slug
     from visaflow_cli.experiment.factories import make_env, robot_roots
-    from visaflow_cli.report import amplification_distance, fig5, overlay_rollouts, training_curves, write_results
+    from visaflow_cli.report import (
+        amplification_distance,
+        fig5,
+        overlay_rollouts,
+        training_curves,
+        write_results,
+    )
 
     run, config, rep, ev = exp.run, exp.config, exp.config.get("report", {}), exp.config["eval"]
     training_curves({p.name: p for p in sorted(run.path("train").glob("*")) if p.is_dir()},
@@ -88,8 +94,8 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
     if (amplified / "index.json").is_file() and (raw / "index.json").is_file():
         extra["amplification"] = amplification_distance(amplified, raw)
         a = extra["amplification"]
-        notes = [*notes, f"Eq. 1/2's amplification moves z by {100 * a['relative_to_norm']:.1f}% of its norm, "
-                 f"{a['relative_to_clip_spread']:.2f}x a clip's own spread of z (robot clips, amplified vs raw)."]
+        notes = [*notes, (f"Eq. 1/2's amplification moves z by {100 * a['relative_to_norm']:.1f}% of its norm, "
+                          f"{a['relative_to_clip_spread']:.2f}x a clip's own spread of z (robot clips, amplified vs raw).")]
     extra["stage_seconds"] = {p.stem: json.loads(p.read_text()).get("seconds")
                               for p in sorted(run.path("stages").glob("*.json"))}
     extra["wall_s"] = round(time.time() - started, 1)
