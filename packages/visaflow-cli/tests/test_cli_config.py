@@ -142,7 +142,9 @@ def test_unknown_keys_and_wrong_types_are_named():
     config = build_config(None, overrides=("flow.encoder_options.anything=1", "policy.overrides.flow_tokens=true",
                                            "finetune.lr=1", "flow.radius=2.5", "data.robot=['a', 'b']"))
     assert config["flow"]["encoder_options"]["anything"] == 1 and config["finetune"]["lr"] == 1
-    assert build_config(deep_merge(DEFAULTS, DEMO), overrides=("demo.mae.epochs=2",))["demo"]["mae"]["epochs"] == 2
+    assert build_config(deep_merge(DEFAULTS, DEMO), overrides=("demo.chains=8",))["demo"]["chains"] == 8
+    # the env's keyword arguments are free too (the demo's playtable at 128 px, no gripper camera)
+    assert build_config(None, overrides=("eval.env_options.static_size=96",))["eval"]["env_options"] == {"static_size": 96}
 
 
 def _random_value(rng, depth=0):

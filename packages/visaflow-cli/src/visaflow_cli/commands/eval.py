@@ -209,7 +209,7 @@ def parse_tasks(text: str) -> list[str]:
 @click.option("--scene", default="D", show_default=True, help="Evaluation scene (CALVIN ABC->D evaluates on D).")
 @click.option("--policy", "policy_name", required=True, help="Registered policy name (`visaflow plugins list`), e.g. expert.")
 @option_flag("A policy option (KEY=VALUE, e.g. -o run_dir=MODEL_DIR) or, for --policy visaflow, an option of its flow's "
-             "plugins (STAGE.KEY=VALUE, e.g. -o encoder.weights=runs/demo/mae); repeatable, values parse as TOML.")
+             "plugins (STAGE.KEY=VALUE, e.g. -o encoder.weights=DIR); repeatable, values parse as TOML.")
 @click.option("--sequences", default=1000, show_default=True, help="Number of 5-task sequences (CALVIN: 1000).")
 @click.option("--tasks", "task_list", default=None, metavar="T1,T2",
               help="Single-task evaluation of these tasks (then --sequences is ignored); --env franka: these settings.")
@@ -218,7 +218,7 @@ def parse_tasks(text: str) -> list[str]:
               help="Multistep sequences drawn from these tasks only (e.g. the demo's articulated tasks).")
 @click.option("--length", default=5, show_default=True, type=click.IntRange(1, 5),
               help="Tasks per multistep sequence (<= the number of task categories in --chain-tasks).")
-@click.option("--env-option", "env_option_list", multiple=True, metavar="KEY=VALUE",
+@click.option("--env-arg", "env_arg_list", multiple=True, metavar="KEY=VALUE",
               help="Keyword argument of the env, e.g. static_size=128 gripper_camera=false (the demo's); repeatable.")
 @click.option("--start-noise", default=0.0, show_default=True, metavar="CM",
               help="--tasks: move the start tcp this many cm in a random (seeded) direction.")
@@ -242,7 +242,7 @@ def parse_tasks(text: str) -> list[str]:
 @click.option("--variant", type=click.Choice(["full", "no_seg", "no_trace", "no_hand", "no_flow"]), default=None,
               help="--policy visaflow: flow variant (the one it was trained on) [full].")
 def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_list, episodes, chain_tasks, length,
-                 env_option_list, start_noise, action_noise, seed, workers, address, videos, ep_len, render, json_out,
+                 env_arg_list, start_noise, action_noise, seed, workers, address, videos, ep_len, render, json_out,
                  out_dir, grounder, segmenter, tracker, encoder, language, variant) -> None:
     """Evaluate a policy with CALVIN's multistep protocol: 1..5 tasks in a row and Avg. Len. with 95% CIs;
     with --tasks, N one-subtask episodes per task: success rate per task with Wilson 95% CIs.
@@ -270,7 +270,7 @@ def eval_command(env_name, scene, policy_name, plugin_options, sequences, task_l
             raise click.UsageError("--tasks runs in process: drop --workers")
         tasks = parse_tasks(task_list)
     chain = parse_tasks(chain_tasks) if chain_tasks is not None else None
-    env_options = split_options(tuple(f"env.{t}" for t in env_option_list), ("env",))["env"] if env_option_list else {}
+    env_options = split_options(tuple(f"env.{t}" for t in env_arg_list), ("env",))["env"] if env_arg_list else {}
     options = split_options(plugin_options, (*STAGES, "policy"), default="policy")["policy"]  # checks every -o
     flow_options = tuple(t for t in plugin_options if stage_of(t) is not None)
     if flow_options and policy_name not in FEATURIZED:
