@@ -149,13 +149,9 @@ def reproduce_cmd(setting: str, fraction: float, n_videos: int | None, sequences
     """The paper's Tables I-III on the playtable: record (or --robot) the setting's demos, generate (or --source) hand
     videos, train ViSA-Flow, its four ablations and the 5 / 50% scale arms, evaluate each on scene D, and print the
     tables beside the paper's numbers. Resumable: rerun the same command to continue."""
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-
-    from tqdm.auto import tqdm
-
     from visaflow_cli.config import DEFAULTS, REPRODUCE, REPRODUCE_QUICK, deep_merge
     from visaflow_cli.experiment.checks import validate
+    from visaflow_cli.experiment.factories import map_in_processes
     from visaflow_cli.experiment.stages import Experiment
     from visaflow_cli.runs import Run
 
@@ -192,16 +188,7 @@ def reproduce_cmd(setting: str, fraction: float, n_videos: int | None, sequences
 
     def robot():
         todo = [j | {"seed": seed, "noise": float(r["noise"])} for j in jobs]
-        with tqdm(total=len(todo), desc="record task groups", unit="group", disable=None) as bar:
-            if len(todo) == 1:
-                results = [record_task_group(todo[0])]
-                bar.update(1)
-            else:
-                results = []
-                with ProcessPoolExecutor(len(todo), mp_context=get_context("spawn")) as pool:
-                    for result in pool.map(record_task_group, todo):
-                        results.append(result)
-                        bar.update(1)
+        results = map_in_processes(record_task_group, todo, "record task groups", "group")
         click.echo(f"robot demos ({', '.join(SETTINGS[setting])}): {sum(x['episodes'] for x in results)} episodes, "
                    f"{sum(x['frames'] for x in results)} frames in {len(results)} folder(s)")
         return {"folders": results}

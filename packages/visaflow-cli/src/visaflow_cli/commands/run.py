@@ -247,15 +247,10 @@ def demo_cmd(quick: bool, **kwargs) -> None:
     articulated tasks: hand videos of those tasks, expert chains in scene D, the embedded MAE, sim grounding
     + LK tracking, stage 1, stage 2, and CALVIN's protocol (3-task chains) on scene D for ViSA-Flow, w/o pre
     and a no-flow (GR-1-style) baseline."""
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-
-    from tqdm.auto import tqdm
-
     from visaflow_cli.config import DEFAULTS, DEMO, DEMO_QUICK, deep_merge
     from visaflow_cli.experiment.catalogue import ARMS, EXPERIMENTS
     from visaflow_cli.experiment.checks import validate
-    from visaflow_cli.experiment.factories import apply_threads
+    from visaflow_cli.experiment.factories import apply_threads, map_in_processes
     from visaflow_cli.experiment.stages import Experiment
     from visaflow_cli.runs import Run
 
@@ -286,16 +281,7 @@ def demo_cmd(quick: bool, **kwargs) -> None:
     def robot():
         roots = config["data"]["robot"]
         jobs = [(root, int(d["chains"]), ev, seed, float(d["noise"]), (k, len(roots))) for k, root in enumerate(roots)]
-        results = []
-        with tqdm(total=len(jobs), desc="record expert chains", unit="shard", disable=None) as bar:
-            if len(jobs) == 1:
-                results.append(_record_chains(jobs[0]))
-                bar.update(1)
-            else:
-                with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
-                    for r in pool.map(_record_chains, jobs):
-                        results.append(r)
-                        bar.update(1)
+        results = map_in_processes(_record_chains, jobs, "record expert chains", "shard")
         click.echo(f"robot demos: {sum(r['chains'] for r in results)} expert chains in scene {ev['scene']}, "
                    f"{sum(r['episodes'] for r in results)} annotated episodes / {sum(r['frames'] for r in results)} frames")
         return {"shards": results}

@@ -44,6 +44,27 @@ def build_pipeline(spec: dict[str, Any], plugins: dict[str, Any] | None = None):
                         gripper=bool(spec.get("gripper", False)))
 
 
+def map_in_processes(fn, jobs: list, desc: str, unit: str) -> list:
+    """[fn(job) for job in jobs] under a progress bar, each job in a spawned process of its own (one job: in
+    process). `fn` must be importable (a module-level function); results keep the jobs' order."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from tqdm.auto import tqdm
+
+    results = []
+    with tqdm(total=len(jobs), desc=desc, unit=unit, disable=None) as bar:
+        if len(jobs) == 1:
+            results.append(fn(jobs[0]))
+            bar.update(1)
+        else:
+            with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
+                for result in pool.map(fn, jobs):
+                    results.append(result)
+                    bar.update(1)
+    return results
+
+
 def robot_roots(config: dict[str, Any]) -> list[Path]:
     """The robot dataset folders data.robot names (one folder or a list; none when unset)."""
     robot = config["data"].get("robot")

@@ -129,6 +129,21 @@ def start_offset(rng: np.random.Generator, radius_cm: float) -> np.ndarray:
     return direction / np.linalg.norm(direction) * rng.uniform(0.0, radius_cm) / 100
 
 
+def _run_subtask(env, proto, expert, obs: dict, task: str) -> tuple[list[dict], dict] | None:
+    """The expert runs `task` from `obs` until the oracle reports success -> (its frames, the obs after it), or
+    None after MAX_SUBTASK_STEPS steps."""
+    instruction = proto.instruction(task)
+    expert.reset()
+    start_info, frames = proto.info(), []
+    for _ in range(MAX_SUBTASK_STEPS):
+        action = expert.step(obs, instruction)
+        frames.append(_frame(obs, action))
+        obs, *_ = env.step(action)
+        if proto.success(start_info, proto.info(), task):
+            return frames, obs
+    return None
+
+
 def record_episode(env, task: str, seed: int, noise: float, start_noise_cm: float = 0.0) -> tuple[list[dict], int] | None:
     """One demonstration of `task` -> (frames, first frame of the task's own part), or None if it failed.
 
@@ -150,17 +165,11 @@ def record_episode(env, task: str, seed: int, noise: float, start_noise_cm: floa
     for sub in [*prefix, task]:
         if sub == task:
             task_start = len(frames)
-        instruction = proto.instruction(sub)
-        expert.reset()
-        start_info = proto.info()
-        for _ in range(MAX_SUBTASK_STEPS):
-            action = expert.step(obs, instruction)
-            frames.append(_frame(obs, action))
-            obs, *_ = env.step(action)
-            if proto.success(start_info, proto.info(), sub):
-                break
-        else:
+        done = _run_subtask(env, proto, expert, obs, sub)
+        if done is None:
             return None
+        sub_frames, obs = done
+        frames += sub_frames
     hold = np.zeros(7)
     hold[6] = frames[-1]["rel_actions"][6]
     frames.append(_frame(obs, hold))
@@ -311,17 +320,10 @@ def record_chain(env, tasks: Sequence[str], state: dict, seed: int, noise: float
     expert = ExpertPolicy(env=env, noise=noise, seed=seed)
     segments: list[list[dict]] = []
     for task in tasks:
-        instruction = proto.instruction(task)
-        expert.reset()
-        start_info, frames = proto.info(), []
-        for _ in range(MAX_SUBTASK_STEPS):
-            action = expert.step(obs, instruction)
-            frames.append(_frame(obs, action))
-            obs, *_ = env.step(action)
-            if proto.success(start_info, proto.info(), task):
-                break
-        else:
+        done = _run_subtask(env, proto, expert, obs, task)
+        if done is None:
             return None
+        frames, obs = done
         hold = np.zeros(7)
         hold[6] = frames[-1]["rel_actions"][6]
         segments.append([*frames, _frame(obs, hold)])
