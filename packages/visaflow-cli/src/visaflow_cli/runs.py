@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import subprocess
 import sys
 import time
@@ -71,6 +72,16 @@ def move_aside(root: Path) -> Path:
     return target
 
 
+def _writes_to(handler: logging.Handler, path: str) -> bool:
+    """Whether `handler` is a FileHandler whose open file is the one now at `path` (not one moved aside since)."""
+    if not isinstance(handler, logging.FileHandler) or handler.baseFilename != path or handler.stream is None:
+        return False
+    try:
+        return os.path.samestat(os.fstat(handler.stream.fileno()), os.stat(path))
+    except OSError:
+        return False
+
+
 class Run:
     """A run folder; `stage(name, fn)` runs `fn()` once and records its JSON-able result.
 
@@ -99,10 +110,14 @@ class Run:
         self._attach_log()
 
     def _attach_log(self) -> None:
-        handler = logging.FileHandler(self.root / "run.log")
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        """run.log gets everything logged, once: a second Run of the same folder in one process (a stage run in
+        process by `map_in_processes`) does not attach it again."""
+        path = str((self.root / "run.log").resolve())
         root = logging.getLogger()
-        root.addHandler(handler)
+        if not any(_writes_to(h, path) for h in root.handlers):
+            handler = logging.FileHandler(path)
+            handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+            root.addHandler(handler)
         if root.level > logging.INFO or root.level == logging.NOTSET:
             root.setLevel(logging.INFO)
 

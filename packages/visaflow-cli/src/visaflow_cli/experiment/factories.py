@@ -44,9 +44,9 @@ def build_pipeline(spec: dict[str, Any], plugins: dict[str, Any] | None = None):
                         gripper=bool(spec.get("gripper", False)))
 
 
-def map_in_processes(fn, jobs: list, desc: str, unit: str) -> list:
-    """[fn(job) for job in jobs] under a progress bar, each job in a spawned process of its own (one job: in
-    process). `fn` must be importable (a module-level function); results keep the jobs' order."""
+def map_in_processes(fn, jobs: list, desc: str, unit: str, workers: int | None = None) -> list:
+    """[fn(job) for job in jobs] under a progress bar, over `workers` spawned processes (None: one per job; one job:
+    in process). `fn` must be importable (a module-level function); results keep the jobs' order."""
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
@@ -58,7 +58,7 @@ def map_in_processes(fn, jobs: list, desc: str, unit: str) -> list:
             results.append(fn(jobs[0]))
             bar.update(1)
         else:
-            with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
+            with ProcessPoolExecutor(min(workers or len(jobs), len(jobs)), mp_context=get_context("spawn")) as pool:
                 for result in pool.map(fn, jobs):
                     results.append(result)
                     bar.update(1)

@@ -30,6 +30,7 @@ from visaflow_cli.experiment.factories import (
     apply_threads,
     build_pipeline,
     make_env,
+    map_in_processes,
     plugin_key,
     robot_roots,
 )
@@ -341,9 +342,6 @@ class Experiment:
         return {arm: self.evaluate(arm) for arm in self.arms}
 
     def _train_in_parallel(self, workers: int) -> None:
-        from concurrent.futures import ProcessPoolExecutor
-        from multiprocessing import get_context
-
         variants = list(dict.fromkeys(a["variant"] for a in self.arms.values()))
         staged = [v for v in variants if any(a["variant"] == v and a.get("pretrain") and a.get("init") is None
                                              for a in self.arms.values())]
@@ -352,11 +350,9 @@ class Experiment:
                 self.features("human", variant)
             self.features("robot", variant)
         args = (str(self.run.root), self.config, self.arms)
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-            for _ in pool.map(_train_stage, [(*args, "pretrain", v) for v in staged]):
-                pass
-            for _ in pool.map(_train_stage, [(*args, "finetune", a) for a in self.arms]):
-                pass
+        if staged:
+            map_in_processes(_train_stage, [(*args, "pretrain", v) for v in staged], "stage 1", "model", workers)
+        map_in_processes(_train_stage, [(*args, "finetune", a) for a in self.arms], "stage 2", "model", workers)
 
 
 def _train_stage(args: tuple) -> None:

@@ -32,8 +32,9 @@ import functools
 import json
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from visaflow_core.datasets import calvin as calvin_format
@@ -142,6 +143,16 @@ def _run_subtask(env, proto, expert, obs: dict, task: str) -> tuple[list[dict], 
         if proto.success(start_info, proto.info(), task):
             return frames, obs
     return None
+
+
+def first_success(attempt: Callable[..., Any], seeds: Sequence[int], failure: str) -> tuple[Any, int, int]:
+    """attempt(seed=s) for each of `seeds` in turn until one returns a result -> (that result, its seed, the failed
+    attempts before it); RecordingError(failure) when every attempt returned None."""
+    for failed, seed in enumerate(seeds):
+        result = attempt(seed=seed)
+        if result is not None:
+            return result, seed, failed
+    raise RecordingError(failure)
 
 
 def record_episode(env, task: str, seed: int, noise: float, start_noise_cm: float = 0.0) -> tuple[list[dict], int] | None:
@@ -274,15 +285,11 @@ def record_split(
                 if env is not None:
                     env.close()
                 env, env_scene = registry.create("env", env_name, scene=scene, render=True), scene
-            for attempt in range(max_attempts):
-                ep_seed = _episode_seed(seed, split, scene, task, rep, attempt)
-                result = record_episode(env, task, ep_seed, noise, start_noise_cm)
-                if result is not None:
-                    break
-                failed += 1
-            else:
-                raise RecordingError(f"the expert failed {task} in scene {scene} {max_attempts} times (rep {rep}); lower --noise")
-            frames, task_start = result
+            (frames, task_start), ep_seed, failures = first_success(
+                functools.partial(record_episode, env, task, noise=noise, start_noise_cm=start_noise_cm),
+                [_episode_seed(seed, split, scene, task, rep, attempt) for attempt in range(max_attempts)],
+                f"the expert failed {task} in scene {scene} {max_attempts} times (rep {rep}); lower --noise")
+            failed += failures
             for i, fr in enumerate(frames):
                 calvin_format.write_frame(split_dir, next_frame + i, fr)
             manifest["episodes"].append({
@@ -392,15 +399,12 @@ def record_chains(
     try:
         for c in todo:
             state, sequence = pairs[c]
-            for attempt in range(max_attempts):
-                ep_seed = int(np.random.SeedSequence([seed, sum(map(ord, split)), ord(scene[0]), c, attempt, 99]).generate_state(1)[0])
-                segments = record_chain(env, sequence, state, ep_seed, noise)
-                if segments is not None:
-                    break
-                failed += 1
-            else:
-                raise RecordingError(f"the expert failed chain {c} ({', '.join(sequence)}) in scene {scene} "
-                                     f"{max_attempts} times; lower --noise")
+            segments, ep_seed, failures = first_success(
+                functools.partial(record_chain, env, sequence, state, noise=noise),
+                [int(np.random.SeedSequence([seed, sum(map(ord, split)), ord(scene[0]), c, attempt, 99]).generate_state(1)[0])
+                 for attempt in range(max_attempts)],
+                f"the expert failed chain {c} ({', '.join(sequence)}) in scene {scene} {max_attempts} times; lower --noise")
+            failed += failures
             for position, (task, frames) in enumerate(zip(sequence, segments)):
                 for i, fr in enumerate(frames):
                     calvin_format.write_frame(split_dir, next_frame + i, fr)

@@ -18,6 +18,7 @@ Split files as the playtable's (`visaflow_envs.calvin.recording`): ep_start_end_
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -31,6 +32,7 @@ from visaflow_envs.calvin.recording import (
     RecordingError,
     _atomic_write,
     _Embedder,
+    first_success,
     move_tcp,
     start_offset,
 )
@@ -170,15 +172,11 @@ def record_franka(
     bar = tqdm(total=len(todo), desc=f"record franka {split}", unit="demo", disable=None if progress else True)
     try:
         for setting, rep in todo:
-            for attempt in range(max_attempts):
-                ep_seed = _episode_seed(seed, split, setting, rep, attempt)
-                result = record_episode(env, setting, ep_seed, noise, start_noise_cm)
-                if result is not None:
-                    break
-                failed += 1
-            else:
-                raise RecordingError(f"the expert failed {setting} {max_attempts} times (rep {rep}); lower --noise")
-            frames, windows = result
+            (frames, windows), ep_seed, failures = first_success(
+                functools.partial(record_episode, env, setting, noise=noise, start_noise_cm=start_noise_cm),
+                [_episode_seed(seed, split, setting, rep, attempt) for attempt in range(max_attempts)],
+                f"the expert failed {setting} {max_attempts} times (rep {rep}); lower --noise")
+            failed += failures
             for i, fr in enumerate(frames):
                 calvin_format.write_frame(split_dir, next_frame + i, fr)
             manifest["episodes"].append({
