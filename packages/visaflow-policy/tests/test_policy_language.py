@@ -16,6 +16,8 @@ def test_minilm_real_weights_embed_meaning():
     assert np.allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-5)
     assert emb[0] @ emb[1] > emb[0] @ emb[2] + 0.2  # paraphrases are closer than different tasks
     assert np.array_equal(enc.encode(["open the drawer"])[0], emb[1])  # cached, deterministic
+    fresh = registry.create("language", "minilm")  # another process or order: the same bits
+    assert np.array_equal(fresh.encode(["turn on the yellow lightbulb", "open the drawer"]), emb[[2, 1]])
     with pytest.raises(TypeError, match="list of strings"):
         enc.encode("open the drawer")
 

@@ -99,6 +99,7 @@ REALWORLD: dict[str, Any] = {
         "videos": 100, "video_size": 200, "video_frames": [24, 32],
         "demos": {"move_container": 46, "pick_eggplant": 54, "move_container->pick_eggplant": 50},
         "noise": 0.05, "start_noise": 0.0,
+        "workers": 2,  # processes that record, extract, train and evaluate at once (one setting or arm each)
         # the paper fine-tunes 30 epochs on the single-stage tasks, 50 on the long-horizon one
         "epochs": {"single": 30, "sequence": 50},
         "mae": {"epochs": 4, "batch_size": 64, "max_frames": 3000, "lr": 1.5e-3,

@@ -15,28 +15,28 @@ import numpy as np
 
 
 class _HFTextEncoder:
-    """Shared batching / caching of a frozen transformers text model."""
+    """Shared caching of a frozen transformers text model."""
 
     dim: int
 
-    def __init__(self, device: str = "cpu", batch_size: int = 64):
+    def __init__(self, device: str = "cpu"):
         self.device = device
-        self.batch_size = batch_size
         self._cache: dict[str, np.ndarray] = {}
 
     def _embed(self, texts: list[str]) -> np.ndarray:
         raise NotImplementedError
 
     def encode(self, texts: list[str]) -> np.ndarray:
-        """B strings -> float32 (B, dim); each distinct string is encoded once and cached."""
+        """B strings -> float32 (B, dim); each distinct string is encoded once, on its own, and cached.
+
+        On its own (a batch of one, no padding): an embedding then depends on its text only, not on which other
+        texts shared its padded batch, so runs that meet the instructions in another order or process agree bit
+        for bit (a padded batch moves them by ~1e-7, which a few training steps grow to ~1e-5)."""
         if isinstance(texts, str):
             raise TypeError("encode() takes a list of strings, got a single string; wrap it in a list")
         texts = [str(t) for t in texts]
-        todo = sorted({t for t in texts if t not in self._cache})
-        for i in range(0, len(todo), self.batch_size):
-            batch = todo[i:i + self.batch_size]
-            for text, emb in zip(batch, self._embed(batch)):
-                self._cache[text] = emb
+        for text in dict.fromkeys(t for t in texts if t not in self._cache):
+            self._cache[text] = self._embed([text])[0]
         if not texts:
             return np.zeros((0, self.dim), np.float32)
         return np.stack([self._cache[t] for t in texts]).astype(np.float32)
@@ -47,8 +47,8 @@ class MiniLMEncoder(_HFTextEncoder):
 
     name = "minilm"
 
-    def __init__(self, weights: str | os.PathLike | None = None, device: str = "cpu", batch_size: int = 64):
-        super().__init__(device, batch_size)
+    def __init__(self, weights: str | os.PathLike | None = None, device: str = "cpu"):
+        super().__init__(device)
         from transformers import AutoModel, AutoTokenizer
         from visaflow_core import load_pretrained, resolve_weights
 
@@ -77,9 +77,8 @@ class CLIPTextEncoder(_HFTextEncoder):
 
     name = "clip"
 
-    def __init__(self, weights: str | os.PathLike | None = "openai/clip-vit-base-patch32", device: str = "cpu",
-                 batch_size: int = 64):
-        super().__init__(device, batch_size)
+    def __init__(self, weights: str | os.PathLike | None = "openai/clip-vit-base-patch32", device: str = "cpu"):
+        super().__init__(device)
         from transformers import CLIPTextModel, CLIPTokenizer
         from visaflow_core import load_pretrained, resolve_weights
 

@@ -46,8 +46,9 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
     MoveContainer, PickEggplant and MoveContainer -> PickEggplant, 12 trials each."""
     from visaflow_cli.config import DEFAULTS, REALWORLD, REALWORLD_QUICK, deep_merge
     from visaflow_cli.experiment.checks import validate
+    from visaflow_cli.experiment.factories import map_in_processes
     from visaflow_cli.experiment.franka import collect, write_results
-    from visaflow_cli.experiment.stages import Experiment
+    from visaflow_cli.experiment.stages import Experiment, run_in_processes
     from visaflow_cli.runs import Run
 
     started = time.time()
@@ -65,6 +66,8 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
     run = Run(out, config, force=kwargs["force"])
     settings = [s for s, n in r["demos"].items() if int(n) > 0]
     roots = {s: out / "data" / f"franka-{_slug(s)}" for s in settings}
+    by_cost = sorted(settings, key=lambda s: "->" not in s)  # the two-stage setting's episodes are the longest
+    workers = int(r["workers"])
 
     def videos():
         from visaflow_envs.videos import generate_videos
@@ -76,15 +79,13 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
         return {"n": s["n"], "seconds": s["seconds"]}
 
     def robot():
-        from visaflow_envs.franka.recording import record_franka
-
-        done = {}
+        jobs = [(str(roots[s]), s, int(r["demos"][s]), seed, float(r["noise"]), float(r["start_noise"]),
+                 config["language"]["name"]) for s in by_cost]
+        done = dict(zip(by_cost, map_in_processes(_record_setting, jobs, "franka recording", "setting", workers)))
         for setting in settings:
-            s = record_franka(roots[setting], {setting: int(r["demos"][setting])}, seed=seed, noise=float(r["noise"]),
-                              start_noise_cm=float(r["start_noise"]), language=config["language"]["name"])
+            s = done[setting]
             click.echo(f"franka demos {setting}: {s['episodes']} episodes, {s['windows']} windows, {s['frames']} frames")
-            done[setting] = s
-        return done
+        return {setting: done[setting] for setting in settings}
 
     def mae():
         import numpy as np
@@ -106,20 +107,30 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
                                              "robot": run.done("realworld-robot")["key"]})
     plugins.update(validate(config, variants, source=True, robot=False, evaluate=False))
     stage1 = Experiment(run, config, {}, echo=click.echo, plugins=plugins)
-    init = {v: stage1.pretrain(v) for v in dict.fromkeys(a["variant"] for a in ARMS.values() if a["stage1"])}
-
-    table: dict[str, dict] = {}
-    videos_out: dict[str, dict[str, str]] = {}
+    staged = list(dict.fromkeys(a["variant"] for a in ARMS.values() if a["stage1"]))
+    experiments = {}
     for setting in settings:
         sub = copy.deepcopy(config)
         sub["data"]["robot"] = [str(roots[setting])]
         sub["finetune"]["epochs"] = float(r["epochs"]["sequence" if "->" in setting else "single"])
         arms = {name: {"variant": a["variant"], "policy": a["policy"], "pretrain": False,
-                       "init": str(init[a["variant"]]) if a["stage1"] else None} for name, a in ARMS.items()}
-        sub_run = Run(out / "settings" / _slug(setting), sub, force=kwargs["force"])
-        exp = Experiment(sub_run, sub, arms, echo=click.echo, plugins=plugins)
-        click.echo(f"\n== {setting}: {', '.join(arms)} ==")
-        rows, videos = collect({arm: exp.evaluate(arm) for arm in arms}, run.path("videos"))
+                       "init": str(stage1.pretrain_dir(a["variant"])) if a["stage1"] else None}
+                for name, a in ARMS.items()}
+        experiments[setting] = Experiment(Run(out / "settings" / _slug(setting), sub, force=kwargs["force"]), sub,
+                                          arms, echo=click.echo, plugins=plugins)
+    # `workers` processes at once: stage 1 and every setting's feature extraction, then every (setting, arm)'s
+    # fine-tuning and evaluation, the longest (two-stage) settings first
+    run_in_processes([stage1.job("pretrain", v) for v in staged]
+                     + [experiments[s].job("features", "robot", v) for s in by_cost for v in variants],
+                     "stage 1 and features", workers)
+    run_in_processes([experiments[s].job("evaluate", arm) for s in by_cost for arm in ARMS], "arms", workers)
+
+    table: dict[str, dict] = {}
+    videos_out: dict[str, dict[str, str]] = {}
+    for setting in settings:
+        exp = experiments[setting]
+        click.echo(f"\n== {setting}: {', '.join(exp.arms)} ==")
+        rows, videos = collect({arm: exp.evaluate(arm) for arm in exp.arms}, run.path("videos"))
         table[setting] = rows[setting]
         videos_out[setting] = videos.get(setting, {})
         click.echo(", ".join(f"{arm} {row['successes']}/{row['trials']}" for arm, row in table[setting].items()))
@@ -133,6 +144,14 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
     click.echo("")
     click.echo(text, nl=False)
     click.echo(f"\nrealworld: {wall / 60:.1f} min; run folder {out} (results.md, results.json, real_world.png, videos/)")
+
+
+def _record_setting(job: tuple) -> dict:
+    """Record one setting's scripted-expert demos (`record_franka`) in a process of its own -> its summary."""
+    from visaflow_envs.franka.recording import record_franka
+
+    root, setting, demos, seed, noise, start_noise, language = job
+    return record_franka(root, {setting: demos}, seed=seed, noise=noise, start_noise_cm=start_noise, language=language)
 
 
 COMMANDS = [realworld_cmd]

@@ -175,12 +175,16 @@ class Experiment:
         overrides = {"gripper_stream": bool(self.config["flow"].get("gripper", False)), **policy.get("overrides", {})}
         return VisaFlowConfig.preset(policy.get("config", "tiny"), **overrides)
 
+    def pretrain_dir(self, variant: str) -> Path:
+        """The folder of `variant`'s stage-1 model."""
+        return self.run.path("train", f"pretrain-{variant}")
+
     def pretrain(self, variant: str) -> Path:
         """Stage 1 (Eq. 3) on the human-video features of `variant` -> model folder."""
         from visaflow_policy.trainer import pretrain
 
         store = self.features("human", variant)
-        out = self.run.path("train", f"pretrain-{variant}")
+        out = self.pretrain_dir(variant)
         train = self._train_config("pretrain")
 
         def fn():
@@ -349,18 +353,26 @@ class Experiment:
             if variant in staged:
                 self.features("human", variant)
             self.features("robot", variant)
-        args = (str(self.run.root), self.config, self.arms)
         if staged:
-            map_in_processes(_train_stage, [(*args, "pretrain", v) for v in staged], "stage 1", "model", workers)
-        map_in_processes(_train_stage, [(*args, "finetune", a) for a in self.arms], "stage 2", "model", workers)
+            run_in_processes([self.job("pretrain", v) for v in staged], "stage 1", workers)
+        run_in_processes([self.job("finetune", a) for a in self.arms], "stage 2", workers)
+
+    def job(self, method: str, *args) -> tuple:
+        """A picklable job for `run_in_processes`: `Experiment.<method>(*args)` on this run folder, config and arms."""
+        return str(self.run.root), self.config, self.arms, method, args
 
 
-def _train_stage(args: tuple) -> None:
-    """One stage-1 (`pretrain`, a variant) or stage-2 (`finetune`, an arm) training in a process of its own."""
+def run_in_processes(jobs: list[tuple], desc: str, workers: int) -> list:
+    """`Experiment.job`s (features, pretrain, finetune, evaluate) over `workers` processes, in the jobs' order -> their
+    results. Jobs must not share an output: each stage writes its own folder and marker file."""
+    return map_in_processes(_run_job, jobs, desc, "job", workers)
+
+
+def _run_job(job: tuple):
+    """One `Experiment.job` in a process of its own (a fresh Experiment on the same run folder)."""
     import click
 
     from visaflow_cli.runs import Run
 
-    root, config, arms, stage, name = args
-    experiment = Experiment(Run(root, config), config, arms, echo=click.echo)
-    experiment.pretrain(name) if stage == "pretrain" else experiment.finetune(name)
+    root, config, arms, method, args = job
+    return getattr(Experiment(Run(root, config), config, arms, echo=click.echo), method)(*args)
