@@ -97,3 +97,25 @@ def test_diffusion_policy_trains_round_trips_and_samples_with_ddim(tmp_path, rob
     assert len(agent._queue) == 3  # a chunk of action_horizon 4 sampled twice, 5 steps executed
     agent.reset()
     assert not agent._queue and agent._instruction is None
+
+
+def test_diffusion_policy_killed_and_resumed_ends_with_the_weights_of_an_uninterrupted_run(tmp_path, robot_store,
+                                                                                          tiny_language):
+    from safetensors.torch import load_file
+    from visaflow_policy.baselines.diffusion import DiffusionConfig, train_diffusion
+
+    config = DiffusionConfig(pred_horizon=8, action_horizon=4, cond_dim=32, down_dims=[16, 32], step_embed_dim=16)
+    kw = {"max_steps": 8, "batch_size": 4, "log_every": 2, "checkpoint_every": 100}
+    full = train_diffusion([robot_store], tmp_path / "full", config=config, language=tiny_language,
+                           train=TrainConfig.for_stage("finetune", **kw))
+    stopped = train_diffusion([robot_store], tmp_path / "resumed", config=config, language=tiny_language,
+                              train=TrainConfig.for_stage("finetune", stop_after=3, **kw))
+    assert stopped["stopped_at"] == 3 and not (tmp_path / "resumed" / "model.safetensors").exists()
+    resumed = train_diffusion([robot_store], tmp_path / "resumed", config=config, language=tiny_language,
+                              train=TrainConfig.for_stage("finetune", **kw))
+    assert resumed["resumed_from"].endswith("0000003") and resumed["steps"] == 8
+    assert resumed["loss_start"] == full["loss_start"]
+    a, b = (load_file(str(tmp_path / run / "model.safetensors")) for run in ("full", "resumed"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    steps = [line.split(",")[0] for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [line.split(",")[0] for line in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]

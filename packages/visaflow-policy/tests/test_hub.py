@@ -62,3 +62,24 @@ def test_missing_folders_and_unreachable_hub_ids_say_what_is_missing(tmp_path, m
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(FileNotFoundError, match="could not fetch the policy 'visaflow/absent'.*local folder"):
         VisaFlowModel.from_pretrained("visaflow/absent", cache_dir=str(tmp_path / "hub"), local_files_only=True)
+
+
+def test_the_diffusion_baseline_saves_and_loads_through_the_same_hub_mixin(tmp_path, monkeypatch):
+    from visaflow_policy.baselines.diffusion import DiffusionConfig, DiffusionPolicy
+
+    torch.manual_seed(0)
+    model = DiffusionPolicy(DiffusionConfig(z_tokens=5, z_dim=8, lang_dim=8, pred_horizon=8, cond_dim=16,
+                                            down_dims=[8, 16], step_embed_dim=8))
+    folder = model.save_pretrained(tmp_path / "dp")
+    assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.json", "model.safetensors"]
+    assert "diffusion-policy" in (folder / "README.md").read_text()
+    repo = tmp_path / "hub" / "models--visaflow--tiny-dp"
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text("0" * 40)
+    shutil.copytree(folder, repo / "snapshots" / ("0" * 40))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    loaded = DiffusionPolicy.from_pretrained("visaflow/tiny-dp", cache_dir=str(tmp_path / "hub"), local_files_only=True)
+    assert loaded.config == model.config
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
+    with pytest.raises(ValueError, match="not a 'diffusion-policy' one"):
+        DiffusionPolicy.from_pretrained(VisaFlowModel(VisaFlowConfig.preset("tiny", **CFG)).save_pretrained(tmp_path / "vf"))

@@ -35,9 +35,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from visaflow_policy.configuration import VisaFlowConfig
 from visaflow_policy.distributed import Dist, barrier, gather
-from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowModel
+from visaflow_policy.hub import WEIGHTS_NAME, HubModel
 
 STATE_NAME = "trainer_state.pt"
 
@@ -68,7 +67,7 @@ def checkpoint_dir(out_dir: Path, step: int) -> Path:
     return out_dir / "checkpoints" / f"{step:07d}"
 
 
-def save_checkpoint(out_dir: Path, step: int, model: VisaFlowModel, optimizer, scheduler, position: dict,
+def save_checkpoint(out_dir: Path, step: int, model: HubModel, optimizer, scheduler, position: dict,
                     train: dict[str, Any], d: Dist, keep: int) -> Path:
     """Write checkpoints/STEP, point `last` at it and keep the newest `keep` (all when keep <= 0).
 
@@ -102,13 +101,15 @@ def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
-def load_checkpoint(path: Path, model: VisaFlowModel, optimizer, scheduler, d: Dist) -> int:
+def load_checkpoint(path: Path, model: HubModel, optimizer, scheduler, d: Dist) -> int:
     """Restore weights, optimizer, scheduler and this rank's RNG from checkpoint folder `path`; returns its step.
+
+    model: a `VisaFlowModel` or any `HubModel` (the `diffusion` baseline's loop checkpoints the same way).
 
     Raises CheckpointMismatchError when it was trained with another model config than `model.config`, and
     ValueError when another number of processes wrote it (exact resume replays each rank's RNG stream).
     """
-    saved = VisaFlowConfig.load(path)
+    saved = type(model.config).load(path)
     cfg = model.config
     if saved != cfg:
         diff = [f"{k}: {v!r} -> {cfg.to_dict()[k]!r}" for k, v in saved.to_dict().items() if cfg.to_dict().get(k) != v]
@@ -123,3 +124,8 @@ def load_checkpoint(path: Path, model: VisaFlowModel, optimizer, scheduler, d: D
     scheduler.load_state_dict(state["scheduler"])
     set_rng_state(state["rng"][d.rank])
     return int(state["position"]["step"])
+
+
+def checkpoint_position(path: Path) -> dict[str, Any]:
+    """The `position` a checkpoint folder was saved with ({"step", "epoch", "batch_in_epoch"} and what the loop added)."""
+    return torch.load(path / STATE_NAME, map_location="cpu", weights_only=False)["position"]

@@ -18,22 +18,18 @@ the non-query tokens of its own and earlier steps (and itself). Heads:
 
 from __future__ import annotations
 
-import json
 import math
-import os
-from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
-from huggingface_hub import ModelHubMixin
 from torch import nn
 
-from visaflow_policy.configuration import CONFIG_NAME, VisaFlowConfig
+from visaflow_policy.configuration import VisaFlowConfig
 from visaflow_policy.geometry import FLOW_FEATURES
+from visaflow_policy.hub import HubModel
 from visaflow_policy.perceiver import PerceiverResampler
 
-WEIGHTS_NAME = "model.safetensors"
 MODEL_CARD = """---
 {{ card_data }}
 ---
@@ -151,9 +147,11 @@ class ActionCVAE(nn.Module):
         return out[..., :-1], out[..., -1]
 
 
-class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["robotics", "visaflow", "gr-1"],
-                     model_card_template=MODEL_CARD):
+class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotics", "visaflow", "gr-1"],
+                    model_card_template=MODEL_CARD):
     """g_psi(lang_emb, z_{t-h+1:t}, s_{t-h+1:t}) -> [ACT] chunk, [OBS] z^_{t+1:t+n}, [PROG] p^_t at every step."""
+
+    config_class = VisaFlowConfig
 
     def __init__(self, config: VisaFlowConfig):
         super().__init__()
@@ -373,69 +371,7 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
             return shared
         return [self.flow_proj(flow.flatten(2).to(dtype))[:, :, None]], torch.ones(b, dtype=torch.bool, device=flow.device)
 
-    # ----- persistence (huggingface_hub's ModelHubMixin: save_pretrained, from_pretrained, push_to_hub) -------
-    def _save_pretrained(self, save_directory: Path) -> None:
-        """Write config.json + model.safetensors into `save_directory` (the mixin adds README.md, the card)."""
-        from safetensors.torch import save_file
-
-        self.config.save(save_directory)
-        state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-        save_file(state, str(save_directory / WEIGHTS_NAME), metadata={"format": "pt"})
-
-    def save_pretrained(self, save_directory: str | os.PathLike, **kwargs: Any) -> Path:  # type: ignore[override]
-        """ModelHubMixin.save_pretrained (card, optional `push_to_hub=True, repo_id=...`); returns the folder.
-
-        `model_card_kwargs={"train_config": {...}, "results": {...}}` puts a run's settings and numbers in the card.
-        """
-        super().save_pretrained(save_directory, **kwargs)
-        return Path(save_directory)
-
-    def generate_model_card(self, *args: Any, **kwargs: Any) -> Any:
-        """The mixin's card with this model's config, and a run's `train_config` / `results` when given."""
-        sections = {"model_config": self.config.to_dict(), **{k: kwargs.pop(k) for k in ("train_config", "results")
-                                                              if kwargs.get(k) is not None}}
-        details = "\n\n".join(f"### {name}\n\n```json\n{json.dumps(value, indent=2, sort_keys=True, default=str)}\n```"
-                               for name, value in sections.items())
-        return super().generate_model_card(*args, details=details, parameters=f"{self.num_parameters():,}", **kwargs)
-
-    @classmethod
-    def from_pretrained(cls, pretrained_model_name_or_path: str | os.PathLike, *,  # type: ignore[override]
-                        map_location: str | torch.device = "cpu", **hub_kwargs: Any) -> VisaFlowModel:
-        """Load a local folder written by `save_pretrained`, or a hub id (`org/name`, via huggingface_hub)."""
-        source = str(pretrained_model_name_or_path)
-        if Path(source).is_dir():
-            return cls._load_folder(Path(source), map_location)
-        if Path(source).exists() or source.startswith((".", "/", "~")) or source.count("/") != 1:
-            raise FileNotFoundError(f"{source} is neither a folder written by save_pretrained nor a hub id (org/name)")
-        try:
-            return super().from_pretrained(source, map_location=map_location, **hub_kwargs)
-        except (OSError, ValueError) as e:  # huggingface_hub's offline, HTTP, not-found and repo-id errors
-            raise FileNotFoundError(f"could not fetch the policy {source!r} from the Hugging Face Hub ({e}); "
-                                    "pass a local folder written by save_pretrained instead") from e
-
-    @classmethod
-    def _from_pretrained(cls, *, model_id: str, revision: str | None = None, cache_dir: str | None = None,
-                         force_download: bool = False, local_files_only: bool = False, token: str | bool | None = None,
-                         map_location: str | torch.device = "cpu", **_: Any) -> VisaFlowModel:
-        """The mixin's hook for hub ids: fetch config.json + model.safetensors into the hub cache, then load."""
-        from huggingface_hub import snapshot_download
-
-        folder = snapshot_download(model_id, revision=revision, cache_dir=cache_dir, force_download=force_download,
-                                   local_files_only=local_files_only, token=token,
-                                   allow_patterns=[CONFIG_NAME, WEIGHTS_NAME])
-        return cls._load_folder(Path(folder), map_location)
-
-    @classmethod
-    def _load_folder(cls, directory: Path, map_location: str | torch.device) -> VisaFlowModel:
-        from safetensors.torch import load_file
-
-        weights = directory / WEIGHTS_NAME
-        if not weights.is_file():
-            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {directory}: not a VisaFlowModel checkpoint folder")
-        model = cls(VisaFlowConfig.load(directory))
-        model.load_state_dict(load_file(str(weights), device=str(map_location)))
-        return model.to(map_location)
-
+    # ----- persistence: save_pretrained / from_pretrained / push_to_hub come from HubModel (hub.py) ----------
     def load_matching(self, state: dict[str, torch.Tensor]) -> dict[str, list[str]]:
         """Copy every tensor of `state` whose name and shape match; report loaded / new / mismatched / unused."""
         own = self.state_dict()
@@ -448,9 +384,6 @@ class VisaFlowModel(nn.Module, ModelHubMixin, library_name="visaflow", tags=["ro
             "mismatched": sorted(mismatched),
             "unused": sorted(k for k in state if k not in own),
         }
-
-    def num_parameters(self) -> int:
-        return sum(p.numel() for p in self.parameters())
 
 
 

@@ -41,10 +41,11 @@ from visaflow_policy.datasets import (
     z_shape,
 )
 from visaflow_policy.distributed import Dist, all_mean, barrier, setup_distributed
+from visaflow_policy.hub import WEIGHTS_NAME
 from visaflow_policy.language import create_language_encoder
 from visaflow_policy.loggers import make_logger
 from visaflow_policy.losses import LossWeights, finetune_loss, pretrain_loss
-from visaflow_policy.modeling import WEIGHTS_NAME, VisaFlowModel
+from visaflow_policy.modeling import VisaFlowModel
 
 
 class NonFiniteLossError(FloatingPointError):

@@ -33,10 +33,28 @@ import torch.nn.functional as F
 from torch import nn
 
 from visaflow_policy.agent import FeaturizedAgent
+from visaflow_policy.configuration import CONFIG_NAME
 from visaflow_policy.geometry import STATE_DIM, ee_to_world_action, state_features
+from visaflow_policy.hub import HubModel
 
-CONFIG_NAME = "diffusion_config.json"
-WEIGHTS_NAME = "model.safetensors"
+MODEL_TYPE = "diffusion-policy"
+MODEL_CARD = """---
+{{ card_data }}
+---
+
+# Diffusion Policy (visaflow baseline)
+
+A visuomotor Diffusion Policy (Chi et al. 2023: 1-D conditional U-Net over action chunks, DDPM training, DDIM
+sampling; {{ parameters }} parameters) over frozen-encoder features, trained with
+[visaflow](https://visaflow-web.github.io/ViSAFLOW) as the `diffusion` policy plugin. Load it with
+
+```python
+from visaflow_policy.baselines.diffusion import DiffusionPolicy
+model = DiffusionPolicy.from_pretrained("{{ repo_id | default('path/to/this/folder', true) }}")
+```
+
+{{ details }}
+"""
 
 
 @dataclass
@@ -69,10 +87,13 @@ class DiffusionConfig:
         if self.pred_horizon % (2 ** (len(self.down_dims) - 1)):
             raise ValueError(f"pred_horizon ({self.pred_horizon}) must be divisible by 2**(len(down_dims) - 1)")
 
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
     def save(self, directory: str | os.PathLike) -> Path:
         path = Path(directory) / CONFIG_NAME
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"model_type": "diffusion-policy", **dataclasses.asdict(self)}, indent=2))
+        path.write_text(json.dumps({"model_type": MODEL_TYPE, **self.to_dict()}, indent=2))
         return path
 
     @classmethod
@@ -81,7 +102,10 @@ class DiffusionConfig:
         if not path.is_file():
             raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a diffusion policy folder")
         data = json.loads(path.read_text())
-        data.pop("model_type", None)
+        kind = data.pop("model_type", None)
+        if kind != MODEL_TYPE:
+            raise ValueError(f"{path} describes a {kind!r} model, not a {MODEL_TYPE!r} one: pass a folder written by "
+                             "train_diffusion / DiffusionPolicy.save_pretrained")
         return cls(**data)
 
     def scheduler_config(self) -> dict[str, Any]:
@@ -160,8 +184,14 @@ class ConditionalUnet1D(nn.Module):
         return self.final(x).transpose(1, 2)
 
 
-class DiffusionPolicy(nn.Module):
-    """Observation encoder (frozen-feature summary + state + language -> condition) and the denoising U-Net."""
+class DiffusionPolicy(nn.Module, HubModel, library_name="visaflow", tags=["robotics", "visaflow", "diffusion-policy"],
+                      model_card_template=MODEL_CARD):
+    """Observation encoder (frozen-feature summary + state + language -> condition) and the denoising U-Net.
+
+    save_pretrained / from_pretrained (a folder or a hub id) / push_to_hub come from `HubModel` (visaflow_policy.hub).
+    """
+
+    config_class = DiffusionConfig
 
     def __init__(self, config: DiffusionConfig):
         super().__init__()
@@ -209,22 +239,6 @@ class DiffusionPolicy(nn.Module):
             x = scheduler.step(self.unet(x, steps, cond), t, x).prev_sample
         return from_diffusion_actions(x)
 
-    def save_pretrained(self, directory: str | os.PathLike) -> Path:
-        from safetensors.torch import save_file
-
-        directory = Path(directory)
-        self.config.save(directory)
-        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(directory / WEIGHTS_NAME))
-        return directory
-
-    @classmethod
-    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> DiffusionPolicy:
-        from safetensors.torch import load_file
-
-        model = cls(DiffusionConfig.load(directory))
-        model.load_state_dict(load_file(str(Path(directory) / WEIGHTS_NAME), device=str(map_location)))
-        return model.to(map_location)
-
 
 def to_diffusion_actions(actions: torch.Tensor) -> torch.Tensor:
     """EE-frame actions (..., 7) with gripper {0, 1} -> the diffused space (gripper +-1)."""
@@ -254,11 +268,19 @@ def train_diffusion(store_dirs, out_dir: str | os.PathLike, config: DiffusionCon
     """Train a Diffusion Policy on the feature stores' robot clips -> run info; writes the model folder `out_dir`.
 
     train: a `visaflow_policy.trainer.TrainConfig` (epochs / max_steps, batch_size, lr, weight_decay, warm-up,
-    grad_clip, seed, log_every); language: an encoder (default: config.language). metrics.jsonl and run.json beside
-    the weights. No resume: a run is short and restarts from scratch.
+    grad_clip, seed, log_every, checkpoint_every, keep_checkpoints, resume, stop_after); language: an encoder (default:
+    config.language). metrics.jsonl and run.json beside the weights, and checkpoints/ as the trainer writes them
+    (`visaflow_policy.checkpoint`): a killed run resumes from its last checkpoint and ends with the same weights.
     """
+    from visaflow_policy.checkpoint import (
+        checkpoint_position,
+        latest_checkpoint,
+        load_checkpoint,
+        save_checkpoint,
+    )
     from visaflow_policy.configuration import VisaFlowConfig
     from visaflow_policy.datasets import WindowDataset, collect_clips, open_stores, z_shape
+    from visaflow_policy.distributed import Dist
     from visaflow_policy.language import create_language_encoder
     from visaflow_policy.trainer import (
         TrainConfig,
@@ -290,16 +312,27 @@ def train_diffusion(store_dirs, out_dir: str | os.PathLike, config: DiffusionCon
     lr = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(warmup, total, train.min_lr_ratio))
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = out_dir / "metrics.jsonl"
-    metrics.write_text("")
+    step, resumed_from, saved = 0, None, {"loss_start": None, "loss_end": None}
+    last = latest_checkpoint(out_dir) if train.resume else None
+    if last is not None:
+        step, resumed_from = load_checkpoint(last, model, optimizer, lr, Dist()), str(last)
+        saved = checkpoint_position(last)
+        kept = [line for line in metrics.read_text().splitlines() if json.loads(line)["step"] <= step] \
+            if metrics.is_file() else []
+        metrics.write_text("".join(line + "\n" for line in kept))
+    else:
+        metrics.write_text("")
     model.train()
-    step, losses = 0, []
-    while step < total:
-        batches = _epoch_batches(len(dataset), train.batch_size, 1, 0, train.seed, step // steps_per_epoch)
+    losses, stopped_at = [], None
+    while step < total and stopped_at is None:
+        epoch, offset = divmod(step, steps_per_epoch)
+        batches = _epoch_batches(len(dataset), train.batch_size, 1, 0, train.seed, epoch)[offset:]
         for indices in batches[: total - step]:
             batch = torch.utils.data.default_collate([dataset[i] for i in indices])
             loss = model.loss(batch, scheduler)
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"diffusion policy: non-finite loss at step {step + 1}")
+                raise FloatingPointError(f"diffusion policy: non-finite loss at step {step + 1}; last good checkpoint: "
+                                         f"{latest_checkpoint(out_dir) or 'none'}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if train.grad_clip > 0:
@@ -312,10 +345,24 @@ def train_diffusion(store_dirs, out_dir: str | os.PathLike, config: DiffusionCon
                 with open(metrics, "a") as f:
                     f.write(json.dumps({"step": step, "loss": float(np.mean(losses[-train.log_every:])),
                                         "lr": lr.get_last_lr()[0], "time_s": round(time.time() - started, 3)}) + "\n")
-    model.save_pretrained(out_dir)
+            stop = train.stop_after is not None and train.stop_after <= step < total
+            if step % train.checkpoint_every == 0 or step == total or stop:
+                position = {"step": step, "epoch": epoch, "batch_in_epoch": step - epoch * steps_per_epoch,
+                            "loss_start": saved["loss_start"] if resumed_from else losses[0],
+                            "loss_end": float(np.mean(losses[-10:]))}
+                save_checkpoint(out_dir, step, model, optimizer, lr, position, train.to_dict(), Dist(),
+                                train.keep_checkpoints)
+            if stop:
+                stopped_at = step
+                break
     info = {"policy": "diffusion", "steps": step, "epochs": step / steps_per_epoch, "windows": len(dataset),
-            "clips": len(dataset.clips), "loss_start": losses[0], "loss_end": float(np.mean(losses[-10:])),
-            "parameters": sum(p.numel() for p in model.parameters()), "wall_s": round(time.time() - started, 3)}
+            "clips": len(dataset.clips), "loss_start": saved["loss_start"] if resumed_from else losses[0],
+            "loss_end": float(np.mean(losses[-10:])) if losses else saved["loss_end"],
+            "parameters": model.num_parameters(), "resumed_from": resumed_from, "stopped_at": stopped_at,
+            "wall_s": round(time.time() - started, 3)}
+    if stopped_at is not None:
+        return info
+    model.save_pretrained(out_dir, model_card_kwargs={"train_config": {"stage": "finetune", **train.to_dict()}})
     (out_dir / "run.json").write_text(json.dumps(info, indent=2))
     return info
 
