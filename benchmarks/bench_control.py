@@ -1,15 +1,16 @@
 """control: closed-loop step latency of the default CPU config vs the 33.3 ms budget of 30 Hz control, on 2 cores.
 
 One step = `env.step(action)` (8 physics substeps at 240 Hz + IK + rendering what the agent consumes:
-rgb_static 200x200 with its segmentation, pybullet TinyRenderer; the default agent does not read
+rgb_static with its segmentation at 128 px, the embedded encoder's input size, as `visaflow demo` records and
+evaluates (`eval.env_options` static_size=128), pybullet TinyRenderer; the default agent does not read
 rgb_gripper, so the env runs with `gripper_camera=False`) + `agent.step(obs, instruction)` (the
 `visaflow` agent: StreamingFlow with sim grounding, 256 lk points, Eq. 1 + 2, the SMALL_CONFIG MAE, then
 the `tiny` policy transformer). The policy is untrained (latency does not depend on its weights) and its
 actions drive the env. Reported: the median step over 60 steps after 5 warm-up steps, and the breakdown
 (render timed by extra render calls at the same state, featurizer by a timing wrapper around it), with
 1 torch/OpenCV thread (the setting to use on 2 shared cores: see benchmarks/README.md), the median
-of 20 steps with 2 threads, the same loop with both cameras (what it measured before), and with a
-128-px static camera (`static_size=128`, the embedded encoder's input size) for comparison.
+of 20 steps with 2 threads, and for comparison the same loop with CALVIN's 200-px static camera (what it
+measured before, which the encoder resizes to 128 px) and with both cameras at 200 px.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 from _common import INSTRUCTION, SCRATCH, language, load_text, small_mae, threads
 
 BUDGET_MS = 1000.0 / 30.0
+STATIC_SIZE = 128  # what the embedded encoder reads (its image_size); CALVIN renders 200
 
 
 class TimedFeaturizer:
@@ -58,7 +60,7 @@ def _loop(warmup: int, steps: int, **env_options) -> dict:
     """Median milliseconds of each part of a closed-loop step over `steps` steps after `warmup` steps."""
     from visaflow_envs.playtable import PlaytableEnv, SimulationError
 
-    env = PlaytableEnv(scene="D", seed=0, **{"gripper_camera": False, **env_options})
+    env = PlaytableEnv(scene="D", seed=0, **{"gripper_camera": False, "static_size": STATIC_SIZE, **env_options})
     try:
         agent, featurizer = _agent(env, language())
         obs, _ = env.reset(seed=0)
@@ -101,19 +103,20 @@ def run(quick: bool = False) -> dict:
     with threads(2):
         two = _loop(warmup, steps // 3)
     with threads(1):
-        both = _loop(warmup, steps // 3, gripper_camera=True)
-        small = _loop(warmup, steps // 3, static_size=128)
+        calvin = _loop(warmup, steps // 3, static_size=200)
+        both = _loop(warmup, steps // 3, static_size=200, gripper_camera=True)
     return {
         "what": f"closed-loop step latency, median of {steps} steps",
         "baseline": "30 Hz budget", "baseline_value": BUDGET_MS,
         "candidate": "step", "candidate_value": b["step_ms"],
         "unit": "ms", "ratio": b["step_ms"] / BUDGET_MS, "target": "<= 1 (33.3 ms)", "met": b["step_ms"] <= BUDGET_MS,
-        "details": {"threads_1": b, "threads_2": two, "both_cameras": both, "static_128": small},
-        "notes": (f"1 torch thread: render rgb_static + seg {b['render_ms']:.1f} ms + physics/IK "
+        "details": {"threads_1": b, "threads_2": two, "static_200": calvin, "static_200_both_cameras": both},
+        "notes": (f"1 torch thread, rgb_static {STATIC_SIZE} px: render rgb_static + seg {b['render_ms']:.1f} ms + physics/IK "
                   f"{b['physics_ik_ms']:.1f} ms + streaming flow {b['streaming_flow_ms']:.1f} ms + policy and agent "
                   f"{b['policy_forward_ms']:.1f} ms; p90 {b['p90_step_ms']:.1f} ms; with 2 torch threads the median step "
                   f"is {two['step_ms']:.0f} ms (flow {two['streaming_flow_ms']:.0f}, policy {two['policy_forward_ms']:.0f}); "
-                  f"with both cameras {both['step_ms']:.0f} ms (render {both['render_ms']:.0f}); with a 128-px static "
-                  f"camera {small['step_ms']:.0f} ms (render {small['render_ms']:.0f}, flow {small['streaming_flow_ms']:.0f}); "
+                  f"with CALVIN's 200-px static camera {calvin['step_ms']:.0f} ms (render {calvin['render_ms']:.0f}, flow "
+                  f"{calvin['streaming_flow_ms']:.0f}), and with both cameras at 200 px {both['step_ms']:.0f} ms (render "
+                  f"{both['render_ms']:.0f}); "
                   f"{load_text()}"),
     }

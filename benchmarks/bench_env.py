@@ -1,11 +1,12 @@
 """env: playtable steps/s with both cameras vs 30 Hz real time, on one core (target >= 2x).
 
-`PlaytableEnv(scene="D")` driven by the scripted expert through `TASKS` in turn (open the drawer, turn on
-the LED, ...): each step is IK + 8 physics substeps at 240 Hz + rgb_static 200x200 with segmentation +
-rgb_gripper 84x84 (pybullet TinyRenderer, CPU). The process is pinned to one core with torch/OpenCV at
-1 thread. The same loop without rendering (`render=False`) is timed too for the breakdown, and so are
-the render-only-what-is-consumed options side by side: no segmentation (`segmentation=False`), no
-gripper camera (`gripper_camera=False`) and a 128-px static camera (`static_size=128`, both cameras).
+`PlaytableEnv(scene="D", static_size=128)` driven by the scripted expert through `TASKS` in turn (open the
+drawer, turn on the LED, ...): each step is IK + 8 physics substeps at 240 Hz + rgb_static 128x128 (the
+embedded encoder's input size, which `visaflow demo` records at) with segmentation + rgb_gripper 84x84
+(pybullet TinyRenderer, CPU). The process is pinned to one core with torch/OpenCV at 1 thread. The same
+loop without rendering (`render=False`) is timed too for the breakdown, and so are, side by side, CALVIN's
+200-px static camera (what it measured before) and the other render-only-what-is-consumed options: no
+segmentation (`segmentation=False`) and no gripper camera (`gripper_camera=False`).
 """
 
 from __future__ import annotations
@@ -19,10 +20,10 @@ TASKS = ["open_drawer", "turn_on_led", "move_slider_left", "turn_on_lightbulb",
          "close_drawer", "turn_off_led", "move_slider_right", "turn_off_lightbulb"]
 
 
-#: the render-only-what-is-consumed options, each timed side by side with the defaults
-VARIANTS = {"no_segmentation": {"segmentation": False}, "no_gripper_camera": {"gripper_camera": False},
-            "static_128_both_cameras": {"static_size": 128},
-            "static_128_no_segmentation": {"static_size": 128, "segmentation": False}}
+STATIC_SIZE = 128  # what the embedded encoder reads (its image_size); CALVIN renders 200
+#: CALVIN's resolution and the render-only-what-is-consumed options, each timed side by side with the candidate
+VARIANTS = {"static_200_both_cameras": {"static_size": 200}, "static_200_no_segmentation": {"static_size": 200, "segmentation": False},
+            "no_segmentation": {"segmentation": False}, "no_gripper_camera": {"gripper_camera": False}}
 
 
 def _steps_per_s(configs: dict[str, dict], steps: int) -> dict[str, float]:
@@ -32,7 +33,8 @@ def _steps_per_s(configs: dict[str, dict], steps: int) -> dict[str, float]:
     from visaflow_envs.playtable import PlaytableEnv
     from visaflow_envs.playtable.expert import ExpertPolicy
 
-    envs = {name: PlaytableEnv(scene="D", seed=0, **options) for name, options in configs.items()}
+    envs = {name: PlaytableEnv(scene="D", seed=0, **{"static_size": STATIC_SIZE, **options})
+            for name, options in configs.items()}
     try:
         state = {}
         for name, env in envs.items():
@@ -58,7 +60,7 @@ def _camera_ms(calls: int) -> tuple[float, float]:
     import numpy as np
     from visaflow_envs.playtable import PlaytableEnv
 
-    env = PlaytableEnv(scene="D", seed=0)
+    env = PlaytableEnv(scene="D", seed=0, static_size=STATIC_SIZE)
     try:
         env.reset(seed=0)
         times: dict[str, list[float]] = {"static": [], "gripper": []}
@@ -82,14 +84,15 @@ def run(quick: bool = False) -> dict:
         static_ms, gripper_ms = _camera_ms(3 if quick else 30)
     render_ms = 1e3 / rendered - 1e3 / physics
     return {
-        "what": f"playtable steps/s, both cameras, {steps} expert steps",
+        "what": f"playtable steps/s, both cameras (rgb_static {STATIC_SIZE} px), {steps} expert steps",
         "baseline": "real time", "baseline_value": 30.0,
         "candidate": "playtable", "candidate_value": rendered,
         "unit": "steps/s", "ratio": rendered / 30.0, "target": ">= 2x", "met": rendered / 30.0 >= 2,
         "details": {"steps_per_s_rendered": rendered, "steps_per_s_no_render": physics, "render_ms_per_step": render_ms,
                     "render_static_ms": static_ms, "render_gripper_ms": gripper_ms, "variants_steps_per_s": variants},
         "notes": (f"{1e3 / rendered:.1f} ms/step = physics+IK {1e3 / physics:.1f} ms ({physics:.0f} steps/s without "
-                  f"cameras) + rendering both cameras {render_ms:.1f} ms (rgb_static + segmentation {static_ms:.1f} ms, "
+                  f"cameras) + rendering both cameras {render_ms:.1f} ms (rgb_static {STATIC_SIZE} px + segmentation "
+                  f"{static_ms:.1f} ms, "
                   f"rgb_gripper {gripper_ms:.1f} ms, timed alone); options: "
                   + ", ".join(f"{k} {v:.1f} steps/s ({v / 30:.2f}x)" for k, v in variants.items())
                   + f"; pinned to core {sorted(cores or [])}, 1 thread; "
