@@ -28,6 +28,15 @@ def _same_actions(a: VisaFlowModel, b: VisaFlowModel) -> bool:
     return all(torch.equal(out_a[k], out_b[k]) for k in ("arm", "gripper_logit", "obs", "progress"))
 
 
+def _into_hub_cache(folder, cache, repo_id: str) -> None:
+    """Copy a saved model folder into the layout huggingface_hub's cache uses: models--ORG--NAME/{refs/main,
+    snapshots/REV/...}."""
+    repo = cache / ("models--" + repo_id.replace("/", "--"))
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text("0" * 40)
+    shutil.copytree(folder, repo / "snapshots" / ("0" * 40))
+
+
 @pytest.fixture
 def model() -> VisaFlowModel:
     torch.manual_seed(0)
@@ -45,12 +54,7 @@ def test_save_pretrained_writes_a_model_card_with_the_config_and_the_runs_result
 
 
 def test_a_hub_id_loads_offline_from_the_hub_cache(model, tmp_path, monkeypatch):
-    """The layout huggingface_hub's cache uses: models--ORG--NAME/{refs/main, snapshots/REV/...}."""
-    saved = model.save_pretrained(tmp_path / "m")
-    repo = tmp_path / "hub" / "models--visaflow--tiny"
-    (repo / "refs").mkdir(parents=True)
-    (repo / "refs" / "main").write_text("0" * 40)
-    shutil.copytree(saved, repo / "snapshots" / ("0" * 40))
+    _into_hub_cache(model.save_pretrained(tmp_path / "m"), tmp_path / "hub", "visaflow/tiny")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     loaded = VisaFlowModel.from_pretrained("visaflow/tiny", cache_dir=str(tmp_path / "hub"), local_files_only=True)
     assert _same_actions(model, loaded)
@@ -73,10 +77,7 @@ def test_the_diffusion_baseline_saves_and_loads_through_the_same_hub_mixin(tmp_p
     folder = model.save_pretrained(tmp_path / "dp")
     assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.json", "model.safetensors"]
     assert "diffusion-policy" in (folder / "README.md").read_text()
-    repo = tmp_path / "hub" / "models--visaflow--tiny-dp"
-    (repo / "refs").mkdir(parents=True)
-    (repo / "refs" / "main").write_text("0" * 40)
-    shutil.copytree(folder, repo / "snapshots" / ("0" * 40))
+    _into_hub_cache(folder, tmp_path / "hub", "visaflow/tiny-dp")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     loaded = DiffusionPolicy.from_pretrained("visaflow/tiny-dp", cache_dir=str(tmp_path / "hub"), local_files_only=True)
     assert loaded.config == model.config
