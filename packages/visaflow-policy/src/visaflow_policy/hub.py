@@ -89,7 +89,7 @@ class HubModel(ModelHubMixin):
 
         weights = directory / WEIGHTS_NAME
         if not weights.is_file():
-            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {directory}: not a {cls.__name__} folder")
+            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {directory}: not a {cls.__name__} checkpoint folder")
         model = cls(cls.config_class.load(directory))
         model.load_state_dict(load_file(str(weights), device=str(map_location)))
         return model.to(map_location)
