@@ -126,11 +126,12 @@ def plot(table: dict[str, dict[str, dict[str, Any]]], path: str | Path) -> Path:
             for xi, v, t in zip(x, values, texts):
                 ax.text(xi, v + 0.02, t, ha="center", fontsize=7)
         ax.set_xticks(range(len(bars)), [b[0] for b in bars])
-        ax.set_ylim(0, 1.12)
+        ax.set_ylim(0, 1.3)  # the band above 1.1 holds the legend, clear of the bars' labels
+        ax.set_yticks(np.linspace(0, 1, 6))
     left.set_title("single-stage tasks")
     right.set_title("long-horizon task")
     left.set_ylabel("success rate (12 initial positions)")
-    left.legend(fontsize=7, loc="upper left")
+    left.legend(fontsize=7, loc="upper center", ncol=len(arms), frameon=False)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)
