@@ -72,7 +72,7 @@ def run(quick: bool = False) -> dict:
     import torch
     from visaflow_core.datasets.calvin import CalvinDataset
     from visaflow_policy import VisaFlowConfig
-    from visaflow_policy.datasets import WindowDataset, collect_clips, open_stores
+    from visaflow_policy.datasets import CACHE_BYTES, WindowDataset, collect_clips, open_stores
 
     clips, length, n_windows = (2, 8, 8) if quick else (16, 64, 512)
     lang = language()
@@ -87,9 +87,9 @@ def run(quick: bool = False) -> dict:
     order = np.random.default_rng(0).permutation(clips * length)[:n_windows]
     torch.set_num_threads(1)
 
-    def packed(cache_clips: int) -> float:
+    def packed(cache_bytes: int = CACHE_BYTES) -> float:
         start = time.perf_counter()
-        ds = WindowDataset(collect_clips(open_stores(store_dir), "finetune"), cfg, lang, "finetune", cache_clips=cache_clips)
+        ds = WindowDataset(collect_clips(open_stores(store_dir), "finetune"), cfg, lang, "finetune", cache_bytes=cache_bytes)
         for i in order:
             ds[int(i)]
         return time.perf_counter() - start
@@ -103,11 +103,11 @@ def run(quick: bool = False) -> dict:
             _npz_window(reader, a, b, int(i) % length, cfg)
         return time.perf_counter() - start
 
-    packed(64)  # warm the page cache of both layouts alike (both were just written)
+    packed()  # warm the page cache of both layouts alike (both were just written)
     npz()
     t_npz = min(npz(), npz())
-    t_packed = min(packed(64), packed(64))
-    t_packed_nocache = packed(1)
+    t_packed = min(packed(), packed())
+    t_packed_nocache = packed(0)  # a budget of 0 keeps only the clip just read
     wps = lambda s: n_windows / s
     return {
         "what": f"{n_windows} shuffled windows over {clips} clips x {length} frames",
@@ -118,7 +118,8 @@ def run(quick: bool = False) -> dict:
                     "store_no_clip_cache_windows_per_s": wps(t_packed_nocache), "npz_mb": npz_mb, "store_mb": store_mb,
                     "files_npz": clips * length, "files_store": len(list(store_dir.glob("*.safetensors"))),
                     "write_s": write_s},
-        "notes": (f"store read fresh (each clip loaded once, LRU clip cache 64); with cache_clips=1 (every window "
+        "notes": (f"store read fresh (each clip loaded once, LRU clip cache of {CACHE_BYTES / 2**30:.0f} GiB); with "
+                  f"cache_bytes=0 (one clip kept: every window "
                   f"re-reads its clip's z) {wps(t_packed_nocache):.0f} windows/s = {t_npz / t_packed_nocache:.1f}x; "
                   f"npz {clips * length} files {npz_mb:.0f} MB vs {store_mb:.0f} MB in 1 shard; page cache warm both; "
                   f"1 thread; {load_text()}"),

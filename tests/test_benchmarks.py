@@ -68,3 +68,9 @@ def test_failing_benchmark_is_reported_and_the_others_still_run(harness, monkeyp
     printed = capsys.readouterr().out
     assert "broken: ERROR RuntimeError: stage API changed" in printed
     assert any(line.startswith("mask ") for line in printed.splitlines())
+
+
+def test_store_benchmark_runs_quick(harness, capsys):
+    """store reads through the policy's WindowDataset API: an API change must fail here, not only in a final run."""
+    assert harness.main(["--only", "store", "--quick"]) == 0
+    assert "ERROR" not in capsys.readouterr().out
