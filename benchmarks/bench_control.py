@@ -1,9 +1,10 @@
 """control: closed-loop step latency of the default CPU config vs the 33.3 ms budget of 30 Hz control, on 2 cores.
 
 One step = `env.step(action)` (8 physics substeps at 240 Hz + IK + rendering what the agent consumes:
-rgb_static with its segmentation at 128 px, the embedded encoder's input size, as `visaflow demo` records and
-evaluates (`eval.env_options` static_size=128), pybullet TinyRenderer; the default agent does not read
-rgb_gripper, so the env runs with `gripper_camera=False`) + `agent.step(obs, instruction)` (the
+rgb_static at 128 px, the embedded encoder's input size, as `visaflow demo` records and evaluates
+(`eval.env_options` static_size=128), pybullet TinyRenderer; the default agent does not read rgb_gripper, so the
+env runs with `gripper_camera=False`, and reads the segmentation only when it grounds, at the first step of a
+subtask, where the protocol renders it (`segmentation="on_demand"`, `subtask_observation`)) + `agent.step(obs, instruction)` (the
 `visaflow` agent: StreamingFlow with sim grounding, 256 lk points, Eq. 1 + 2, the SMALL_CONFIG MAE, then
 the `tiny` policy transformer). The policy is untrained (latency does not depend on its weights) and its
 actions drive the env. Reported: the median step over 60 steps after 5 warm-up steps, and the breakdown
@@ -60,11 +61,13 @@ def _loop(warmup: int, steps: int, **env_options) -> dict:
     """Median milliseconds of each part of a closed-loop step over `steps` steps after `warmup` steps."""
     from visaflow_envs.playtable import PlaytableEnv, SimulationError
 
-    env = PlaytableEnv(scene="D", seed=0, **{"gripper_camera": False, "static_size": STATIC_SIZE, **env_options})
+    env = PlaytableEnv(scene="D", seed=0, **{"gripper_camera": False, "static_size": STATIC_SIZE,
+                                             "segmentation": "on_demand", **env_options})
+    protocol = env.multistep_protocol()
     try:
         agent, featurizer = _agent(env, language())
         obs, _ = env.reset(seed=0)
-        action = agent.step(obs, INSTRUCTION)  # grounds on the first frame
+        action = agent.step(protocol.subtask_observation(obs), INSTRUCTION)  # grounds on the first frame
         env_s, agent_s, render_s, resets = [], [], [], 0
         for i in range(warmup + steps):
             t0 = time.perf_counter()
@@ -72,12 +75,13 @@ def _loop(warmup: int, steps: int, **env_options) -> dict:
                 obs, *_ = env.step(action)
             except SimulationError:  # an untrained policy may push the arm into a bad state: start over
                 obs, _ = env.reset(seed=i)
+                obs = protocol.subtask_observation(obs)
                 agent.reset()
                 resets += 1
             t1 = time.perf_counter()
             action = agent.step(obs, INSTRUCTION)
             t2 = time.perf_counter()
-            env.render_static()
+            env.render_static(segmentation=env.segmentation is True)
             if env.gripper_camera:
                 env.render_gripper()
             t3 = time.perf_counter()
@@ -111,7 +115,7 @@ def run(quick: bool = False) -> dict:
         "candidate": "step", "candidate_value": b["step_ms"],
         "unit": "ms", "ratio": b["step_ms"] / BUDGET_MS, "target": "<= 1 (33.3 ms)", "met": b["step_ms"] <= BUDGET_MS,
         "details": {"threads_1": b, "threads_2": two, "static_200": calvin, "static_200_both_cameras": both},
-        "notes": (f"1 torch thread, rgb_static {STATIC_SIZE} px: render rgb_static + seg {b['render_ms']:.1f} ms + physics/IK "
+        "notes": (f"1 torch thread, rgb_static {STATIC_SIZE} px: render rgb_static {b['render_ms']:.1f} ms + physics/IK "
                   f"{b['physics_ik_ms']:.1f} ms + streaming flow {b['streaming_flow_ms']:.1f} ms + policy and agent "
                   f"{b['policy_forward_ms']:.1f} ms; p90 {b['p90_step_ms']:.1f} ms; with 2 torch threads the median step "
                   f"is {two['step_ms']:.0f} ms (flow {two['streaming_flow_ms']:.0f}, policy {two['policy_forward_ms']:.0f}); "

@@ -1,12 +1,13 @@
 """env: playtable steps/s with both cameras vs 30 Hz real time, on one core (target >= 2x).
 
-`PlaytableEnv(scene="D", static_size=128)` driven by the scripted expert through `TASKS` in turn (open the
-drawer, turn on the LED, ...): each step is IK + 8 physics substeps at 240 Hz + rgb_static 128x128 (the
-embedded encoder's input size, which `visaflow demo` records at) with segmentation + rgb_gripper 84x84
-(pybullet TinyRenderer, CPU). The process is pinned to one core with torch/OpenCV at 1 thread. The same
-loop without rendering (`render=False`) is timed too for the breakdown, and so are, side by side, CALVIN's
-200-px static camera (what it measured before) and the other render-only-what-is-consumed options: no
-segmentation (`segmentation=False`) and no gripper camera (`gripper_camera=False`).
+`PlaytableEnv(scene="D", static_size=128, segmentation="on_demand")` driven by the scripted expert through
+`TASKS` in turn (open the drawer, turn on the LED, ...): each step is IK + 8 physics substeps at 240 Hz +
+rgb_static 128x128 (the embedded encoder's input size, which `visaflow demo` records at) + rgb_gripper 84x84
+(pybullet TinyRenderer, CPU), and at each task's first step the segmentation too, as the multistep protocol
+renders it for a `sim` grounder's re-grounding (`subtask_observation`). The process is pinned to one core with
+torch/OpenCV at 1 thread. The same loop without rendering (`render=False`) is timed too for the breakdown,
+and so are, side by side, the segmentation at every step (the env's default, what it measured before),
+CALVIN's 200-px static camera, and no gripper camera (`gripper_camera=False`).
 """
 
 from __future__ import annotations
@@ -21,9 +22,11 @@ TASKS = ["open_drawer", "turn_on_led", "move_slider_left", "turn_on_lightbulb",
 
 
 STATIC_SIZE = 128  # what the embedded encoder reads (its image_size); CALVIN renders 200
-#: CALVIN's resolution and the render-only-what-is-consumed options, each timed side by side with the candidate
-VARIANTS = {"static_200_both_cameras": {"static_size": 200}, "static_200_no_segmentation": {"static_size": 200, "segmentation": False},
-            "no_segmentation": {"segmentation": False}, "no_gripper_camera": {"gripper_camera": False}}
+#: The candidate's options: the segmentation only where it is read (each task's first step)
+CANDIDATE = {"segmentation": "on_demand"}
+#: The segmentation at every step, CALVIN's resolution and no gripper camera, each timed side by side with the candidate
+VARIANTS = {"segmentation_every_step": {"segmentation": True}, "static_200_both_cameras": {"static_size": 200},
+            "static_200_on_demand": {"static_size": 200, **CANDIDATE}, "no_gripper_camera": {"gripper_camera": False, **CANDIDATE}}
 
 
 def _steps_per_s(configs: dict[str, dict], steps: int) -> dict[str, float]:
@@ -39,17 +42,21 @@ def _steps_per_s(configs: dict[str, dict], steps: int) -> dict[str, float]:
         state = {}
         for name, env in envs.items():
             obs, _ = env.reset(seed=0)
-            state[name] = {"obs": obs, "expert": ExpertPolicy(env=env, seed=0), "task": 0, "seconds": 0.0}
+            state[name] = {"obs": obs, "expert": ExpertPolicy(env=env, seed=0), "task": 0, "seconds": 0.0,
+                           "protocol": env.multistep_protocol(), "new_task": True}
         for _ in range(steps):
             for name, env in envs.items():
                 st = state[name]
                 start = time.perf_counter()
+                if st["new_task"]:  # what the multistep protocol hands a policy at a subtask's first step
+                    st["obs"] = st["protocol"].subtask_observation(st["obs"])
                 action = st["expert"].step(st["obs"], VALIDATION_INSTRUCTION[TASKS[st["task"] % len(TASKS)]])
-                if st["expert"].task_done:
+                st["new_task"] = st["expert"].task_done
+                if st["new_task"]:
                     st["task"] += 1
                 st["obs"], *_ = env.step(action)
                 st["seconds"] += time.perf_counter() - start
-        return {name: steps / st["seconds"] for name, st in state.items()}
+        return {name: steps / st["seconds"] for name, st in state.items()}, state[next(iter(state))]["task"]
     finally:
         for env in envs.values():
             env.close()
@@ -78,22 +85,25 @@ def run(quick: bool = False) -> dict:
     steps = 5 if quick else 150
     cores = {min(os.sched_getaffinity(0))} if hasattr(os, "sched_getaffinity") else None
     with threads(1, cores):
-        rates = _steps_per_s({"default": {}, "no_render": {"render": False}, **VARIANTS}, steps)
-        rendered, physics = rates.pop("default"), rates.pop("no_render")
+        rates, tasks = _steps_per_s({"candidate": CANDIDATE, "no_render": {"render": False}, **VARIANTS}, steps)
+        rendered, physics = rates.pop("candidate"), rates.pop("no_render")
         variants = rates
         static_ms, gripper_ms = _camera_ms(3 if quick else 30)
     render_ms = 1e3 / rendered - 1e3 / physics
     return {
-        "what": f"playtable steps/s, both cameras (rgb_static {STATIC_SIZE} px), {steps} expert steps",
+        "what": f"playtable steps/s, both cameras (rgb_static {STATIC_SIZE} px, segmentation at task starts), "
+                f"{steps} expert steps",
         "baseline": "real time", "baseline_value": 30.0,
         "candidate": "playtable", "candidate_value": rendered,
         "unit": "steps/s", "ratio": rendered / 30.0, "target": ">= 2x", "met": rendered / 30.0 >= 2,
         "details": {"steps_per_s_rendered": rendered, "steps_per_s_no_render": physics, "render_ms_per_step": render_ms,
-                    "render_static_ms": static_ms, "render_gripper_ms": gripper_ms, "variants_steps_per_s": variants},
+                    "render_static_ms": static_ms, "render_gripper_ms": gripper_ms, "variants_steps_per_s": variants,
+                    "tasks_done": tasks},
         "notes": (f"{1e3 / rendered:.1f} ms/step = physics+IK {1e3 / physics:.1f} ms ({physics:.0f} steps/s without "
                   f"cameras) + rendering both cameras {render_ms:.1f} ms (rgb_static {STATIC_SIZE} px + segmentation "
                   f"{static_ms:.1f} ms, "
-                  f"rgb_gripper {gripper_ms:.1f} ms, timed alone); options: "
+                  f"rgb_gripper {gripper_ms:.1f} ms, timed alone); the segmentation at the first step of each of "
+                  f"{tasks + 1} tasks; side by side: "
                   + ", ".join(f"{k} {v:.1f} steps/s ({v / 30:.2f}x)" for k, v in variants.items())
                   + f"; pinned to core {sorted(cores or [])}, 1 thread; "
                   f"{load_text()}"),

@@ -79,6 +79,7 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     assert wrong.returncode != 0 and "tracker_options.win_size" in wrong.stderr
     ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "--chain-tasks", "open_drawer,turn_on_led",
                    "--length", "2", "--env-arg", "static_size=128", "--env-arg", "gripper_camera=false",
+                   "--env-arg", "segmentation=on_demand",
                    "--sequences", "1", "--ep-len", "3", "--videos", "0", "--json", str(tmp_path / "eval.json"))
     assert ev.returncode == 0, ev.stderr[-3000:]
     assert len(json.loads((tmp_path / "eval.json").read_text())["success_rates"]) == 5

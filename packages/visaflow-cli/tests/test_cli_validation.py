@@ -56,6 +56,8 @@ def test_scale_rejects_bad_fractions():
     (["eval", "--policy", "expert", "--env", "nosuchenv", "--sequences", "1"], "Unknown env 'nosuchenv'. Available envs: calvin"),
     (["demo", "--quick", "--set", "finetun.steps=5"], "unknown configuration key 'finetun': did you mean finetune?"),
     (["demo", "--quick", "--set", "flow.points=abc"], "flow.points must be an integer, got 'abc'"),
+    (["realworld", "--quick", "--set", 'realworld.arms=["ViSA-Flow", "Nope"]'],
+     "realworld.arms: unknown arm(s) 'Nope'; arms: ViSA-Flow, GR-MG, Diffusion Policy"),
 ])
 def test_expected_failures_are_one_clean_message_and_leave_nothing(tmp_path, args, message):
     out = tmp_path / "out"

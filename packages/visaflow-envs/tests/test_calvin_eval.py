@@ -14,6 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from visaflow_core.video import video_info
 from visaflow_envs.calvin.evaluate import evaluate_multistep, protocol_for
@@ -144,6 +145,33 @@ def test_the_protocol_runs_on_envs_made_by_gymnasium(local_run):
     res = evaluate_multistep(make_gym_env, make_expert, SEQUENCES, seed=3, workers=1, videos=0, progress=False, ep_len=150,
                              render=False)
     assert _outcome(res) == _outcome(local_run[1])
+
+
+class SegmentationLog(ExpertPolicy):
+    """The expert, noting the seg_static it was handed at each step (None where the obs has none)."""
+
+    seen: list = []
+
+    def step(self, obs, instruction):
+        self.seen.append(obs.get("seg_static"))
+        return super().step(obs, instruction)
+
+
+def test_on_demand_segmentation_reaches_each_subtask_start_and_changes_nothing_else():
+    runs = {}
+    for mode in (True, "on_demand"):
+        SegmentationLog.seen = []
+        res = evaluate_multistep(lambda render, mode=mode: PlaytableEnv(scene="D", render=render, static_size=64,
+                                                                          segmentation=mode),
+                                 lambda env, seed: SegmentationLog(env=env, seed=seed), SEQUENCES[:1], seed=3, videos=0,
+                                 progress=False, ep_len=150, render=True)
+        runs[mode] = (_outcome(res), SegmentationLog.seen)
+    (full, full_seen), (lean, lean_seen) = runs[True], runs["on_demand"]
+    assert full == lean and full[0][0] == 2 and len(full_seen) == len(lean_seen)
+    starts = {0, full[0][1][0][2]}  # the first step of each subtask
+    assert {i for i, seg in enumerate(lean_seen) if seg is not None} == starts
+    for i in starts:
+        np.testing.assert_array_equal(lean_seen[i], full_seen[i])
 
 
 def test_failed_subtask_stops_the_sequence():

@@ -168,7 +168,7 @@ def test_record_chains_writes_one_annotated_episode_per_chained_task(tmp_path):
     from visaflow_envs.calvin.sequences import get_sequences, is_valid_sequence
 
     tasks = ["open_drawer", "turn_on_led", "turn_off_led", "close_drawer"]
-    options = {"static_size": 64, "gripper_camera": False}
+    options = {"static_size": 64, "gripper_camera": False, "segmentation": "on_demand"}  # the demo's env
     first = record_chains(tmp_path / "c", 2, tasks, 2, language=None, env_options=options, progress=False,
                           shard=(0, 2))
     assert first["chains"] == 1 and first["episodes"] == 2 and first["failed_attempts"] <= 2
@@ -176,6 +176,7 @@ def test_record_chains_writes_one_annotated_episode_per_chained_task(tmp_path):
     assert len(ds) == 2 and {a.task for a in ds.annotations} <= set(tasks)
     a, b = ds.clip(ds.annotations[0]), ds.clip(ds.annotations[1])
     assert a.frames.shape[1:] == (64, 64, 3) and "rgb_gripper" not in a.extras
+    assert a.segmentation.ids.shape == a.frames.shape[:3]  # recorded at every frame, on demand or not
     # the second task starts where the first ended: same robot pose and scene
     np.testing.assert_allclose(b.extras["robot_obs"][0], a.extras["robot_obs"][-1])
     np.testing.assert_allclose(b.extras["scene_obs"][0], a.extras["scene_obs"][-1])

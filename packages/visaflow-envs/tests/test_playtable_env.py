@@ -87,6 +87,21 @@ def test_render_only_what_is_consumed_keeps_the_images_the_same():
         PlaytableEnv(static_size=4)
 
 
+def test_on_demand_segmentation_is_rendered_only_when_asked():
+    action = np.array([0.5, -0.3, 0.2, 0.0, 0.0, 0.0, 1.0])
+    with PlaytableEnv(scene="D", static_size=64) as full, PlaytableEnv(scene="D", static_size=64,
+                                                                      segmentation="on_demand") as lean:
+        for env in (full, lean):
+            env.reset(seed=5)
+        a, *_ = full.step(action)
+        b, *_ = lean.step(action)
+        assert "seg_static" not in b and set(b) == set(lean.observation_space.spaces)
+        np.testing.assert_array_equal(a["rgb_static"], b["rgb_static"])
+        np.testing.assert_array_equal(lean.segment_static(), a["seg_static"])
+    with pytest.raises(ValueError, match="on_demand"):
+        PlaytableEnv(segmentation="sometimes")
+
+
 def test_relative_actions_move_the_tcp_in_calvin_scaling(fast_env):
     obs, _ = fast_env.reset(seed=0)
     p0 = obs["robot_obs"][:3]

@@ -63,8 +63,9 @@ DEFAULTS: dict[str, Any] = {
 #: The playtable's articulated tasks: drawer, sliding door, LED and lightbulb (3 task categories, so 3-task chains).
 ARTICULATED_TASKS = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_led",
                      "turn_off_led", "turn_on_lightbulb", "turn_off_lightbulb"]
-#: The playtable at the embedded MAE's 128 px and without the unused gripper camera (+71% steps a second).
-FAST_PLAYTABLE = {"static_size": 128, "gripper_camera": False}
+#: The playtable at the embedded MAE's 128 px, without the unused gripper camera (+71% steps a second), and with the
+#: segmentation rendered only at the subtask starts where `sim` grounding reads it (the recorder reads every frame's).
+FAST_PLAYTABLE = {"static_size": 128, "gripper_camera": False, "segmentation": "on_demand"}
 
 #: `visaflow demo`: everything generated here, sized for <= 30 minutes on a 2-core CPU (see the README).
 DEMO: dict[str, Any] = {
@@ -100,6 +101,7 @@ REALWORLD: dict[str, Any] = {
         "demos": {"move_container": 46, "pick_eggplant": 54, "move_container->pick_eggplant": 50},
         "noise": 0.05, "start_noise": 0.0,
         "workers": 2,  # processes that record, extract, train and evaluate at once (one setting or arm each)
+        "arms": ["ViSA-Flow", "GR-MG", "Diffusion Policy"],  # the arms trained and evaluated on every setting
         # the paper fine-tunes 30 epochs on the single-stage tasks, 50 on the long-horizon one
         "epochs": {"single": 30, "sequence": 50},
         "mae": {"epochs": 4, "batch_size": 64, "max_frames": 3000, "lr": 1.5e-3,

@@ -219,7 +219,8 @@ def parse_tasks(text: str) -> list[str]:
 @click.option("--length", default=5, show_default=True, type=click.IntRange(1, 5),
               help="Tasks per multistep sequence (<= the number of task categories in --chain-tasks).")
 @click.option("--env-arg", "env_arg_list", multiple=True, metavar="KEY=VALUE",
-              help="Keyword argument of the env, e.g. static_size=128 gripper_camera=false (the demo's); repeatable.")
+              help="Keyword argument of the env, e.g. static_size=128 gripper_camera=false segmentation=on_demand "
+                   "(the demo's); repeatable.")
 @click.option("--start-noise", default=0.0, show_default=True, metavar="CM",
               help="--tasks: move the start tcp this many cm in a random (seeded) direction.")
 @click.option("--action-noise", default=0.0, show_default=True, metavar="STD",

@@ -12,6 +12,7 @@ then per setting trains three arms on that setting's demos (one policy per setti
 Each is evaluated on the setting's 12 fixed initial positions. RUN/results.json {"settings": {SETTING: {ARM:
 {"successes", "trials", "subtasks"}}}}, results.md, real_world.png (the paper's chart) and one MP4 per arm and
 setting in RUN/videos. Per-setting run folders: RUN/settings/<setting>/ (resumable like every run).
+`--set realworld.arms='["ViSA-Flow"]'` runs a subset of the arms, `--set realworld.demos.SETTING=0` skips a setting.
 """
 
 from __future__ import annotations
@@ -60,8 +61,13 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
     r, seed = config["realworld"], int(config["seed"])
     if config["eval"]["env"] != "franka":
         raise click.UsageError("visaflow realworld runs on the franka env (drop --env)")
+    unknown = [a for a in r["arms"] if a not in ARMS]
+    if unknown or not r["arms"]:
+        raise click.UsageError(f"realworld.arms: unknown arm(s) {', '.join(map(repr, unknown)) or '(none given)'}; "
+                               f"arms: {', '.join(ARMS)}")
+    chosen = {name: ARMS[name] for name in r["arms"]}
     own_mae = config["flow"]["encoder"] == "mae" and config["flow"]["encoder_options"].get("weights") == str(out / "mae")
-    variants = list(dict.fromkeys(a["variant"] for a in ARMS.values()))
+    variants = list(dict.fromkeys(a["variant"] for a in chosen.values()))
     plugins = validate(config, variants, source=False, robot=False, evaluate=True, defer_encoder=own_mae)
     run = Run(out, config, force=kwargs["force"])
     settings = [s for s, n in r["demos"].items() if int(n) > 0]
@@ -107,7 +113,7 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
                                              "robot": run.done("realworld-robot")["key"]})
     plugins.update(validate(config, variants, source=True, robot=False, evaluate=False))
     stage1 = Experiment(run, config, {}, echo=click.echo, plugins=plugins)
-    staged = list(dict.fromkeys(a["variant"] for a in ARMS.values() if a["stage1"]))
+    staged = list(dict.fromkeys(a["variant"] for a in chosen.values() if a["stage1"]))
     experiments = {}
     for setting in settings:
         sub = copy.deepcopy(config)
@@ -115,7 +121,7 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
         sub["finetune"]["epochs"] = float(r["epochs"]["sequence" if "->" in setting else "single"])
         arms = {name: {"variant": a["variant"], "policy": a["policy"], "pretrain": False,
                        "init": str(stage1.pretrain_dir(a["variant"])) if a["stage1"] else None}
-                for name, a in ARMS.items()}
+                for name, a in chosen.items()}
         experiments[setting] = Experiment(Run(out / "settings" / _slug(setting), sub, force=kwargs["force"]), sub,
                                           arms, echo=click.echo, plugins=plugins)
     # `workers` processes at once: stage 1 and every setting's feature extraction, then every (setting, arm)'s
@@ -123,7 +129,7 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
     run_in_processes([stage1.job("pretrain", v) for v in staged]
                      + [experiments[s].job("features", "robot", v) for s in by_cost for v in variants],
                      "stage 1 and features", workers)
-    run_in_processes([experiments[s].job("evaluate", arm) for s in by_cost for arm in ARMS], "arms", workers)
+    run_in_processes([experiments[s].job("evaluate", arm) for s in by_cost for arm in chosen], "arms", workers)
 
     table: dict[str, dict] = {}
     videos_out: dict[str, dict[str, str]] = {}

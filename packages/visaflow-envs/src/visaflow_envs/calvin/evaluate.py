@@ -68,6 +68,21 @@ class PlaytableProtocol:
 
         return VALIDATION_INSTRUCTION[task]
 
+    def subtask_observation(self, obs: dict) -> dict:
+        """The observation a subtask starts from, with seg_static (what a `sim` grounder re-grounds on) when the
+        env renders it on demand; any other observation as it is."""
+        env = self.env
+        if env.segmentation == "on_demand" and env.render_enabled and "seg_static" not in obs:
+            obs = {**obs, "seg_static": env.segment_static()}
+        return obs
+
+
+def subtask_observation(proto, obs: dict) -> dict:
+    """`proto.subtask_observation(obs)` where the protocol has one (a plugin's may not): the first observation of
+    a subtask, completed with what the env renders only on demand."""
+    complete = getattr(proto, "subtask_observation", None)
+    return obs if complete is None else complete(obs)
+
 
 def protocol_for(env):
     """The protocol adapter an env gives with its `multistep_protocol()` (PlaytableEnv, CalvinEnv, a plugin's env)."""
@@ -129,6 +144,7 @@ class SequenceRunner:
                 policy.reset()
                 start_info = proto.info()
                 record = {"task": task, "instruction": instruction, "success": False, "steps": 0, "start_frame": frame}
+                obs = subtask_observation(proto, obs)
                 try:
                     for step in range(1, self.ep_len + 1):
                         obs, *_ = env.step(policy.step(obs, instruction))

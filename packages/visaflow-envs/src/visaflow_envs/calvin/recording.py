@@ -359,7 +359,7 @@ def record_chains(
     (the robot pose and scene a chained evaluation subtask starts from). Each task of a chain is one
     annotated episode; a chain is written only once all its tasks succeeded (retried with new seeds up to
     `max_attempts` times), so rerunning resumes at the next chain. env_options go to the env (e.g.
-    static_size, gripper_camera=False). shard=(k, n): only the chains c with c % n == k (n folders recorded by
+    static_size, gripper_camera=False; segmentation="on_demand" records seg_static at every frame all the same). shard=(k, n): only the chains c with c % n == k (n folders recorded by
     n processes hold the same chains as one).
 
     Returns {"split", "episodes", "chains", "frames", "failed_attempts", "path"}.
@@ -394,7 +394,10 @@ def record_chains(
     todo = [c for c in range(k_shard, chains, n_shards) if c not in done]
     embed = _Embedder(language)
     failed = 0
-    env = registry.create("env", env_name, scene=scene, render=True, **(env_options or {}))
+    options = dict(env_options or {})
+    if options.get("segmentation") == "on_demand":  # the recorder reads seg_static at every frame
+        options["segmentation"] = True
+    env = registry.create("env", env_name, scene=scene, render=True, **options)
     bar = tqdm(total=len(todo), desc=f"record {split} chains", unit="chain", disable=None if progress else True)
     try:
         for c in todo:

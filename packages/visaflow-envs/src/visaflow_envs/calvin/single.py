@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from visaflow_envs.calvin import metrics
-from visaflow_envs.calvin.evaluate import EP_LEN, EnvFactory, PolicyFactory, _json_default, protocol_for
+from visaflow_envs.calvin.evaluate import (EP_LEN, EnvFactory, PolicyFactory, _json_default, protocol_for,
+                                          subtask_observation)
 from visaflow_envs.calvin.recording import move_tcp
 from visaflow_envs.calvin.sequences import TASK_NAMES
 
@@ -115,6 +116,7 @@ def _run_episode(env, policy_factory: PolicyFactory, task: str, e: int, seed: in
         policy.reset()
     instruction = proto.instruction(task)
     start_info = proto.info()
+    obs = subtask_observation(proto, obs)
     writer = None
     if video and out is not None:
         record["video"] = f"videos/single_{task}_{e}.mp4"

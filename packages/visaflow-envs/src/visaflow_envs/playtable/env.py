@@ -71,8 +71,10 @@ class PlaytableEnv(gymnasium.Env):
     ``render`` puts the camera images into the observations; ``render_mode="rgb_array"`` makes ``render()``
     return the static camera's frame (gymnasium's convention), with or without them. Rendering only what
     is consumed (the TinyRenderer costs ~0.5 us a pixel): ``gripper_camera=False`` drops ``rgb_gripper``,
-    ``segmentation=False`` drops ``seg_static``, ``static_size`` sets the static camera's side in pixels
-    (the embedded encoder reads 128 px; the defaults give CALVIN's layout, bit-identical to earlier runs).
+    ``segmentation=False`` drops ``seg_static``, ``segmentation="on_demand"`` leaves it out of the observations and
+    renders it only when asked (`segment_static()`, which the multistep protocol calls at each subtask's first
+    step, where a `sim` grounder re-grounds), ``static_size`` sets the static camera's side in pixels (the
+    embedded encoder reads 128 px; the defaults give CALVIN's layout, bit-identical to earlier runs).
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
@@ -80,7 +82,7 @@ class PlaytableEnv(gymnasium.Env):
     def __init__(self, scene: str = "D", render: bool = True, seed: int | None = None,
                  action_mode: str = "relative", depth: bool = False, max_episode_steps: int | None = None,
                  render_mode: str | None = None, static_size: int = 200, gripper_camera: bool = True,
-                 segmentation: bool = True):
+                 segmentation: bool | str = True):
         import pybullet as p
         import pybullet_data
 
@@ -96,7 +98,9 @@ class PlaytableEnv(gymnasium.Env):
         self.depth = bool(depth)
         if int(static_size) < 8:
             raise ValueError(f"static_size must be >= 8 px, got {static_size}")
-        self.static_size, self.gripper_camera, self.segmentation = int(static_size), bool(gripper_camera), bool(segmentation)
+        if segmentation not in (True, False, "on_demand"):
+            raise ValueError(f"segmentation must be true, false or 'on_demand', got {segmentation!r}")
+        self.static_size, self.gripper_camera, self.segmentation = int(static_size), bool(gripper_camera), segmentation
         self.action_mode = action_mode
         self.max_episode_steps = max_episode_steps
         self.observation_space = self._observation_space()
@@ -124,7 +128,7 @@ class PlaytableEnv(gymnasium.Env):
             boxes["rgb_static"] = spaces.rgb(size)
             if self.gripper_camera:
                 boxes["rgb_gripper"] = spaces.rgb(84)
-            if self.segmentation:
+            if self.segmentation is True:
                 boxes["seg_static"] = spaces.segmentation(size, ENTITY_NAMES)
             if self.depth:
                 boxes["depth_static"] = spaces.depth(size, STATIC_CAMERA["near"], STATIC_CAMERA["far"])
@@ -401,7 +405,7 @@ class PlaytableEnv(gymnasium.Env):
     def _obs(self) -> dict[str, Any]:
         obs = {"robot_obs": self.robot_obs(), "scene_obs": self.scene_obs()}
         if self.render_enabled:
-            obs.update(self.render_static(segmentation=self.segmentation))
+            obs.update(self.render_static(segmentation=self.segmentation is True))
             if self.gripper_camera:
                 obs["rgb_gripper"] = self.render_gripper()
         return obs
@@ -423,6 +427,11 @@ class PlaytableEnv(gymnasium.Env):
             d = np.asarray(depth, dtype=np.float32).reshape(size, size)
             out["depth_static"] = far * near / (far - (far - near) * d)
         return out
+
+    def segment_static(self) -> np.ndarray:
+        """seg_static int16 (S, S) at the current state, for the step that reads it (an env made with
+        segmentation="on_demand" leaves it out of its observations); the frame's rgb is the observation's."""
+        return self.render_static(segmentation=True)["seg_static"]
 
     def render_gripper(self) -> np.ndarray:
         """rgb_gripper uint8 (84, 84, 3) from a camera on the hand looking along the fingers."""
