@@ -148,9 +148,11 @@ def test_the_protocol_runs_on_envs_made_by_gymnasium(local_run):
 
 
 class SegmentationLog(ExpertPolicy):
-    """The expert, noting the seg_static it was handed at each step (None where the obs has none)."""
+    """The expert, noting in `seen` the seg_static it was handed at each step (None where the obs has none)."""
 
-    seen: list = []
+    def __init__(self, seen: list, **options):
+        super().__init__(**options)
+        self.seen = seen
 
     def step(self, obs, instruction):
         self.seen.append(obs.get("seg_static"))
@@ -160,12 +162,12 @@ class SegmentationLog(ExpertPolicy):
 def test_on_demand_segmentation_reaches_each_subtask_start_and_changes_nothing_else():
     runs = {}
     for mode in (True, "on_demand"):
-        SegmentationLog.seen = []
+        seen: list = []
         res = evaluate_multistep(lambda render, mode=mode: PlaytableEnv(scene="D", render=render, static_size=64,
                                                                           segmentation=mode),
-                                 lambda env, seed: SegmentationLog(env=env, seed=seed), SEQUENCES[:1], seed=3, videos=0,
-                                 progress=False, ep_len=150, render=True)
-        runs[mode] = (_outcome(res), SegmentationLog.seen)
+                                 lambda env, seed, seen=seen: SegmentationLog(seen, env=env, seed=seed), SEQUENCES[:1],
+                                 seed=3, videos=0, progress=False, ep_len=150, render=True)
+        runs[mode] = (_outcome(res), seen)
     (full, full_seen), (lean, lean_seen) = runs[True], runs["on_demand"]
     assert full == lean and full[0][0] == 2 and len(full_seen) == len(lean_seen)
     starts = {0, full[0][1][0][2]}  # the first step of each subtask

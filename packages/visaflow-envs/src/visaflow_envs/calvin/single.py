@@ -25,8 +25,14 @@ from typing import Any
 import numpy as np
 
 from visaflow_envs.calvin import metrics
-from visaflow_envs.calvin.evaluate import (EP_LEN, EnvFactory, PolicyFactory, _json_default, protocol_for,
-                                          subtask_observation)
+from visaflow_envs.calvin.evaluate import (
+    EP_LEN,
+    EnvFactory,
+    PolicyFactory,
+    _json_default,
+    protocol_for,
+    subtask_observation,
+)
 from visaflow_envs.calvin.recording import move_tcp
 from visaflow_envs.calvin.sequences import TASK_NAMES
 
