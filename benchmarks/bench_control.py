@@ -4,9 +4,9 @@ One step = `env.step(action)` (8 physics substeps at 240 Hz + IK + rendering wha
 rgb_static at 128 px, the embedded encoder's input size, as `visaflow demo` records and evaluates
 (`eval.env_options` static_size=128), pybullet TinyRenderer; the default agent does not read rgb_gripper, so the
 env runs with `gripper_camera=False`, and reads the segmentation only when it grounds, at the first step of a
-subtask, where the protocol renders it (`segmentation="on_demand"`, `subtask_observation`)) + `agent.step(obs, instruction)` (the
-`visaflow` agent: StreamingFlow with sim grounding, 256 lk points, Eq. 1 + 2, the SMALL_CONFIG MAE, then
-the `tiny` policy transformer). The policy is untrained (latency does not depend on its weights) and its
+subtask, where the protocol renders it (`segmentation="on_demand"`, `subtask_observation`)) +
+`agent.step(obs, instruction)` (the `visaflow` agent: StreamingFlow with sim grounding, 256 lk points, Eq. 1 + 2,
+the SMALL_CONFIG MAE, then the `tiny` policy transformer). The policy is untrained (latency does not depend on its weights) and its
 actions drive the env. Reported: the median step over 60 steps after 5 warm-up steps, and the breakdown
 (render timed by extra render calls at the same state, featurizer by a timing wrapper around it), with
 1 torch/OpenCV thread (the setting to use on 2 shared cores: see benchmarks/README.md), the median

@@ -29,9 +29,9 @@ VARIANTS = {"segmentation_every_step": {"segmentation": True}, "static_200_both_
             "static_200_on_demand": {"static_size": 200, **CANDIDATE}, "no_gripper_camera": {"gripper_camera": False, **CANDIDATE}}
 
 
-def _steps_per_s(configs: dict[str, dict], steps: int) -> dict[str, float]:
+def _steps_per_s(configs: dict[str, dict], steps: int) -> tuple[dict[str, float], int]:
     """Expert steps/s of one env per named PlaytableEnv options, stepped in turn (one step each) so the load
-    of a shared machine hits every config alike."""
+    of a shared machine hits every config alike, and the tasks the first config's expert finished."""
     from visaflow_core.datasets.calvin_tasks import VALIDATION_INSTRUCTION
     from visaflow_envs.playtable import PlaytableEnv
     from visaflow_envs.playtable.expert import ExpertPolicy

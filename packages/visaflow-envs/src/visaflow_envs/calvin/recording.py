@@ -359,8 +359,9 @@ def record_chains(
     (the robot pose and scene a chained evaluation subtask starts from). Each task of a chain is one
     annotated episode; a chain is written only once all its tasks succeeded (retried with new seeds up to
     `max_attempts` times), so rerunning resumes at the next chain. env_options go to the env (e.g.
-    static_size, gripper_camera=False; segmentation="on_demand" records seg_static at every frame all the same). shard=(k, n): only the chains c with c % n == k (n folders recorded by
-    n processes hold the same chains as one).
+    static_size, gripper_camera=False; with segmentation="on_demand" seg_static is still recorded at every
+    frame). shard=(k, n): only the chains c with c % n == k (n folders recorded by n processes hold the same
+    chains as one).
 
     Returns {"split", "episodes", "chains", "frames", "failed_attempts", "path"}.
     """
