@@ -55,8 +55,10 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
         assert (out / "train" / model / "metrics.jsonl").is_file()
         if model.startswith("finetune"):  # predicted vs expert actions, drawn after every stage 2
             assert (out / "train" / model / "action_predictions.png").read_bytes()[:8] == PNG
-            scores = json.loads((out / "train" / model / "action_predictions.json").read_text())["r2"]
-            assert scores and all(set(r) == {"x", "y", "z", "roll", "pitch", "yaw", "gripper"} for r in scores.values())
+            predictions = json.loads((out / "train" / model / "action_predictions.json").read_text())
+            dims = {"x", "y", "z", "roll", "pitch", "yaw", "gripper"}
+            assert predictions["r2"] and all(set(r) == dims for r in predictions["r2"].values())
+            assert set(predictions["pooled"]) == dims  # R^2 over all the clips' steps together
 
     journal = (out / "eval" / "visa-flow" / "sequences.jsonl").read_text().splitlines()  # the eval's resume journal
     assert len(journal) == 1 + results["arms"]["ViSA-Flow"]["sequences"]

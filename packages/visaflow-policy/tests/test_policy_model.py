@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 from visaflow_policy import VisaFlowConfig, VisaFlowModel
-from visaflow_policy.geometry import ee_to_world_action, euler_to_matrix, matrix_to_euler, world_to_ee_actions
+from visaflow_policy.geometry import (
+    FLOW_FEATURES,
+    ee_to_world_action,
+    euler_to_matrix,
+    matrix_to_euler,
+    world_to_ee_actions,
+)
 from visaflow_policy.modeling import pool_obs_targets
 
 
@@ -109,10 +115,17 @@ def test_flow_geometry_and_flow_tokens():
     points = np.array([[[0, 0], [100, 0], [50, 100], [150, 150]]], np.float32)  # (T=1, N=4, 2) px, 200 x 100 frame
     visible = np.array([[True, True, True, False]])
     g = flow_geometry(points, visible, [2, 2], (100, 200), slots=3)
-    assert g.shape == (1, 3, 5)
-    np.testing.assert_allclose(g[0, 0], [1.0, -0.5, -1.0, 0.5, 0.0], atol=1e-6)  # entity 0: both visible
-    np.testing.assert_allclose(g[0, 1], [0.5, -0.5, 1.0, 0.0, 0.0], atol=1e-6)  # entity 1: one of two visible
+    assert g.shape == (1, 3, 6)
+    np.testing.assert_allclose(g[0, 0], [1.0, -0.5, -1.0, 0.5, 0.0, 0.0], atol=1e-6)  # entity 0: both visible
+    np.testing.assert_allclose(g[0, 1], [0.5, -0.5, 1.0, 0.0, 0.0, 0.0], atol=1e-6)  # entity 1: one of two visible
     assert not g[0, 2].any()  # no third entity
+    # the correlation of x and y tells an entity's orientation: a bar along one diagonal is +1, the other -1
+    bar = np.array([[[20, 10], [60, 30], [100, 50], [140, 70]]], np.float32)
+    mirrored = bar.copy()
+    mirrored[..., 1] = 80 - mirrored[..., 1]
+    for points, sign in ((bar, 1.0), (mirrored, -1.0)):
+        g = flow_geometry(points, np.ones((1, 4), bool), [4], (100, 200), slots=1)
+        np.testing.assert_allclose(g[0, 0, 5], sign, atol=1e-6)
     with pytest.raises(ValueError, match="summing to N"):
         flow_geometry(points, visible, [3, 2], (100, 200), slots=3)
 
@@ -120,12 +133,39 @@ def test_flow_geometry_and_flow_tokens():
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, flow_tokens=True)
     model = VisaFlowModel(cfg).eval()
     x = _inputs(cfg, b=1)
-    flow = torch.randn(1, cfg.history, cfg.flow_slots, 5)
+    flow = torch.randn(1, cfg.history, cfg.flow_slots, FLOW_FEATURES)
+    assert cfg.flow_features == FLOW_FEATURES  # the presets add the correlation
     a, b = model(**x, flow=flow), model(**x, flow=flow + 1.0)
     assert not torch.allclose(a["arm"], b["arm"], atol=1e-4)  # where the entities are reaches [ACT]
     assert torch.isfinite(model(**x)["arm"]).all()  # absent: masked out
     with pytest.raises(ValueError, match="without flow_tokens"):
         VisaFlowModel(cfg.replace(flow_tokens=False))(**x, flow=flow)
+    old = cfg.replace(flow_correlation=False)  # a version-0.2 config (no key): the 5-feature token
+    assert old.flow_features == 5 and VisaFlowConfig().flow_correlation is False
+    assert torch.isfinite(VisaFlowModel(old).eval()(**x, flow=flow[..., :5])["arm"]).all()
+    g5 = flow_geometry(points, visible, [2, 2], (100, 200), slots=3, correlation=False)
+    np.testing.assert_array_equal(g5, flow_geometry(points, visible, [2, 2], (100, 200), slots=3)[..., :5])
+
+
+def test_z_dropout_blanks_image_features_of_whole_samples_in_training():
+    torch.manual_seed(0)
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, z_dropout=0.5, cvae=False)
+    model = VisaFlowModel(cfg)
+    x = _inputs(cfg, b=64)
+    other = {**x, "z": _inputs(cfg, b=64, seed=1)["z"]}
+    model.eval()
+    assert not torch.allclose(model(**x)["arm"], model(**other)["arm"], atol=1e-4)  # evaluation always sees z
+    model.train()
+    torch.manual_seed(1)
+    a = model(**x)["arm"]
+    torch.manual_seed(1)
+    b = model(**other)["arm"]
+    blind = torch.isclose(a, b, atol=1e-6).flatten(1).all(1)  # the same draw blanks the same samples
+    assert 10 < int(blind.sum()) < 54
+    never = VisaFlowModel(cfg.replace(z_dropout=1.0)).eval()  # 1.0: z is blanked in evaluation too
+    torch.testing.assert_close(never(**x)["arm"], never(**other)["arm"])
+    with pytest.raises(ValueError, match="z_dropout"):
+        cfg.replace(z_dropout=1.5)
 
 
 def test_state_is_normalised_by_the_config_statistics():

@@ -144,9 +144,11 @@ def fig5(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clips: Sequ
 
 
 def action_predictions(model_dir: str | os.PathLike, store_dir: str | os.PathLike, clip_ids: Sequence[str],
-                       language: Any, path: str | os.PathLike, label: str = "held-out clips") -> dict[str, dict[str, float]]:
+                       language: Any, path: str | os.PathLike, label: str = "held-out clips") -> dict[str, Any]:
     """action_predictions.png: predicted (CVAE prior, as executed) vs expert actions over whole clips, one column
-    per clip, one row per action dimension (EE frame), titled with `label`; returns {clip_id: R^2 per dimension}."""
+    per clip, one row per action dimension (EE frame), titled with `label` -> {"r2": {clip_id: R^2 per dimension},
+    "pooled": R^2 per dimension over all the clips' steps together} (a clip whose expert barely moves along a
+    dimension can give that dimension a large negative R^2 of its own; the pooled one weighs every step alike)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -181,7 +183,8 @@ def action_predictions(model_dir: str | os.PathLike, store_dir: str | os.PathLik
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-    return scores
+    pooled = r2_per_dim(np.concatenate([r["predicted"] for r in runs]), np.concatenate([r["expert"] for r in runs]))
+    return {"r2": scores, "pooled": pooled}
 
 
 def training_curves(train_dirs: dict[str, Path], path: str | os.PathLike) -> None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from visaflow_policy.geometry import STATE_DIM
+from visaflow_policy.geometry import FLOW_FEATURES, STATE_DIM
 
 CONFIG_NAME = "config.json"
 
@@ -37,6 +37,10 @@ class VisaFlowConfig:
     heads: int = 4
     mlp_ratio: float = 4.0
     dropout: float = 0.0
+    # modality dropout in training: the probability that a sample's image features z (CLS + resampled latents)
+    # are blanked for its whole window, so [ACT] also learns to act from state, language and flow tokens;
+    # 1.0 blanks them in evaluation too (the policy without image features, an ablation)
+    z_dropout: float = 0.0
     history: int = 4
     # Perceiver resampler over patch tokens
     resampler_depth: int = 1
@@ -67,6 +71,9 @@ class VisaFlowConfig:
     # one token per step from where each grounded entity's tracked points are (geometry.flow_geometry)
     flow_tokens: bool = False
     flow_slots: int = 3
+    # the flow token's 6th feature per slot, the x-y correlation of the points (an object's tilt); the presets turn
+    # it on, False is the 5-feature token of version 0.2 (checkpoints without the key load as before)
+    flow_correlation: bool = False
     # GR-MG's goal conditioning: one token per step from the goal image's z (its CLS token; `gr-mg` baseline)
     goal_token: bool = False
 
@@ -75,6 +82,8 @@ class VisaFlowConfig:
                      "resampler_latents", "resampler_depth", "cvae_latent", "cvae_dim", "cvae_layers", "obs_grid", "flow_slots"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"VisaFlowConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.z_dropout <= 1.0:
+            raise ValueError(f"VisaFlowConfig.z_dropout must be in [0, 1], got {self.z_dropout}")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
         if self.cvae_dim % self.cvae_heads:
@@ -97,6 +106,11 @@ class VisaFlowConfig:
     def obs_targets(self) -> int:
         """Tokens each [OBS] query predicts per future step: CLS + obs_grid**2 pooled patch tokens."""
         return 1 + min(self.obs_grid**2, self.n_patches)
+
+    @property
+    def flow_features(self) -> int:
+        """Features per flow slot (geometry.flow_geometry): 6 with flow_correlation, else 5."""
+        return FLOW_FEATURES if self.flow_correlation else FLOW_FEATURES - 1
 
     @property
     def gripper_tokens(self) -> int:
@@ -148,9 +162,9 @@ class VisaFlowConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": {"obs_residual": True},
+    "tiny": {"obs_residual": True, "flow_correlation": True},
     "gr1": {
-        "obs_residual": True,
+        "obs_residual": True, "flow_correlation": True,
         "hidden": 384, "layers": 12, "heads": 12, "history": 10, "dropout": 0.1,
         "resampler_depth": 3, "resampler_heads": 4, "resampler_dim_head": 128, "resampler_latents": 9,
         "chunk": 5, "fwd_n": 3, "obs_grid": 3, "cvae_latent": 32, "cvae_dim": 128, "cvae_layers": 4, "cvae_heads": 4,

@@ -6,7 +6,7 @@ before the clip starts, as the closed-loop agent sees it); every valid step of t
 - z (h, z_tokens, z_dim) inputs, obs_target (h, fwd_n, obs_targets, z_dim) = pooled z_{p+1..p+n} with
   obs_mask (h, fwd_n) false past the clip's end, obs_current (h, obs_targets, z_dim) = pooled z_p (the
   copy-current-z baseline of [OBS]);
-- with config.flow_tokens: flow (h, flow_slots, 5) = `geometry.flow_geometry` of the stored tracks;
+- with config.flow_tokens: flow (h, flow_slots, config.flow_features) = `geometry.flow_geometry` of the stored tracks;
 - with config.goal_token: goal (z_tokens, z_dim) = z of the clip's last frame (GR-MG's goal image at training);
 - stage 2 with config.gripper_stream: z_gripper (h, z_tokens, z_dim) of the gripper camera;
 - stage 2 only: state (h, 10) = `geometry.state_features` (tcp xyz, sin/cos euler, gripper action);
@@ -212,7 +212,7 @@ class WindowDataset(torch.utils.data.Dataset):
                 raise ValueError(f"clip {cid!r} in {store.root} has no frame_size in its info; re-extract it with this "
                                  f"version of visaflow-encode to train with flow_tokens")
             data["flow"] = torch.from_numpy(flow_geometry(arrays["points"], arrays["visible"], info["points_per_entity"],
-                                                          info["frame_size"], cfg.flow_slots))
+                                                          info["frame_size"], cfg.flow_slots, cfg.flow_correlation))
         if self.stage == "finetune":
             robot_obs, data["actions"] = self._ee_actions(arrays)
             data["state"] = torch.from_numpy(state_features(robot_obs))

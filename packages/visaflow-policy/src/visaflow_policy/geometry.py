@@ -67,17 +67,19 @@ def state_features(robot_obs: np.ndarray) -> np.ndarray:
     return np.concatenate([robot_obs[..., :3], np.sin(euler), np.cos(euler), robot_obs[..., 14:15]], -1).astype(np.float32)
 
 
-FLOW_FEATURES = 5  # per entity slot: visible fraction, mean x, mean y, std x, std y
+FLOW_FEATURES = 6  # per entity slot: visible fraction, mean x, mean y, std x, std y, correlation of x and y
 
 
 def flow_geometry(points: np.ndarray, visible: np.ndarray, points_per_entity: list[int],
-                  frame_size: tuple[int, int], slots: int) -> np.ndarray:
-    """Where each grounded entity's tracked points are: (T, N, 2) px, visible (T, N) -> (T, slots, 5) float32.
+                  frame_size: tuple[int, int], slots: int, correlation: bool = True) -> np.ndarray:
+    """Where each grounded entity's tracked points are: (T, N, 2) px, visible (T, N) -> (T, slots, 6) float32
+    ((T, slots, 5) without `correlation`, the token of version 0.2).
 
     The points of entity k are the k-th run of `points_per_entity` (the pipeline's sampling order: the
     manipulator first, then the instruction's objects). Per slot: visible fraction, then mean and std of
-    the visible points' x, y scaled to [-1, 1] by `frame_size` (H, W); slots past the entities, and
-    entities with no visible point, are all zeros.
+    the visible points' x, y scaled to [-1, 1] by `frame_size` (H, W), then the correlation of x and y
+    (the sign of an elongated entity's tilt, which the stds alone cannot tell); slots past the entities,
+    and entities with no visible point, are all zeros.
     """
     points, visible = np.asarray(points, np.float64), np.asarray(visible, bool)
     if points.ndim != 3 or visible.shape != points.shape[:2] or sum(points_per_entity) != points.shape[1]:
@@ -97,8 +99,13 @@ def flow_geometry(points: np.ndarray, visible: np.ndarray, points_per_entity: li
         seen = count > 0
         weights = vis / np.maximum(count, 1)[:, None]
         mean = np.einsum("tn,tnc->tc", weights, scaled[:, sl])
-        var = np.einsum("tn,tnc->tc", weights, (scaled[:, sl] - mean[:, None]) ** 2)
+        centred = scaled[:, sl] - mean[:, None]
+        std = np.sqrt(np.einsum("tn,tnc->tc", weights, centred**2))
+        cov = np.einsum("tn,tn->t", weights, centred[..., 0] * centred[..., 1])
+        spread = std.prod(1)
         out[:, k, 0] = count / n
         out[seen, k, 1:3] = mean[seen]
-        out[seen, k, 3:5] = np.sqrt(var[seen])
-    return out
+        out[seen, k, 3:5] = std[seen]
+        elongated = seen & (spread > 1e-9)
+        out[elongated, k, 5] = cov[elongated] / spread[elongated]
+    return out if correlation else out[..., :5]

@@ -4,7 +4,7 @@ Per timestep the sequence holds, in order: language (frozen embedding -> linear)
 gripper, GR-1 style), z CLS token, `resampler_latents` Perceiver-resampled patch tokens, with
 `gripper_stream` the same two for the gripper camera's z_gripper (own projections and resampler, as GR-1
 treats rgb_gripper), with `flow_tokens` one token from where the tracked points of each grounded entity
-are (geometry.flow_geometry, flow_slots x 5 -> linear), then the query tokens [ACT], [OBS] x fwd_n,
+are (geometry.flow_geometry, flow_slots x 6 (5 without flow_correlation) -> linear), then the query tokens [ACT], [OBS] x fwd_n,
 [PROG]. A learned timestep embedding is added to every token of a step.
 Attention is causal over time; non-query tokens never attend to query tokens and a query token sees only
 the non-query tokens of its own and earlier steps (and itself). Heads:
@@ -26,7 +26,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from visaflow_policy.configuration import VisaFlowConfig
-from visaflow_policy.geometry import FLOW_FEATURES
 from visaflow_policy.hub import HubModel
 from visaflow_policy.perceiver import PerceiverResampler
 
@@ -175,7 +174,7 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
                                                         config.resampler_dim_head, config.resampler_latents)
             self.gripper_latent_proj = nn.Linear(d, h)
         if config.flow_tokens:
-            self.flow_proj = nn.Linear(config.flow_slots * FLOW_FEATURES, h)
+            self.flow_proj = nn.Linear(config.flow_slots * config.flow_features, h)
         if config.goal_token:
             self.goal_proj = nn.Linear(d, h)
         self.act_query = nn.Parameter(torch.randn(h) * 0.02)
@@ -250,7 +249,7 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         and action_mask bool (B, h, k) feed the CVAE posterior (sampled in training, its mean in eval;
         None: the prior mean, latent 0). With config.cvae False the head is a plain decoder: latent 0 always.
         z_gripper (B, h, z_tokens, z_dim) with config.gripper_stream (None: its tokens masked out, as for videos);
-        flow (B, h, flow_slots, 5) with config.flow_tokens (None: masked out); goal (B, z_tokens, z_dim), the goal
+        flow (B, h, flow_slots, config.flow_features) with config.flow_tokens (None: masked out); goal (B, z_tokens, z_dim), the goal
         image's z, with config.goal_token (required there).
         Returns obs (B, h, fwd_n, obs_targets, z_dim), progress (B, h) and, with `with_actions`,
         arm (B, h, k, 6), gripper_logit (B, h, k), plus mu / logvar (B, h, latent) when actions are given.
@@ -266,6 +265,9 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         if valid is None:
             valid = torch.ones(b, steps, dtype=torch.bool, device=z.device)
         zn = self.z_norm(z)
+        if c.z_dropout >= 1.0 or (self.training and c.z_dropout > 0):  # 1.0: never sees z (an ablation)
+            keep = torch.rand(b, device=z.device) >= c.z_dropout
+            zn = zn * keep[:, None, None, None].to(zn.dtype)
         if c.z_has_cls:
             cls, patches = zn[:, :, 0], zn[:, :, 1:]
         else:
@@ -364,8 +366,8 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
 
     def _flow_tokens(self, flow: torch.Tensor | None, b: int, steps: int,
                      dtype: torch.dtype) -> tuple[list[torch.Tensor], torch.Tensor | None]:
-        """flow (B, h, flow_slots, FLOW_FEATURES) or None -> ([token (B, h, 1, hidden)], flow_valid (B,))."""
-        shared = self._optional_input(flow, "flow", "flow_tokens", (b, steps, self.config.flow_slots, FLOW_FEATURES),
+        """flow (B, h, flow_slots, config.flow_features) or None -> ([token (B, h, 1, hidden)], flow_valid (B,))."""
+        shared = self._optional_input(flow, "flow", "flow_tokens", (b, steps, self.config.flow_slots, self.config.flow_features),
                                       1, dtype)
         if shared is not None:
             return shared

@@ -283,10 +283,9 @@ class Experiment:
         scores = action_predictions(model_dir, store, clips, self.language, model_dir / "action_predictions.png",
                                     label=f"{kind} clips")
         (model_dir / "action_predictions.json").write_text(json.dumps(
-            {"clips": "held out" if held else "training (none held out)", "r2": scores}, indent=2))
-        dims = next(iter(scores.values()))
-        means = {d: [r[d] for r in scores.values() if not math.isnan(r[d])] for d in dims}
-        self.echo(f"  predicted vs expert actions, mean R^2 over {len(scores)} {kind} clips: " + ", ".join(f"{d} {sum(v) / len(v):.2f}" if v else f"{d} -" for d, v in means.items())
+            {"clips": "held out" if held else "training (none held out)", **scores}, indent=2))
+        self.echo(f"  predicted vs expert actions, R^2 over the steps of {len(scores['r2'])} {kind} clips: "
+                  + ", ".join(f"{d} {v:.2f}" if not math.isnan(v) else f"{d} -" for d, v in scores["pooled"].items())
                   + f" -> {model_dir / 'action_predictions.png'}")
 
     def agent_factory(self, arm: str, overlay: bool = False) -> AgentFactory:
