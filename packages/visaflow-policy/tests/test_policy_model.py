@@ -123,8 +123,8 @@ def test_flow_geometry_and_flow_tokens():
     bar = np.array([[[20, 10], [60, 30], [100, 50], [140, 70]]], np.float32)
     mirrored = bar.copy()
     mirrored[..., 1] = 80 - mirrored[..., 1]
-    for points, sign in ((bar, 1.0), (mirrored, -1.0)):
-        g = flow_geometry(points, np.ones((1, 4), bool), [4], (100, 200), slots=1)
+    for tilted, sign in ((bar, 1.0), (mirrored, -1.0)):
+        g = flow_geometry(tilted, np.ones((1, 4), bool), [4], (100, 200), slots=1)
         np.testing.assert_allclose(g[0, 0, 5], sign, atol=1e-6)
     with pytest.raises(ValueError, match="summing to N"):
         flow_geometry(points, visible, [3, 2], (100, 200), slots=3)

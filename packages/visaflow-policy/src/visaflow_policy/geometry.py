@@ -108,4 +108,4 @@ def flow_geometry(points: np.ndarray, visible: np.ndarray, points_per_entity: li
         out[seen, k, 3:5] = std[seen]
         elongated = seen & (spread > 1e-9)
         out[elongated, k, 5] = cov[elongated] / spread[elongated]
-    return out if correlation else out[..., :5]
+    return out if correlation else out[..., :FLOW_FEATURES - 1]
