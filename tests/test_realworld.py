@@ -40,6 +40,15 @@ def test_realworld_quick_writes_results_chart_and_one_video_per_arm_and_setting(
         model = out / "settings" / slug / "train"
         assert {p.name for p in model.iterdir()} >= {"finetune-visa-flow", "finetune-gr-mg", "finetune-diffusion-policy"}
     assert (out / "settings" / "pick_eggplant" / "train" / "finetune-gr-mg" / "goals.safetensors").is_file()
+    # realworld.overrides: ViSA-Flow's own model fields reach its stage 1 and stage 2, and no other arm
+    def model_config(folder: Path) -> dict:
+        return json.loads((folder / "config.json").read_text())
+
+    visa = model_config(out / "settings" / "pick_eggplant" / "train" / "finetune-visa-flow")
+    assert (visa["flow_tokens"], visa["z_dropout"]) == (True, 0.5)
+    assert model_config(out / "train" / "pretrain-full")["flow_tokens"] is True
+    grmg = model_config(out / "settings" / "pick_eggplant" / "train" / "finetune-gr-mg")
+    assert (grmg["flow_tokens"], grmg["z_dropout"]) == (False, 0.0)
 
     # a trained baseline is evaluated by `visaflow eval` too, its flow settings from the model's flow.json
     model = out / "settings" / "pick_eggplant" / "train" / "finetune-diffusion-policy"

@@ -216,3 +216,29 @@ def test_one_spelling_for_plugin_options_on_every_command():
     for command in (["ground"], ["track"], ["extract"], ["eval"], ["encode", "probe"], ["run"], ["finetune"], ["demo"]):
         help_text = CliRunner().invoke(cli, [*command, "--help"]).output
         assert "-o, --option" in help_text and "-option " not in help_text.replace("-o, --option", ""), command
+
+
+def test_a_run_folder_never_shows_another_process_a_half_written_config(tmp_path):
+    """`run_in_processes` opens one folder from several processes at once: each rewrites config.json while the
+    others read it (a truncated file once failed `visaflow realworld` with a JSONDecodeError)."""
+    import threading
+
+    root, config = tmp_path / "run", resolve()
+    Run(root, config)
+    stop, errors = threading.Event(), []
+
+    def read():
+        while not stop.is_set():
+            try:
+                json.loads((root / "config.json").read_text())
+            except json.JSONDecodeError as e:
+                errors.append(e)
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    for _ in range(15):
+        Run(root, config)
+    stop.set()
+    reader.join()
+    assert errors == []
+    assert not list(root.glob(".*.tmp"))

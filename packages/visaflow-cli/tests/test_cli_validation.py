@@ -58,6 +58,8 @@ def test_scale_rejects_bad_fractions():
     (["demo", "--quick", "--set", "flow.points=abc"], "flow.points must be an integer, got 'abc'"),
     (["realworld", "--quick", "--set", 'realworld.arms=["ViSA-Flow", "Nope"]'],
      "realworld.arms: unknown arm(s) 'Nope'; arms: ViSA-Flow, GR-MG, Diffusion Policy"),
+    (["realworld", "--quick", "--set", "realworld.overrides.Nope.z_dropout=0.5"],
+     "realworld.overrides: unknown arm(s) 'Nope'; arms: ViSA-Flow, GR-MG, Diffusion Policy"),
 ])
 def test_expected_failures_are_one_clean_message_and_leave_nothing(tmp_path, args, message):
     out = tmp_path / "out"

@@ -62,6 +62,13 @@ def config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} -> {new!r}"]
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` so that a reader in another process sees the old file or the new one, never half."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def move_aside(root: Path) -> Path:
     """Rename the folder `root` to a free sibling ROOT.previous-YYYYmmdd-HHMMSS[-k] and return that path."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -103,9 +110,10 @@ class Run:
             if diff:
                 log.warning("moved the earlier run of %s to %s", self.root, move_aside(self.root))
         self.root.mkdir(parents=True, exist_ok=True)
-        (self.root / "config.json").write_text(json.dumps(config, indent=2))
-        (self.root / "config.toml").write_text(to_toml(config))
-        (self.root / "versions.json").write_text(json.dumps(versions(), indent=2))
+        # atomic: the processes of `run_in_processes` open the same folder at once and read config.json
+        write_atomic(self.root / "config.json", json.dumps(config, indent=2))
+        write_atomic(self.root / "config.toml", to_toml(config))
+        write_atomic(self.root / "versions.json", json.dumps(versions(), indent=2))
         (self.root / "stages").mkdir(exist_ok=True)
         self._attach_log()
 
@@ -140,8 +148,6 @@ class Run:
         start = time.time()
         result = fn() or {}
         record = {"key": key, "result": result, "seconds": round(time.time() - start, 2)}
-        tmp = marker.with_suffix(".tmp")
-        tmp.write_text(json.dumps(record, indent=2, default=str))
-        tmp.replace(marker)
+        write_atomic(marker, json.dumps(record, indent=2, default=str))
         log.info("stage %s: done in %.1f s", name, record["seconds"])
         return json.loads(json.dumps(result, default=str))

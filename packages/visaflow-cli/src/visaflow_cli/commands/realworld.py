@@ -13,6 +13,8 @@ Each is evaluated on the setting's 12 fixed initial positions. RUN/results.json 
 {"successes", "trials", "subtasks"}}}}, results.md, real_world.png (the paper's chart) and one MP4 per arm and
 setting in RUN/videos. Per-setting run folders: RUN/settings/<setting>/ (resumable like every run).
 `--set realworld.arms='["ViSA-Flow"]'` runs a subset of the arms, `--set realworld.demos.SETTING=0` skips a setting.
+`realworld.overrides.ARM` are that arm's own model config fields (on top of `policy.overrides`, also for its stage 1):
+by default ViSA-Flow's flow tokens and z_dropout 0.5 (the cli README's "Why PickEggplant fails, measured").
 """
 
 from __future__ import annotations
@@ -66,6 +68,10 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
         raise click.UsageError(f"realworld.arms: unknown arm(s) {', '.join(map(repr, unknown)) or '(none given)'}; "
                                f"arms: {', '.join(ARMS)}")
     chosen = {name: ARMS[name] for name in r["arms"]}
+    strange = [a for a in r["overrides"] if a not in ARMS]
+    if strange:
+        raise click.UsageError(f"realworld.overrides: unknown arm(s) {', '.join(map(repr, strange))}; arms: {', '.join(ARMS)}")
+    arm_overrides = {name: dict(r["overrides"].get(name) or {}) for name in chosen}
     own_mae = config["flow"]["encoder"] == "mae" and config["flow"]["encoder_options"].get("weights") == str(out / "mae")
     variants = list(dict.fromkeys(a["variant"] for a in chosen.values()))
     plugins = validate(config, variants, source=False, robot=False, evaluate=True, defer_encoder=own_mae)
@@ -113,20 +119,22 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
                                              "robot": run.done("realworld-robot")["key"]})
     plugins.update(validate(config, variants, source=True, robot=False, evaluate=False))
     stage1 = Experiment(run, config, {}, echo=click.echo, plugins=plugins)
-    staged = list(dict.fromkeys(a["variant"] for a in chosen.values() if a["stage1"]))
+    # stage 1 of a variant takes the model overrides of the arm that starts from it (one such arm per variant)
+    staged = {a["variant"]: arm_overrides[name] for name, a in chosen.items() if a["stage1"]}
     experiments = {}
     for setting in settings:
         sub = copy.deepcopy(config)
         sub["data"]["robot"] = [str(roots[setting])]
         sub["finetune"]["epochs"] = float(r["epochs"]["sequence" if "->" in setting else "single"])
         arms = {name: {"variant": a["variant"], "policy": a["policy"], "pretrain": False,
-                       "init": str(stage1.pretrain_dir(a["variant"])) if a["stage1"] else None}
+                       "init": str(stage1.pretrain_dir(a["variant"])) if a["stage1"] else None,
+                       "overrides": arm_overrides[name]}
                 for name, a in chosen.items()}
         experiments[setting] = Experiment(Run(out / "settings" / _slug(setting), sub, force=kwargs["force"]), sub,
                                           arms, echo=click.echo, plugins=plugins)
     # `workers` processes at once: stage 1 and every setting's feature extraction, then every (setting, arm)'s
     # fine-tuning and evaluation, the longest (two-stage) settings first
-    run_in_processes([stage1.job("pretrain", v) for v in staged]
+    run_in_processes([stage1.job("pretrain", v, o) for v, o in staged.items()]
                      + [experiments[s].job("features", "robot", v) for s in by_cost for v in variants],
                      "stage 1 and features", workers)
     run_in_processes([experiments[s].job("evaluate", arm) for s in by_cost for arm in chosen], "arms", workers)

@@ -168,19 +168,22 @@ class Experiment:
             {"spec": flow_spec(self.config, variant), "language": self.config["language"], "variant": variant},
             indent=2, default=str))
 
-    def _model_config(self):
+    def _model_config(self, overrides: dict[str, Any] | None = None):
+        """The policy preset with `policy.overrides`, then an arm's own `overrides` (VisaFlowConfig fields)."""
         from visaflow_policy.configuration import VisaFlowConfig
 
         policy = self.config["policy"]
-        overrides = {"gripper_stream": bool(self.config["flow"].get("gripper", False)), **policy.get("overrides", {})}
-        return VisaFlowConfig.preset(policy.get("config", "tiny"), **overrides)
+        fields = {"gripper_stream": bool(self.config["flow"].get("gripper", False)), **policy.get("overrides", {}),
+                  **(overrides or {})}
+        return VisaFlowConfig.preset(policy.get("config", "tiny"), **fields)
 
     def pretrain_dir(self, variant: str) -> Path:
         """The folder of `variant`'s stage-1 model."""
         return self.run.path("train", f"pretrain-{variant}")
 
-    def pretrain(self, variant: str) -> Path:
-        """Stage 1 (Eq. 3) on the human-video features of `variant` -> model folder."""
+    def pretrain(self, variant: str, overrides: dict[str, Any] | None = None) -> Path:
+        """Stage 1 (Eq. 3) on the human-video features of `variant` -> model folder. `overrides`: VisaFlowConfig
+        fields on top of `policy.overrides` (those of the arm that starts from it, so its architecture matches)."""
         from visaflow_policy.trainer import pretrain
 
         store = self.features("human", variant)
@@ -188,7 +191,7 @@ class Experiment:
         train = self._train_config("pretrain")
 
         def fn():
-            info = pretrain([store], out, config=self._model_config(), train=train, language=self.language)
+            info = pretrain([store], out, config=self._model_config(overrides), train=train, language=self.language)
             self._write_flow(out, variant)
             end = info["eval_end"]
             self.echo(f"stage 1 ({variant}): {info['steps']} steps on {info['windows']} windows; scored on "
@@ -199,6 +202,8 @@ class Experiment:
 
         key = {"store": self.run.done(f"extract-human-{variant}")["key"], "train": train.to_dict(),
                "policy": self.config["policy"], "language": self.config["language"]}
+        if overrides:
+            key["overrides"] = overrides
         self._stage(f"pretrain-{variant}", out, key, fn)
         return out
 
@@ -206,25 +211,28 @@ class Experiment:
         """Stage 2 (Eq. 4) of `arm` on the robot features of its variant: from the arm's 'init' folder, else
         from its variant's stage 1 when 'pretrain' is on, else from scratch. The arm's 'policy' picks the model:
         `visaflow` (default), `gr-mg` (the same trainer with a goal-image token, then its goal bank) or
-        `diffusion` (Diffusion Policy, its own loss over the same windows; config section `diffusion.overrides`)."""
+        `diffusion` (Diffusion Policy, its own loss over the same windows; config section `diffusion.overrides`).
+        The arm's 'overrides' are its own model config fields, on top of `policy.overrides` (VisaFlowConfig) or
+        `diffusion.overrides` (DiffusionConfig)."""
         from visaflow_core.datasets.calvin import per_task_for_percent
         from visaflow_policy.trainer import finetune
 
         spec = self.arms[arm]
         variant, policy = spec["variant"], spec.get("policy", "visaflow")
         init = spec.get("init")
+        arm_overrides = spec.get("overrides") or {}
         if init is None and spec.get("pretrain"):
-            init = self.pretrain(variant)
+            init = self.pretrain(variant, arm_overrides)
         store = self.features("robot", variant)
         out = self.run.path("train", f"finetune-{slug(arm)}")
         train = self._train_config("finetune")
         per_task = per_task_for_percent(spec["percent"]) if spec.get("percent") is not None else None
-        diffusion = self.config.get("diffusion", {}).get("overrides", {})
+        diffusion = {**self.config.get("diffusion", {}).get("overrides", {}), **arm_overrides}
 
         def fn():
             if policy == "diffusion":
                 return self._train_diffusion(arm, store, out, train, per_task, variant, diffusion)
-            config = self._model_config()
+            config = self._model_config(arm_overrides)
             if policy == "gr-mg":
                 config = config.replace(goal_token=True)
             info = finetune([store], out, init=init, config=config, train=train, language=self.language,
@@ -254,6 +262,8 @@ class Experiment:
             key["arm_policy"] = policy
         if policy == "diffusion":
             key["diffusion"] = diffusion
+        elif arm_overrides:
+            key["overrides"] = arm_overrides
         self._stage(f"finetune-{slug(arm)}", out, key, fn)
         return out
 
