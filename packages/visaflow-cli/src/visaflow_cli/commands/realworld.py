@@ -63,14 +63,12 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
     r, seed = config["realworld"], int(config["seed"])
     if config["eval"]["env"] != "franka":
         raise click.UsageError("visaflow realworld runs on the franka env (drop --env)")
-    unknown = [a for a in r["arms"] if a not in ARMS]
-    if unknown or not r["arms"]:
-        raise click.UsageError(f"realworld.arms: unknown arm(s) {', '.join(map(repr, unknown)) or '(none given)'}; "
-                               f"arms: {', '.join(ARMS)}")
+    for key, names in (("arms", r["arms"]), ("overrides", list(r["overrides"]))):
+        unknown = [a for a in names if a not in ARMS]
+        if unknown or (key == "arms" and not names):
+            raise click.UsageError(f"realworld.{key}: unknown arm(s) {', '.join(map(repr, unknown)) or '(none given)'}; "
+                                   f"arms: {', '.join(ARMS)}")
     chosen = {name: ARMS[name] for name in r["arms"]}
-    strange = [a for a in r["overrides"] if a not in ARMS]
-    if strange:
-        raise click.UsageError(f"realworld.overrides: unknown arm(s) {', '.join(map(repr, strange))}; arms: {', '.join(ARMS)}")
     arm_overrides = {name: dict(r["overrides"].get(name) or {}) for name in chosen}
     own_mae = config["flow"]["encoder"] == "mae" and config["flow"]["encoder_options"].get("weights") == str(out / "mae")
     variants = list(dict.fromkeys(a["variant"] for a in chosen.values()))
