@@ -148,10 +148,13 @@ def test_gripper_camera_and_flow_tokens_from_recording_to_agent(tmp_path, models
                           {"instruction": text, "task": "open_drawer", "domain": "robot",
                            "points_per_entity": flow.info["points_per_entity"], "frame_size": flow.info["frame_size"]})
         assert flow.info["points_per_entity"] and flow.info["frame_size"] == [200, 200]
-        config = VisaFlowConfig.preset("tiny", gripper_stream=True, flow_tokens=True,
+        config = VisaFlowConfig.preset("tiny", gripper_stream=True, flow_tokens=True, flow_axis=True,
                                        language_options={"weights": str(models / "lm")})
         quick = {"batch_size": 4, "max_steps": 3, "progress_bar": False, "eval_windows": 8}
         finetune(tmp_path / "robot", tmp_path / "run", config=config, train=TrainConfig.for_stage("finetune", **quick))
+        trained = VisaFlowConfig.load(tmp_path / "run")  # the flow token's statistics, from the two clips' 16 frames
+        assert trained.flow_features == 8 and len(trained.flow_mean) == len(trained.flow_std) == 3 * 8
+        assert trained.flow_mean[0] > 0 and min(trained.flow_std) > 0.0099  # the gripper's points are seen
 
         agent = registry.create("policy", "visaflow", run_dir=str(tmp_path / "run"), featurizer=_featurizer(models),
                                 entity_names=env.entity_names)

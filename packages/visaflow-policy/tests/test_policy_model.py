@@ -126,6 +126,19 @@ def test_flow_geometry_and_flow_tokens():
     for tilted, sign in ((bar, 1.0), (mirrored, -1.0)):
         g = flow_geometry(tilted, np.ones((1, 4), bool), [4], (100, 200), slots=1)
         np.testing.assert_allclose(g[0, 0, 5], sign, atol=1e-6)
+        # the principal axis at +-45 degrees in the scaled frame: (cos 2θ, sin 2θ) = (0, +-1)
+        g8 = flow_geometry(tilted, np.ones((1, 4), bool), [4], (100, 200), slots=1, axis=True)
+        assert g8.shape == (1, 1, FLOW_FEATURES)
+        np.testing.assert_array_equal(g8[..., :6], g)
+        np.testing.assert_allclose(g8[0, 0, 6:], [0.0, sign], atol=1e-6)
+    # a horizontal row is (1, 0) whichever end comes first, a vertical one (-1, 0); a point alone has no axis
+    row = np.array([[[10, 50], [90, 50], [170, 50], [50, 20], [50, 80]]], np.float32)
+    g8 = flow_geometry(row, np.ones((1, 5), bool), [3, 2], (100, 200), slots=3, axis=True)
+    np.testing.assert_allclose(g8[0, :2, 6:], [[1.0, 0.0], [-1.0, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(flow_geometry(row[:, ::-1], np.ones((1, 5), bool), [2, 3], (100, 200), slots=2,
+                                             axis=True)[0, 1, 6:], [1.0, 0.0], atol=1e-6)
+    lone = flow_geometry(row, np.array([[True, False, False, True, True]]), [3, 2], (100, 200), slots=2, axis=True)
+    assert not lone[0, 0, 3:].any() and lone[0, 0, 0] == pytest.approx(1 / 3)
     with pytest.raises(ValueError, match="summing to N"):
         flow_geometry(points, visible, [3, 2], (100, 200), slots=3)
 
@@ -133,8 +146,8 @@ def test_flow_geometry_and_flow_tokens():
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, flow_tokens=True)
     model = VisaFlowModel(cfg).eval()
     x = _inputs(cfg, b=1)
-    flow = torch.randn(1, cfg.history, cfg.flow_slots, FLOW_FEATURES)
-    assert cfg.flow_features == FLOW_FEATURES  # the presets add the correlation
+    flow = torch.randn(1, cfg.history, cfg.flow_slots, 6)
+    assert cfg.flow_features == 6  # the presets add the correlation
     a, b = model(**x, flow=flow), model(**x, flow=flow + 1.0)
     assert not torch.allclose(a["arm"], b["arm"], atol=1e-4)  # where the entities are reaches [ACT]
     assert torch.isfinite(model(**x)["arm"]).all()  # absent: masked out
@@ -145,6 +158,22 @@ def test_flow_geometry_and_flow_tokens():
     assert torch.isfinite(VisaFlowModel(old).eval()(**x, flow=flow[..., :5])["arm"]).all()
     g5 = flow_geometry(points, visible, [2, 2], (100, 200), slots=3, correlation=False)
     np.testing.assert_array_equal(g5, flow_geometry(points, visible, [2, 2], (100, 200), slots=3)[..., :5])
+    axis = cfg.replace(flow_axis=True)  # the principal axis: two more features per slot
+    assert axis.flow_features == FLOW_FEATURES and VisaFlowConfig().flow_axis is False
+    with pytest.raises(ValueError, match="flow must be"):
+        VisaFlowModel(axis).eval()(**x, flow=flow)
+    assert torch.isfinite(VisaFlowModel(axis).eval()(**x, flow=torch.randn(1, cfg.history, cfg.flow_slots, 8))["arm"]).all()
+    # flow_mean / flow_std normalise the token's inputs: the same weights on (flow - mean) / std give the same actions
+    n = cfg.flow_slots * cfg.flow_features
+    mean, std = torch.linspace(-0.5, 0.5, n), torch.linspace(0.05, 2.0, n)
+    normalised = VisaFlowModel(cfg.replace(flow_mean=mean.tolist(), flow_std=std.tolist())).eval()
+    normalised.load_state_dict(model.state_dict())
+    torch.testing.assert_close(normalised(**x, flow=flow)["arm"],
+                               model(**x, flow=((flow.flatten(2) - mean) / std).view_as(flow))["arm"])
+    with pytest.raises(ValueError, match="flow_slots x flow_features"):
+        cfg.replace(flow_mean=[0.0] * 5)
+    with pytest.raises(ValueError, match="flow_std must be positive"):
+        cfg.replace(flow_std=[0.0] * n)
 
 
 def test_z_dropout_blanks_image_features_of_whole_samples_in_training():

@@ -133,7 +133,8 @@ class VisaFlowAgent(FeaturizedAgent):
         if cfg.flow_tokens:
             f = self.featurizer
             self._flow.append(flow_geometry(f.last_points[None], f.last_visible[None], f.info["points_per_entity"],
-                                            frame.shape[:2], cfg.flow_slots, cfg.flow_correlation)[0])
+                                            frame.shape[:2], cfg.flow_slots, cfg.flow_correlation,
+                                            cfg.flow_axis)[0])
         n, h = len(self._z), cfg.history
         valid = torch.arange(h, device=self.device) >= h - n
         with torch.no_grad():

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from visaflow_policy.geometry import FLOW_FEATURES, STATE_DIM
+from visaflow_policy.geometry import STATE_DIM, flow_feature_columns
 
 CONFIG_NAME = "config.json"
 
@@ -74,6 +74,15 @@ class VisaFlowConfig:
     # the flow token's 6th feature per slot, the x-y correlation of the points (an object's tilt); the presets turn
     # it on, False is the 5-feature token of version 0.2 (checkpoints without the key load as before)
     flow_correlation: bool = False
+    # two more features per slot, the direction of the points' principal axis as (cos 2θ, sin 2θ) (an elongated
+    # object's yaw, which the stds and correlation give only through a division and an arctan); False: as before
+    flow_axis: bool = False
+    # per-feature mean / std of the flow token's flow_slots x flow_features values, filled by the trainer from the
+    # clips of the stage it trains when flow_normalise (as state_mean / state_std); None: raw values (checkpoints
+    # without the keys, or flow_normalise=False)
+    flow_normalise: bool = True
+    flow_mean: list[float] | None = None
+    flow_std: list[float] | None = None
     # GR-MG's goal conditioning: one token per step from the goal image's z (its CLS token; `gr-mg` baseline)
     goal_token: bool = False
 
@@ -94,6 +103,13 @@ class VisaFlowConfig:
                 raise ValueError(f"VisaFlowConfig.{name} needs state_dim - 1 = {self.state_dim - 1} values, got {len(value)}")
         if self.state_std is not None and min(self.state_std) <= 0:
             raise ValueError("VisaFlowConfig.state_std must be positive")
+        for name in ("flow_mean", "flow_std"):
+            value = getattr(self, name)
+            if value is not None and len(value) != self.flow_slots * self.flow_features:
+                raise ValueError(f"VisaFlowConfig.{name} needs flow_slots x flow_features = "
+                                 f"{self.flow_slots * self.flow_features} values, got {len(value)}")
+        if self.flow_std is not None and min(self.flow_std) <= 0:
+            raise ValueError("VisaFlowConfig.flow_std must be positive")
         if self.z_has_cls and self.z_tokens < 2:
             raise ValueError("z_has_cls needs at least one patch token besides the CLS token (z_tokens >= 2)")
 
@@ -109,8 +125,8 @@ class VisaFlowConfig:
 
     @property
     def flow_features(self) -> int:
-        """Features per flow slot (geometry.flow_geometry): 6 with flow_correlation, else 5."""
-        return FLOW_FEATURES if self.flow_correlation else FLOW_FEATURES - 1
+        """Features per flow slot (geometry.flow_geometry): 5, + 1 with flow_correlation, + 2 with flow_axis."""
+        return len(flow_feature_columns(self.flow_correlation, self.flow_axis))
 
     @property
     def gripper_tokens(self) -> int:

@@ -191,6 +191,19 @@ class WindowDataset(torch.utils.data.Dataset):
         store, cid, _ = self.clips[c]
         return state_features(np.asarray(store.load(cid, keys=["robot_obs"])["robot_obs"], np.float64))
 
+    def clip_flow(self, c: int) -> np.ndarray:
+        """The flow token's features (T, flow_slots, flow_features) of clip c, read without its z."""
+        store, cid, info = self.clips[c]
+        return self._flow(store.load(cid, keys=["points", "visible"]), store, cid, info)
+
+    def _flow(self, arrays: dict, store: Any, cid: str, info: dict) -> np.ndarray:
+        cfg = self.config
+        if "frame_size" not in info:
+            raise ValueError(f"clip {cid!r} in {store.root} has no frame_size in its info; re-extract it with this "
+                             f"version of visaflow-encode to train with flow_tokens")
+        return flow_geometry(arrays["points"], arrays["visible"], info["points_per_entity"], info["frame_size"],
+                             cfg.flow_slots, cfg.flow_correlation, cfg.flow_axis)
+
     def _clip(self, c: int) -> dict[str, torch.Tensor]:
         if c in self._cache:
             self._cache.move_to_end(c)
@@ -208,11 +221,7 @@ class WindowDataset(torch.utils.data.Dataset):
         if gripper:
             data["z_gripper"] = torch.from_numpy(np.ascontiguousarray(arrays["z_gripper"], dtype=np.float32))
         if cfg.flow_tokens:
-            if "frame_size" not in info:
-                raise ValueError(f"clip {cid!r} in {store.root} has no frame_size in its info; re-extract it with this "
-                                 f"version of visaflow-encode to train with flow_tokens")
-            data["flow"] = torch.from_numpy(flow_geometry(arrays["points"], arrays["visible"], info["points_per_entity"],
-                                                          info["frame_size"], cfg.flow_slots, cfg.flow_correlation))
+            data["flow"] = torch.from_numpy(self._flow(arrays, store, cid, info))
         if self.stage == "finetune":
             robot_obs, data["actions"] = self._ee_actions(arrays)
             data["state"] = torch.from_numpy(state_features(robot_obs))

@@ -67,19 +67,28 @@ def state_features(robot_obs: np.ndarray) -> np.ndarray:
     return np.concatenate([robot_obs[..., :3], np.sin(euler), np.cos(euler), robot_obs[..., 14:15]], -1).astype(np.float32)
 
 
-FLOW_FEATURES = 6  # per entity slot: visible fraction, mean x, mean y, std x, std y, correlation of x and y
+#: Per entity slot: visible fraction, mean x, mean y, std x, std y, correlation of x and y, cos 2θ, sin 2θ of the
+#: points' principal axis.
+FLOW_FEATURES = 8
+
+
+def flow_feature_columns(correlation: bool = True, axis: bool = False) -> list[int]:
+    """Which of the FLOW_FEATURES columns a token keeps: the first five always, then the correlation, then the axis."""
+    return [0, 1, 2, 3, 4] + [5] * correlation + [6, 7] * axis
 
 
 def flow_geometry(points: np.ndarray, visible: np.ndarray, points_per_entity: list[int],
-                  frame_size: tuple[int, int], slots: int, correlation: bool = True) -> np.ndarray:
-    """Where each grounded entity's tracked points are: (T, N, 2) px, visible (T, N) -> (T, slots, 6) float32
-    ((T, slots, 5) without `correlation`, the token of version 0.2).
+                  frame_size: tuple[int, int], slots: int, correlation: bool = True, axis: bool = False) -> np.ndarray:
+    """Where each grounded entity's tracked points are: (T, N, 2) px, visible (T, N) -> (T, slots, F) float32, F =
+    len(flow_feature_columns(correlation, axis)): 5 (the token of version 0.2), 6 with `correlation`, 8 with both.
 
     The points of entity k are the k-th run of `points_per_entity` (the pipeline's sampling order: the
     manipulator first, then the instruction's objects). Per slot: visible fraction, then mean and std of
     the visible points' x, y scaled to [-1, 1] by `frame_size` (H, W), then the correlation of x and y
-    (the sign of an elongated entity's tilt, which the stds alone cannot tell); slots past the entities,
-    and entities with no visible point, are all zeros.
+    (the sign of an elongated entity's tilt, which the stds alone cannot tell), then with `axis` the
+    direction of the points' principal axis as (cos 2θ, sin 2θ) (θ its angle from the image x axis, doubled
+    so that θ and θ + π, the same axis, are one value; zeros for points with no main direction). Slots past
+    the entities, and entities with no visible point, are all zeros.
     """
     points, visible = np.asarray(points, np.float64), np.asarray(visible, bool)
     if points.ndim != 3 or visible.shape != points.shape[:2] or sum(points_per_entity) != points.shape[1]:
@@ -108,4 +117,9 @@ def flow_geometry(points: np.ndarray, visible: np.ndarray, points_per_entity: li
         out[seen, k, 3:5] = std[seen]
         elongated = seen & (spread > 1e-9)
         out[elongated, k, 5] = cov[elongated] / spread[elongated]
-    return out if correlation else out[..., :FLOW_FEATURES - 1]
+        # (cos 2θ, sin 2θ) = (var x - var y, 2 cov) / its norm: the norm is the eigenvalue gap of the covariance
+        doubled = np.stack([std[:, 0] ** 2 - std[:, 1] ** 2, 2 * cov], -1)
+        gap = np.linalg.norm(doubled, axis=-1)
+        directed = seen & (gap > 1e-9)
+        out[directed, k, 6:8] = doubled[directed] / gap[directed, None]
+    return out[..., flow_feature_columns(correlation, axis)]

@@ -4,7 +4,7 @@ Per timestep the sequence holds, in order: language (frozen embedding -> linear)
 gripper, GR-1 style), z CLS token, `resampler_latents` Perceiver-resampled patch tokens, with
 `gripper_stream` the same two for the gripper camera's z_gripper (own projections and resampler, as GR-1
 treats rgb_gripper), with `flow_tokens` one token from where the tracked points of each grounded entity
-are (geometry.flow_geometry, flow_slots x 6 (5 without flow_correlation) -> linear), then the query tokens [ACT], [OBS] x fwd_n,
+are (geometry.flow_geometry, flow_slots x config.flow_features -> linear), then the query tokens [ACT], [OBS] x fwd_n,
 [PROG]. A learned timestep embedding is added to every token of a step.
 Attention is causal over time; non-query tokens never attend to query tokens and a query token sees only
 the non-query tokens of its own and earlier steps (and itself). Heads:
@@ -175,6 +175,9 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
             self.gripper_latent_proj = nn.Linear(d, h)
         if config.flow_tokens:
             self.flow_proj = nn.Linear(config.flow_slots * config.flow_features, h)
+            n_flow = config.flow_slots * config.flow_features
+            self.register_buffer("flow_mean", torch.tensor(config.flow_mean or [0.0] * n_flow), persistent=False)
+            self.register_buffer("flow_std", torch.tensor(config.flow_std or [1.0] * n_flow), persistent=False)
         if config.goal_token:
             self.goal_proj = nn.Linear(d, h)
         self.act_query = nn.Parameter(torch.randn(h) * 0.02)
@@ -371,7 +374,8 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
                                       1, dtype)
         if shared is not None:
             return shared
-        return [self.flow_proj(flow.flatten(2).to(dtype))[:, :, None]], torch.ones(b, dtype=torch.bool, device=flow.device)
+        flow = (flow.flatten(2).to(dtype) - self.flow_mean.to(dtype)) / self.flow_std.to(dtype)
+        return [self.flow_proj(flow)[:, :, None]], torch.ones(b, dtype=torch.bool, device=flow.device)
 
     # ----- persistence: save_pretrained / from_pretrained / push_to_hub come from HubModel (hub.py) ----------
     def load_matching(self, state: dict[str, torch.Tensor]) -> dict[str, list[str]]:

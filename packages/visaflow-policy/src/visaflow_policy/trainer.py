@@ -162,6 +162,14 @@ def state_statistics(dataset: WindowDataset, min_std: float = 1e-2) -> dict[str,
     return {"state_mean": states.mean(0).tolist(), "state_std": np.maximum(states.std(0), min_std).tolist()}
 
 
+def flow_statistics(dataset: WindowDataset, min_std: float = 1e-2) -> dict[str, list[float]]:
+    """{"flow_mean", "flow_std"}: per-feature statistics of the flow token's flow_slots x flow_features values over
+    every frame of the dataset's clips (std floored at `min_std`: an absent slot's zeros are centred, not blown up)."""
+    flows = np.concatenate([dataset.clip_flow(c).reshape(-1, dataset.config.flow_slots * dataset.config.flow_features)
+                            for c in range(len(dataset.clips))])
+    return {"flow_mean": flows.mean(0).tolist(), "flow_std": np.maximum(flows.std(0), min_std).tolist()}
+
+
 def _baselines(batch: dict[str, torch.Tensor], stage: str, action_means: torch.Tensor | None) -> dict[str, torch.Tensor]:
     """Trivial predictors scored like the model: copy-current z for [OBS]; task-mean action (B, 7) for [ACT]."""
     import torch.nn.functional as F
@@ -333,6 +341,8 @@ def run_training(
     eval_set = WindowDataset(held_out or train_clips, cfg, language, stage)
     if stage == "finetune" and cfg.state_mean is None:
         cfg = cfg.replace(**state_statistics(dataset))
+    if cfg.flow_tokens and cfg.flow_normalise:  # every stage its own clips' (stage 1's hands are not the gripper)
+        cfg = cfg.replace(**flow_statistics(dataset))
     model = VisaFlowModel(cfg)
     init_report = None
     if init_dir is not None:
