@@ -33,9 +33,12 @@ def data() -> None:
 @click.option("--noise", default=0.05, show_default=True, help="Std of the expert's arm action noise (CALVIN units).")
 @click.option("--start-noise", "start_noise", default=0.0, show_default=True, type=click.FloatRange(min=0),
               help="Start each demonstration with the tcp moved by up to this many cm in a seeded direction.")
+@click.option("--pushes", default=0.0, show_default=True, type=click.FloatRange(0, 1),
+              help="Franka: per-step rate of DART-style pushes on the way to a grasp (the recorded action stays the expert's).")
 @click.option("--language", default="minilm", show_default=True, help="Language encoder for ['language']['emb'] ('none': zeros).")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path))
-def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, noise, start_noise, language, out) -> None:
+def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, noise, start_noise, pushes, language,
+             out) -> None:
     """Record expert demonstrations into OUT/training (train scenes) and OUT/validation; resumable."""
     language = None if language.lower() in ("", "none") else language
     if env_name == "franka":
@@ -48,10 +51,12 @@ def generate(env_name, scenes, per_task, val_scenes, val_per_task, tasks, seed, 
         splits = [("training", per_task)] + ([("validation", val_per_task)] if _csv(val_scenes) else [])
         for split, k in splits:
             summary = record_franka(out, settings, per_task=k, split=split, seed=seed, noise=noise,
-                                    start_noise_cm=start_noise, language=language)
+                                    start_noise_cm=start_noise, pushes=pushes, language=language)
             click.echo(f"{split}: {summary['episodes']} episodes ({summary['windows']} annotated windows), "
                        f"{summary['frames']} frames, {summary['failed_attempts']} failed attempts re-drawn -> {summary['path']}")
         return
+    if pushes:
+        raise click.BadParameter("pushes are recorded on --env franka only", param_hint="--pushes")
     from visaflow_envs.calvin.recording import record_split
 
     splits = [("training", _csv(scenes), per_task or 2)]
