@@ -100,9 +100,9 @@ REALWORLD: dict[str, Any] = {
         "videos": 100, "video_size": 200, "video_frames": [24, 32],
         "demos": {"move_container": 46, "pick_eggplant": 54, "move_container->pick_eggplant": 50},
         "noise": 0.05, "start_noise": 0.0,
-        # DART-style pushes while recording (per-step rate; visaflow_envs.franka.recording.Pushes): the demos show the
-        # expert taking back x-y errors on the way to a grasp (the cli README's "Pushes while recording")
-        "pushes": 0.1,
+        # DART-style pushes while recording (per-step rate; visaflow_envs.franka.recording.Pushes): off, since at 0.1
+        # they measured no gain over the two seeds (the cli README's "Pushes while recording")
+        "pushes": 0.0,
         "workers": 2,  # processes that record, extract, train and evaluate at once (one setting or arm each)
         "arms": ["ViSA-Flow", "GR-MG", "Diffusion Policy"],  # the arms trained and evaluated on every setting
         # each arm's own model config fields (its stage 1's too): ViSA-Flow reads its flow as per-entity tokens and
