@@ -173,7 +173,17 @@ def test_cli_extract_reports_unknown_plugins(tmp_path, calvin_dir, tiny_mae):
     assert "visaflow plugins list" in result.output
 
 
-def test_short_clips_and_non_finite_features_are_rejected_by_name_and_the_rest_stored(tmp_path, clips, tiny_mae, caplog):
+def test_overlapped_extraction_writes_the_serial_store(tmp_path, clips, tiny_mae):
+    """The next clip prepared in a thread while this one is encoded changes no byte of the store."""
+    serial = extract(clips, tmp_path / "serial", spec(tiny_mae), overlap=False, clips_per_shard=3, progress=False)
+    overlapped = extract(clips, tmp_path / "overlap", spec(tiny_mae), clips_per_shard=3, progress=False)
+    assert serial["written"] == overlapped["written"] == 4
+    assert store_files(tmp_path / "serial") == store_files(tmp_path / "overlap")
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_short_clips_and_non_finite_features_are_rejected_by_name_and_the_rest_stored(tmp_path, clips, tiny_mae, caplog,
+                                                                                      overlap):
     import dataclasses
 
     from visaflow_encode.pipeline import FlowPipeline
@@ -188,14 +198,20 @@ def test_short_clips_and_non_finite_features_are_rejected_by_name_and_the_rest_s
         def config(self):
             return pipeline.config()
 
-        def __call__(self, clip):
-            arrays, info = pipeline(clip)
+        def prepare(self, clip):
+            return pipeline.prepare(clip)
+
+        def finish(self, clip, prepared):
+            arrays, info = pipeline.finish(clip, prepared)
             if clip.clip_id == clips[2].clip_id:
                 arrays["z"] = np.full_like(arrays["z"], np.nan)
             return arrays, info
 
+        def __call__(self, clip):
+            return self.finish(clip, self.prepare(clip))
+
     summary = extract([clips[0], short, clips[2], clips[3]], tmp_path / "f", spec(tiny_mae), pipeline=NaNOnSecond(),
-                      progress=False)
+                      overlap=overlap, progress=False)
     assert summary["written"] == 2 and [r["clip"] for r in summary["rejected"]] == ["one-frame", clips[2].clip_id]
     assert "1 frame(s); tracking needs at least 2" in summary["rejected"][0]["reason"]
     assert "non-finite values (NaN / inf) in z" in summary["rejected"][1]["reason"]

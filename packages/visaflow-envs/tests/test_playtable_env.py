@@ -87,6 +87,26 @@ def test_render_only_what_is_consumed_keeps_the_images_the_same():
         PlaytableEnv(static_size=4)
 
 
+@pytest.mark.parametrize("scene", ["A", "D"])
+def test_floor_drawn_last_renders_the_frames_of_the_floor_drawn_first(scene):
+    """The visual-only floor made last (shaded only where it shows) gives the images of pybullet's own floor."""
+    with PlaytableEnv(scene=scene, static_size=96) as env:
+        env.reset(seed=2)
+        env.step(np.array([0.6, 0.4, -0.5, 0.0, 0.0, 0.3, 1.0]))
+        p, cid = env._p, env._cid
+        last = env.render_static(), env.render_gripper()
+        assert p.getVisualShapeData(env.floor, physicsClientId=cid)[0][7][3] == 0.0  # the collision floor is hidden
+        assert p.getNumJoints(env.floor_visual, physicsClientId=cid) == 0
+        assert p.getCollisionShapeData(env.floor_visual, -1, physicsClientId=cid) == ()  # nothing to collide with
+        p.changeVisualShape(env.floor_visual, -1, rgbaColor=(1, 1, 1, 0), physicsClientId=cid)
+        p.changeVisualShape(env.floor, -1, rgbaColor=(1, 1, 1, 1), physicsClientId=cid)
+        first = env.render_static(), env.render_gripper()
+    for key in ("rgb_static", "seg_static"):
+        np.testing.assert_array_equal(last[0][key], first[0][key])
+    np.testing.assert_array_equal(last[1], first[1])
+    assert (last[0]["rgb_static"] != last[0]["rgb_static"][0, 0]).any()
+
+
 def test_on_demand_segmentation_is_rendered_only_when_asked():
     action = np.array([0.5, -0.3, 0.2, 0.0, 0.0, 0.0, 1.0])
     with PlaytableEnv(scene="D", static_size=64) as full, PlaytableEnv(scene="D", static_size=64,

@@ -9,6 +9,10 @@ holds instruction, instructions (the task's paraphrases from clip.meta["instruct
 [instruction]: list[str], non-empty), task, domain, length, phrases, entities found, points per
 entity, visible fraction and warnings.
 
+Locally (`overlap=True`, the default) clip k+1's grounding, tracking, Eq. 1 and Eq. 2 run in a thread while clip k
+is encoded, so on two cores extraction costs about max(track, encode) a clip rather than their sum (OpenCV and torch
+release the GIL); the records are the same as the serial path's.
+
 Resumable: clips already in the store are skipped, and results are written in input order on both
 engines, so a run killed at any moment and restarted ends with the same store as an uninterrupted run.
 
@@ -23,6 +27,7 @@ import json
 import logging
 import time
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -69,12 +74,14 @@ def _jsonable_meta(meta: dict[str, Any]) -> dict[str, Any]:
 
 
 def clip_record(pipeline: FlowPipeline, clip: Clip, z_dtype: str = "float16",
-                extras: Iterable[str] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+                extras: Iterable[str] | None = None, prepared: Future | None = None
+                ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Run the pipeline on one clip -> (arrays, info) ready for `FeatureStoreWriter.add`.
 
     extras: names of clip.extras to store; None stores every extra that is not an image.
+    prepared: a future of `pipeline.prepare(clip)` (then only the encoder runs here).
     """
-    arrays, info = pipeline(clip)
+    arrays, info = pipeline(clip) if prepared is None else pipeline.finish(clip, prepared.result())
     for key in ("z", "z_gripper"):
         if key in arrays:
             arrays[key] = arrays[key].astype(z_dtype)
@@ -112,7 +119,7 @@ class _Worker:
 
 
 def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None = None, *,
-            pipeline: FlowPipeline | None = None, engine: str = "local", num_workers: int = 2,
+            pipeline: FlowPipeline | None = None, engine: str = "local", num_workers: int = 2, overlap: bool = True,
             address: str | None = None, clips_per_shard: int = 32, z_dtype: str = "float16",
             extras: Iterable[str] | None = None, meta: dict[str, Any] | None = None,
             progress: bool | None = None, total: int | None = None) -> dict[str, Any]:
@@ -120,8 +127,9 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
 
     spec: keyword arguments of `FlowPipeline.from_registry` (plugin names, options, radius, alpha, ...);
     required for engine="ray" (each worker builds its own pipeline). pipeline: a prebuilt pipeline
-    for engine="local" (spec then only describes it in the store meta). address: a Ray cluster
-    address (None starts a local Ray). progress None: a bar only on a terminal.
+    for engine="local" (spec then only describes it in the store meta). overlap (local): prepare the next clip in a
+    thread while this one is encoded. address: a Ray cluster address (None starts a local Ray). progress None: a bar
+    only on a terminal.
     """
     if engine not in ("local", "ray"):
         raise ValueError(f"engine must be 'local' or 'ray', got {engine!r}")
@@ -133,8 +141,16 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
     start = time.perf_counter()
     if engine == "local":
         pipeline = pipeline if pipeline is not None else FlowPipeline.from_registry(**spec)
-        return _write(clips, out, pipeline.config(), lambda clip: clip_record(pipeline, clip, z_dtype, extras), None,
-                      spec, z_dtype, meta, clips_per_shard, progress, total, start, engine)
+        if not overlap:
+            return _write(clips, out, pipeline.config(), lambda clip: clip_record(pipeline, clip, z_dtype, extras),
+                          None, spec, z_dtype, meta, clips_per_shard, progress, total, start, engine)
+        with ThreadPoolExecutor(1, thread_name_prefix="visaflow-prepare") as pool:
+            def resolve(ref):
+                clip, prepared = ref
+                return clip_record(pipeline, clip, z_dtype, extras, prepared)
+
+            return _write(clips, out, pipeline.config(), lambda clip: (clip, pool.submit(pipeline.prepare, clip)),
+                          (resolve, 2), spec, z_dtype, meta, clips_per_shard, progress, total, start, engine)
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     if address is None:

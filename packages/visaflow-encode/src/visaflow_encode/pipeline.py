@@ -157,28 +157,41 @@ class FlowPipeline:
             raise ValueError(f"tracker returned points {tracks.points.shape}, expected {(len(frames), len(queries), 2)}")
         return tracks, info
 
-    def features(self, frames: np.ndarray, tracks: Tracks, chunk: int = 32) -> np.ndarray:
-        """Eq. 1 + Eq. 2 + phi: frames uint8 (T, H, W, 3), tracks (T, N) -> z float32 (T, n_tokens, D), in chunks."""
+    def modulated(self, frames: np.ndarray, tracks: Tracks, chunk: int = 32) -> np.ndarray:
+        """Eq. 1 + Eq. 2: frames uint8 (T, H, W, 3), tracks (T, N) -> the modulated frames float32 (T, H, W, 3)."""
         frames = check_video(frames, "frames")
         size = frames.shape[1:3]
-        parts = []
+        out = np.empty(frames.shape, np.float32)
         for i in range(0, len(frames), chunk):
             sl = slice(i, i + chunk)
-            m = amplification_mask(tracks.points[sl], tracks.visible[sl], size, self.radius)
-            parts.append(self.encoder.encode(modulate(frames[sl], m, self.alpha)))
-        return np.concatenate(parts)
+            out[sl] = modulate(frames[sl], amplification_mask(tracks.points[sl], tracks.visible[sl], size, self.radius),
+                               self.alpha)
+        return out
+
+    def encode(self, frames: np.ndarray, chunk: int = 32) -> np.ndarray:
+        """phi in chunks: frames (T, H, W, 3) in [0, 255] -> z float32 (T, n_tokens, D)."""
+        return np.concatenate([self.encoder.encode(frames[i:i + chunk]) for i in range(0, len(frames), chunk)])
+
+    def features(self, frames: np.ndarray, tracks: Tracks, chunk: int = 32) -> np.ndarray:
+        """Eq. 1 + Eq. 2 + phi: frames uint8 (T, H, W, 3), tracks (T, N) -> z float32 (T, n_tokens, D), in chunks."""
+        return self.encode(self.modulated(frames, tracks, chunk), chunk)
 
     def gripper_features(self, frames: np.ndarray, chunk: int = 32) -> np.ndarray:
         """phi on the gripper camera, unmodulated: frames uint8 (T, h, w, 3) -> z_gripper float32 (T, n_tokens, D)."""
-        frames = check_video(frames, "rgb_gripper")
-        return np.concatenate([self.encoder.encode(frames[i:i + chunk]) for i in range(0, len(frames), chunk)])
+        return self.encode(check_video(frames, "rgb_gripper"), chunk)
 
-    def __call__(self, clip: Clip) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """One clip -> (arrays, info). arrays: z float32 (T, n_tokens, D), points float32 (T, N, 2), visible bool
-        (T, N) and, with `gripper` on a clip that has extras["rgb_gripper"], z_gripper float32 (T, n_tokens, D)."""
+    def prepare(self, clip: Clip) -> dict[str, Any]:
+        """Everything before the encoder (grounding, tracking, Eq. 1, Eq. 2) -> {"modulated": float32 (T, H, W, 3),
+        "tracks": Tracks (T, N), "info"}; `finish` encodes it. `extract` runs the next clip's `prepare` in a thread
+        while this clip is encoded (OpenCV and torch release the GIL)."""
         tracks, info = self.track(clip.frames, clip.instruction, clip.domain, clip.segmentation,
                                   clip.meta.get("placeholders"))
-        arrays = {"z": self.features(clip.frames, tracks), "points": tracks.points, "visible": tracks.visible}
+        return {"modulated": self.modulated(clip.frames, tracks), "tracks": tracks, "info": info}
+
+    def finish(self, clip: Clip, prepared: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """`prepare`'s output for `clip` -> (arrays, info), as `__call__`."""
+        tracks, info = prepared["tracks"], prepared["info"]
+        arrays = {"z": self.encode(prepared["modulated"]), "points": tracks.points, "visible": tracks.visible}
         if self.gripper and "rgb_gripper" in clip.extras:
             arrays["z_gripper"] = self.gripper_features(np.asarray(clip.extras["rgb_gripper"]))
         info["visible_fraction"] = float(tracks.visible.mean()) if tracks.visible.size else 0.0
@@ -187,6 +200,11 @@ class FlowPipeline:
             info["warnings"].append(f"all points lost in {len(lost)} of {len(clip.frames)} frames (first: frame "
                                     f"{int(lost[0])}): Eq. 1's mask is empty there, so z encodes the raw frame")
         return arrays, info
+
+    def __call__(self, clip: Clip) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """One clip -> (arrays, info). arrays: z float32 (T, n_tokens, D), points float32 (T, N, 2), visible bool
+        (T, N) and, with `gripper` on a clip that has extras["rgb_gripper"], z_gripper float32 (T, n_tokens, D)."""
+        return self.finish(clip, self.prepare(clip))
 
     def timings(self, clip: Clip, repeats: int = 3) -> dict[str, float]:
         """Seconds per stage on `clip` (best of `repeats`) and the overhead of the full pipeline over

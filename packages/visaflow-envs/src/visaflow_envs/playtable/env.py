@@ -175,6 +175,22 @@ class PlaytableEnv(gymnasium.Env):
                            self.slider: "slider", self.button: "button", self.switch: "switch", self.robot: "robot"}
         self.body_names.update({uid: name for name, uid in self.blocks.items()})
         self._seg_lut = self._segmentation_lut()
+        self.floor_visual = self._floor_drawn_last(data_path)
+
+    def _floor_drawn_last(self, data_path: str) -> int:
+        """Draw the floor after everything else -> the uid of the body that shows it.
+
+        TinyRenderer draws bodies in the order they were made and shades every fragment that passes the depth test
+        so far, so the floor, made first, was shaded under the whole scene before the desk covered it. A visual-only
+        copy made last (no collision shape: physics is untouched) is shaded only where it shows, and the loaded
+        floor keeps its collision box with its visual made transparent (TinyRenderer skips it). Frames and
+        segmentation stay bit-identical (no two surfaces meet the floor at equal depth).
+        """
+        p = self._p
+        self._call(p.changeVisualShape, self.floor, -1, rgbaColor=(1, 1, 1, 0))
+        shape = self._call(p.createVisualShape, p.GEOM_MESH, fileName=f"{data_path}/plane100.obj", rgbaColor=(1, 1, 1, 1))
+        return self._call(p.createMultiBody, baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=shape,
+                          basePosition=(0, 0, 0))
 
     def _lite_panda_urdf(self, data_path: str) -> str:
         """pybullet_data's Panda with its collision meshes (~3.5k triangles) also used as visuals.

@@ -202,7 +202,7 @@ class Renderer:
         self.p, self.env, self.size = p, env, size
         c = env._cid
         hide_robot(env)
-        for body, tex in ((env.desk, look.desk), (env.floor, look.floor)):
+        for body, tex in ((env.desk, look.desk), (env.floor_visual, look.floor)):
             if tex is not None:
                 path = Path(env._tmp) / f"look_{body}.tga"
                 texture_scene.write_tga(path, texture_scene.make_texture(tex[0], rng))
