@@ -43,12 +43,17 @@ def _tracker_variants(clip, repeats: int) -> dict:
             for name in TRACKER_VARIANTS}
 
 
-def _measure(encoder, clip, repeats: int) -> dict:
+def _pipeline(encoder):
+    """The benchmarked FlowPipeline: sim grounding and segmentation, default lk, `encoder`."""
     from visaflow_core import registry
     from visaflow_encode.pipeline import FlowPipeline
 
-    pipe = FlowPipeline(registry.create("grounder", "sim"), registry.create("segmenter", "sim"),
+    return FlowPipeline(registry.create("grounder", "sim"), registry.create("segmenter", "sim"),
                         registry.create("tracker", "lk"), encoder)
+
+
+def _measure(encoder, clip, repeats: int) -> dict:
+    pipe = _pipeline(encoder)
     arrays, info = pipe(clip)  # warm-up of both paths (first torch calls allocate)
     encoder.encode(clip.frames)
     best = alternate({"raw": lambda: encoder.encode(clip.frames), "flow": lambda: pipe(clip)}, repeats)
@@ -63,12 +68,9 @@ def _store_extraction(encoder, clips, repeats: int) -> dict:
     """extract() of `clips` with and without overlap vs encoding their raw frames; each call writes a new store."""
     import shutil
 
-    from visaflow_core import registry
     from visaflow_encode.extract import extract
-    from visaflow_encode.pipeline import FlowPipeline
 
-    pipe = FlowPipeline(registry.create("grounder", "sim"), registry.create("segmenter", "sim"),
-                        registry.create("tracker", "lk"), encoder)
+    pipe = _pipeline(encoder)
     calls = [0]
 
     def store(overlap: bool) -> dict:

@@ -172,10 +172,6 @@ class FlowPipeline:
         """phi in chunks: frames (T, H, W, 3) in [0, 255] -> z float32 (T, n_tokens, D)."""
         return np.concatenate([self.encoder.encode(frames[i:i + chunk]) for i in range(0, len(frames), chunk)])
 
-    def features(self, frames: np.ndarray, tracks: Tracks, chunk: int = 32) -> np.ndarray:
-        """Eq. 1 + Eq. 2 + phi: frames uint8 (T, H, W, 3), tracks (T, N) -> z float32 (T, n_tokens, D), in chunks."""
-        return self.encode(self.modulated(frames, tracks, chunk), chunk)
-
     def gripper_features(self, frames: np.ndarray, chunk: int = 32) -> np.ndarray:
         """phi on the gripper camera, unmodulated: frames uint8 (T, h, w, 3) -> z_gripper float32 (T, n_tokens, D)."""
         return self.encode(check_video(frames, "rgb_gripper"), chunk)

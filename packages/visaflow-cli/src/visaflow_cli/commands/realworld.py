@@ -90,7 +90,7 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
 
     def robot():
         jobs = [(str(roots[s]), s, int(r["demos"][s]), seed, float(r["noise"]), float(r["start_noise"]),
-                 float(r.get("pushes", 0.0)), config["language"]["name"]) for s in by_cost]
+                 float(r["pushes"]), config["language"]["name"]) for s in by_cost]
         done = dict(zip(by_cost, map_in_processes(_record_setting, jobs, "franka recording", "setting", workers)))
         for setting in settings:
             s = done[setting]
@@ -111,7 +111,7 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
 
     run.stage("realworld-videos", videos, key={k: r[k] for k in ("videos", "video_size", "video_frames")} | {"seed": seed})
     run.stage("realworld-robot", robot, key={"demos": r["demos"], "noise": r["noise"], "start_noise": r["start_noise"],
-                                             "seed": seed} | ({"pushes": r["pushes"]} if r.get("pushes") else {}))
+                                             "seed": seed} | ({"pushes": r["pushes"]} if r["pushes"] else {}))
     if own_mae:
         run.stage("realworld-mae", mae, key={"mae": r["mae"], "seed": seed, "videos": run.done("realworld-videos")["key"],
                                              "robot": run.done("realworld-robot")["key"]})
@@ -148,7 +148,7 @@ def realworld_cmd(quick: bool, **kwargs) -> None:
         click.echo(", ".join(f"{arm} {row['successes']}/{row['trials']}" for arm, row in table[setting].items()))
     wall = round(time.time() - started, 1)
     notes = [(f"Data: {', '.join(f'{s} {int(n)}' for s, n in r['demos'].items())} scripted-expert demos (action noise "
-             f"{r['noise']}" + (f", DART-style pushes at a rate of {r['pushes']} a step" if r.get("pushes") else "")
+             f"{r['noise']}" + (f", DART-style pushes at a rate of {r['pushes']} a step" if r["pushes"] else "")
              + f"), {r['videos']} generated hand videos for stage 1; the MAE encoder is pre-trained here on both "
              "domains' frames. GR-MG's goal image at evaluation: the mean final-frame feature of the setting's training "
              "demos (no goal-image generator is trained here). Measured, not tuned."), f"Wall time: {wall / 60:.1f} min."]

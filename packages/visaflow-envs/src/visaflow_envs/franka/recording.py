@@ -136,7 +136,7 @@ def record_episode(env, setting: str, seed: int, noise: float, start_noise_cm: f
             action = expert.step(obs, INSTRUCTIONS[task])
             frames.append(_frame(obs, action))
             offset = push(expert.phase, float(obs["robot_obs"][2]))
-            obs, _, done, _, _ = env.step(np.clip(action + offset, -1.0, 1.0).astype(np.float32) if offset.any() else action)
+            obs, _, done, _, _ = env.step(np.clip(action + offset, -1.0, 1.0).astype(np.float32))
             if done:
                 break
         else:
