@@ -59,6 +59,11 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
             dims = {"x", "y", "z", "roll", "pitch", "yaw", "gripper"}
             assert predictions["r2"] and all(set(r) == dims for r in predictions["r2"].values())
             assert set(predictions["pooled"]) == dims  # R^2 over all the clips' steps together
+    # the two flow arms forecast the entities' motion (config.DEMO's overrides), the no-flow arm does not
+    for model, forecasts in (("pretrain-full", True), ("finetune-visa-flow", True), ("finetune-wo-pre", True),
+                             ("finetune-no-flow-gr-1-style", False)):
+        assert json.loads((out / "train" / model / "config.json").read_text())["flow_forecast"] == 4 * forecasts
+        assert ("| flow |" in (out / "train" / model / "summary.md").read_text()) == forecasts, model
 
     journal = (out / "eval" / "visa-flow" / "sequences.jsonl").read_text().splitlines()  # the eval's resume journal
     assert len(journal) == 1 + results["arms"]["ViSA-Flow"]["sequences"]

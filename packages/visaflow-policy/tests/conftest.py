@@ -46,8 +46,22 @@ def tiny_config(tiny_minilm_dir):
     return VisaFlowConfig.preset("tiny", language="minilm", language_options={"weights": str(tiny_minilm_dir)})
 
 
-def write_store(root, n_clips=8, length=24, robot=False, seed=0, scale=1.0):
-    """A feature store of `n_clips` synthetic clips (z (T, 17, 32); robot: robot_obs (T, 15), actions (T, 7))."""
+def synthetic_tracks(length: int, task: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks of 2 entities x 4 points in a 64 x 64 frame: (T, 8, 2) px, visible (T, 8). The manipulator's points
+    move right (task 0) or left (task 1) at 1 px a step; the object's are still and hidden for steps 5-7."""
+    t = np.arange(length, dtype=np.float32)[:, None, None]
+    offsets = np.array([[0, 0], [2, 0], [0, 2], [2, 2]], np.float32)[None]
+    hand = np.array([32.0 - 12 * (2 * task - 1), 20.0], np.float32) + offsets + np.concatenate(
+        [(1 - 2 * task) * t, 0 * t], -1)
+    obj = np.broadcast_to(np.array([40.0, 44.0], np.float32) + offsets, (length, 4, 2))
+    visible = np.ones((length, 8), bool)
+    visible[5:8, 4:] = False
+    return np.concatenate([hand, obj], 1).astype(np.float32), visible
+
+
+def write_store(root, n_clips=8, length=24, robot=False, seed=0, scale=1.0, tracks=False):
+    """A feature store of `n_clips` synthetic clips (z (T, 17, 32); robot: robot_obs (T, 15), actions (T, 7);
+    tracks: points / visible of `synthetic_tracks`, with the info's points_per_entity and frame_size)."""
     from visaflow_core.featurestore import FeatureStoreWriter
 
     rng = np.random.default_rng(seed)
@@ -66,8 +80,11 @@ def write_store(root, n_clips=8, length=24, robot=False, seed=0, scale=1.0):
                 actions = np.concatenate([robot_obs[1:, :6], robot_obs[-1:, :6]])
                 arrays["robot_obs"] = robot_obs
                 arrays["actions"] = np.concatenate([actions, robot_obs[:, 14:15]], 1).astype(np.float32)
-            w.add(f"clip{c:03d}", arrays, {"instruction": INSTRUCTIONS[c % 2], "task": f"task{c % 2}",
-                                           "domain": "robot" if robot else "human"})
+            info = {"instruction": INSTRUCTIONS[c % 2], "task": f"task{c % 2}", "domain": "robot" if robot else "human"}
+            if tracks:
+                arrays["points"], arrays["visible"] = synthetic_tracks(length, c % 2)
+                info |= {"points_per_entity": [4, 4], "frame_size": [64, 64]}
+            w.add(f"clip{c:03d}", arrays, info)
     return root
 
 

@@ -178,3 +178,41 @@ def test_an_unknown_or_missing_logger_says_what_to_do(tmp_path, robot_store, tin
     with pytest.raises(ImportError, match=r"pip install 'visaflow-policy\[tensorboard\]'"):
         finetune(robot_store, tmp_path / "b", config=tiny_config, language=tiny_language,
                  train=_train("finetune", max_steps=2, logger="tensorboard"))
+
+
+def test_flow_forecast_targets_and_its_stage_1(tmp_path, make_store, tiny_config, tiny_language):
+    """flow_forecast = K: each [OBS]_j forecasts the entities' centroid displacement K j steps ahead; the hand of
+    the synthetic tracks moves 1 px a step, right or left as the instruction says, so stage 1 can learn it."""
+    import numpy as np
+    from visaflow_core.featurestore import FeatureStore
+    from visaflow_policy.geometry import FLOW_FORECAST_SCALE, flow_centroids
+
+    store = make_store(tmp_path / "tracks", n_clips=8, length=24, seed=3, tracks=True)
+    cfg = tiny_config.replace(z_tokens=17, z_dim=32, lang_dim=tiny_language.dim, flow_forecast=2)
+    ds = WindowDataset(collect_clips(open_stores([store]), "pretrain"), cfg, tiny_language, "pretrain")
+    item = ds[10]  # clip 0 (hand moving right), window ending at step 10: steps 7..10
+    assert item["flow_target"].shape == (cfg.history, cfg.fwd_n, cfg.flow_slots, 2)
+    step = FLOW_FORECAST_SCALE * 2 / 64  # 1 px a step in a 64 px frame, in [-1, 1] units, x the scale
+    torch.testing.assert_close(item["flow_target"][-1, :, 0], torch.tensor([[2 * step, 0.0], [4 * step, 0.0],
+                                                                          [6 * step, 0.0]]))
+    assert not item["flow_target"][-1, :, 1].any()  # the object is still
+    assert item["flow_mask"][-1, :, :2].all() and not item["flow_mask"][..., 2].any()  # no third entity
+    assert not item["flow_mask"][0, :, 1].any()  # step 7: the object is hidden
+    assert item["flow_mask"][-1, :, 0].all() and not ds[22]["flow_mask"][-1, :, 0].any()  # past the clip's end
+    tracks = FeatureStore(store).load("clip001", ["points", "visible"])  # the hand moving left
+    c = flow_centroids(tracks["points"], tracks["visible"], [4, 4], (64, 64), slots=3)
+    assert c.shape == (24, 3, 3) and c[6, 1, 0] == 0.0 and c[0, 1, 0] == 1.0
+    np.testing.assert_allclose(c[1, 0, 1] - c[0, 0, 1], -2 / 64, atol=1e-6)  # task 1 moves left
+
+    info = pretrain(store, tmp_path / "stage1", config=cfg, language=tiny_language,
+                    train=_train("pretrain", max_steps=120, lr=1e-3))
+    end = info["eval_end"]
+    assert end["flow"] < 0.5 * end["baseline_flow_still"], end  # it learns where the hand goes (0.35x)
+    assert info["eval_end"]["loss"] == pytest.approx(end["obs"] + 0.1 * end["flow"], rel=1e-5)
+    assert "| flow |" in (tmp_path / "stage1" / "summary.md").read_text()
+    assert "flow_head" not in info["untrained_modules"]
+    with pytest.raises(ValueError, match="flow_forecast must be >= 0"):
+        cfg.replace(flow_forecast=-1)
+    from visaflow_policy import VisaFlowModel
+
+    assert not hasattr(VisaFlowModel(cfg.replace(flow_forecast=0)), "flow_head")  # off: the model as before

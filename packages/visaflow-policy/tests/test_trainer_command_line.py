@@ -12,7 +12,7 @@ CHANGED = {"epochs": 3.5, "max_steps": 7, "batch_size": 4, "lr": 0.5, "weight_de
            "min_lr_ratio": 0.1, "grad_clip": 0.0, "bf16": True, "seed": 3, "device": "cpu", "num_workers": 1,
            "log_every": 2, "checkpoint_every": 3, "keep_checkpoints": 0, "eval_windows": 5, "holdout": 0.0,
            "holdout_min_clips": 2, "resume": False, "stop_after": 4, "progress_bar": False, "logger": "tensorboard",
-           "loss": LossWeights(arm=2.0, gripper=0.5, kl=0.0, lambda_fwd=1.5, lambda_prog=0.25)}
+           "loss": LossWeights(arm=2.0, gripper=0.5, kl=0.0, lambda_fwd=1.5, lambda_prog=0.25, lambda_flow=0.75)}
 
 
 def _option(name: str, value) -> list[str]:

@@ -20,7 +20,7 @@ DEFAULTS: dict[str, Any] = {
     "seed": 0,
     "device": "cpu",
     "threads": None,  # torch intra-op threads of this process (None: torch's default)
-    "train_workers": 1,  # > 1: train the arms' models in that many processes at once (Experiment.run_all)
+    "train_workers": 1,  # > 1: train and evaluate the arms in that many processes at once (Experiment.run_all)
     "flow": {
         "grounder": "sim",
         "segmenter": "sim",
@@ -70,7 +70,10 @@ FAST_PLAYTABLE = {"static_size": 128, "gripper_camera": False, "segmentation": "
 #: `visaflow demo`: everything generated here, sized for <= 30 minutes on a 2-core CPU (see the README).
 DEMO: dict[str, Any] = {
     "demo": {"videos": 200, "video_kind": "playtable", "video_size": 128, "video_frames": [24, 32], "chains": 64,
-             "noise": 0.05, "record_workers": 2},
+             "noise": 0.05, "record_workers": 2,
+             # each arm's own model config fields (its stage 1's too): the two arms on the flow forecast the tracked
+             # entities' motion 4, 8 and 12 steps ahead (the no-flow arm has no tracks; visaflow-cli's README)
+             "overrides": {"ViSA-Flow": {"flow_forecast": 4}, "w/o pre": {"flow_forecast": 4}}},
     "threads": 1,
     "train_workers": 2,
     "flow": {"points": 128},
@@ -83,8 +86,10 @@ DEMO: dict[str, Any] = {
 #: `visaflow demo --quick`: the same path at toy size (< 5 minutes on 2 cores; run by the tests).
 DEMO_QUICK: dict[str, Any] = {
     "demo": {"videos": 4, "video_kind": "playtable", "video_size": 64, "video_frames": [12, 16], "chains": 2,
-             "noise": 0.05, "record_workers": 1},
+             "noise": 0.05, "record_workers": 1,
+             "overrides": {"ViSA-Flow": {"flow_forecast": 4}, "w/o pre": {"flow_forecast": 4}}},
     "threads": 1,
+    "train_workers": 2,
     "flow": {"points": 32},
     "pretrain": {"steps": 20, "batch_size": 8},
     "finetune": {"steps": 30, "batch_size": 8},

@@ -85,12 +85,18 @@ class VisaFlowConfig:
     flow_std: list[float] | None = None
     # GR-MG's goal conditioning: one token per step from the goal image's z (its CLS token; `gr-mg` baseline)
     goal_token: bool = False
+    # flow forecast: with K > 0 each [OBS]_j also predicts where each grounded entity's tracked points go, the
+    # displacement of their centroid from step t to t + j K (flow_slots x 2, image units of [-1, 1] x
+    # FLOW_FORECAST_SCALE): the semantic action flow's own motion, which a hand and a gripper share; 0: off
+    flow_forecast: int = 0
 
     def __post_init__(self) -> None:
         for name in ("z_tokens", "z_dim", "lang_dim", "state_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",
                      "resampler_latents", "resampler_depth", "cvae_latent", "cvae_dim", "cvae_layers", "obs_grid", "flow_slots"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"VisaFlowConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if int(self.flow_forecast) < 0:
+            raise ValueError(f"VisaFlowConfig.flow_forecast must be >= 0 (0: off), got {self.flow_forecast}")
         if not 0.0 <= self.z_dropout <= 1.0:
             raise ValueError(f"VisaFlowConfig.z_dropout must be in [0, 1], got {self.z_dropout}")
         if self.hidden % self.heads:

@@ -7,6 +7,9 @@ before the clip starts, as the closed-loop agent sees it); every valid step of t
   obs_mask (h, fwd_n) false past the clip's end, obs_current (h, obs_targets, z_dim) = pooled z_p (the
   copy-current-z baseline of [OBS]);
 - with config.flow_tokens: flow (h, flow_slots, config.flow_features) = `geometry.flow_geometry` of the stored tracks;
+- with config.flow_forecast = K: flow_target (h, fwd_n, flow_slots, 2) = each entity's centroid at p + jK minus at p
+  (`geometry.flow_centroids`, x FLOW_FORECAST_SCALE) with flow_mask (h, fwd_n, flow_slots), false past the clip's
+  end and where the entity has no visible point at either step (zero motion is the baseline);
 - with config.goal_token: goal (z_tokens, z_dim) = z of the clip's last frame (GR-MG's goal image at training);
 - stage 2 with config.gripper_stream: z_gripper (h, z_tokens, z_dim) of the gripper camera;
 - stage 2 only: state (h, 10) = `geometry.state_features` (tcp xyz, sin/cos euler, gripper action);
@@ -28,6 +31,8 @@ import torch
 
 from visaflow_policy.configuration import VisaFlowConfig
 from visaflow_policy.geometry import (
+    FLOW_FORECAST_SCALE,
+    flow_centroids,
     flow_geometry,
     state_features,
     world_relative_to_absolute,
@@ -196,11 +201,15 @@ class WindowDataset(torch.utils.data.Dataset):
         store, cid, info = self.clips[c]
         return self._flow(store.load(cid, keys=["points", "visible"]), store, cid, info)
 
-    def _flow(self, arrays: dict, store: Any, cid: str, info: dict) -> np.ndarray:
+    def _flow(self, arrays: dict, store: Any, cid: str, info: dict, centroids: bool = False) -> np.ndarray:
+        """The flow token's features of a clip, or with `centroids` the flow forecast's `geometry.flow_centroids`."""
         cfg = self.config
         if "frame_size" not in info:
             raise ValueError(f"clip {cid!r} in {store.root} has no frame_size in its info; re-extract it with this "
-                             f"version of visaflow-encode to train with flow_tokens")
+                             f"version of visaflow-encode to train with flow_tokens or flow_forecast")
+        if centroids:
+            return flow_centroids(arrays["points"], arrays["visible"], info["points_per_entity"], info["frame_size"],
+                                  cfg.flow_slots)
         return flow_geometry(arrays["points"], arrays["visible"], info["points_per_entity"], info["frame_size"],
                              cfg.flow_slots, cfg.flow_correlation, cfg.flow_axis)
 
@@ -211,7 +220,7 @@ class WindowDataset(torch.utils.data.Dataset):
         store, cid, info = self.clips[c]
         gripper = self.stage == "finetune" and self.config.gripper_stream
         keys = (["z"] + (self._robot_keys(info) if self.stage == "finetune" else []) + (["z_gripper"] if gripper else [])
-                + (["points", "visible"] if self.config.flow_tokens else []))
+                + (["points", "visible"] if self.config.flow_tokens or self.config.flow_forecast else []))
         arrays = store.load(cid, keys=keys)
         z = torch.from_numpy(np.ascontiguousarray(arrays["z"], dtype=np.float32))
         cfg = self.config
@@ -222,6 +231,8 @@ class WindowDataset(torch.utils.data.Dataset):
             data["z_gripper"] = torch.from_numpy(np.ascontiguousarray(arrays["z_gripper"], dtype=np.float32))
         if cfg.flow_tokens:
             data["flow"] = torch.from_numpy(self._flow(arrays, store, cid, info))
+        if cfg.flow_forecast:
+            data["centroids"] = torch.from_numpy(self._flow(arrays, store, cid, info, centroids=True))
         if self.stage == "finetune":
             robot_obs, data["actions"] = self._ee_actions(arrays)
             data["state"] = torch.from_numpy(state_features(robot_obs))
@@ -255,6 +266,11 @@ class WindowDataset(torch.utils.data.Dataset):
         }
         if "flow" in data:
             item["flow"] = data["flow"][p] * valid[:, None, None]
+        if "centroids" in data:
+            ahead = p[:, None] + cfg.flow_forecast * torch.arange(1, cfg.fwd_n + 1)[None]
+            now, then = data["centroids"][p][:, None], data["centroids"][ahead.clamp_max(length - 1)]
+            item["flow_target"] = (then[..., 1:] - now[..., 1:]) * FLOW_FORECAST_SCALE
+            item["flow_mask"] = ((valid[:, None] & (ahead < length))[..., None] & (now[..., 0] > 0) & (then[..., 0] > 0))
         if cfg.goal_token:
             item["goal"] = data["z"][length - 1]
         if self.stage == "finetune":

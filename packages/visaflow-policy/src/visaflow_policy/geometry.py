@@ -77,6 +77,18 @@ def flow_feature_columns(correlation: bool = True, axis: bool = False) -> list[i
     return [0, 1, 2, 3, 4] + [5] * correlation + [6, 7] * axis
 
 
+#: The flow forecast's displacements (image units of [-1, 1]) are multiplied by this, so that a hand's motion over a
+#: few steps (~0.05) is a target of order 1.
+FLOW_FORECAST_SCALE = 10.0
+
+
+def flow_centroids(points: np.ndarray, visible: np.ndarray, points_per_entity: list[int],
+                   frame_size: tuple[int, int], slots: int) -> np.ndarray:
+    """Per entity slot, whether any of its points is visible and their mean: (T, N, 2) px, (T, N) -> (T, slots, 3)
+    float32 (visible fraction, mean x, mean y in [-1, 1]; the first three features of `flow_geometry`)."""
+    return flow_geometry(points, visible, points_per_entity, frame_size, slots, correlation=False)[..., :3]
+
+
 def flow_geometry(points: np.ndarray, visible: np.ndarray, points_per_entity: list[int],
                   frame_size: tuple[int, int], slots: int, correlation: bool = True, axis: bool = False) -> np.ndarray:
     """Where each grounded entity's tracked points are: (T, N, 2) px, visible (T, N) -> (T, slots, F) float32, F =

@@ -1,4 +1,5 @@
-"""Training objectives: Eq. 3 (stage 1, [OBS] only) and Eq. 4 (stage 2, L_act + lambda_fwd L_obs + lambda_prog L_prog).
+"""Training objectives: Eq. 3 (stage 1, [OBS] only) and Eq. 4 (stage 2, L_act + lambda_fwd L_obs + lambda_prog L_prog),
+each plus lambda_flow L_flow (the MSE of the flow forecast) for a model with `flow_forecast`.
 
 L_act = arm_weight * SmoothL1(arm) + gripper_weight * BCE(gripper) + kl_weight * KL(q(latent) || N(0, I)),
 weights defaulting to GR-MG's (1.0, 0.01, 1.0); lambda_fwd 0.1 and lambda_prog 1.0 likewise.
@@ -22,6 +23,7 @@ class LossWeights:
     kl: float = 1.0
     lambda_fwd: float = 0.1
     lambda_prog: float = 1.0
+    lambda_flow: float = 0.1
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -38,15 +40,30 @@ def obs_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> to
     return _masked_mean((pred.float() - target.float()) ** 2, mask)
 
 
-def pretrain_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Stage 1 (Eq. 3): {"loss", "obs"}."""
+def flow_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Flow forecast MSE: pred / target (B, h, n, slots, 2), mask bool (B, h, n, slots)."""
+    return _masked_mean((pred.float() - target.float()) ** 2, mask)
+
+
+def _with_flow(terms: dict[str, torch.Tensor], out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
+               weights: LossWeights) -> dict[str, torch.Tensor]:
+    """terms + {"flow"} (added to "loss" x lambda_flow) when the model forecasts the flow."""
+    if "flow_forecast" in out:
+        terms["flow"] = flow_loss(out["flow_forecast"], batch["flow_target"], batch["flow_mask"])
+        terms["loss"] = terms["loss"] + weights.lambda_flow * terms["flow"]
+    return terms
+
+
+def pretrain_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
+                  weights: LossWeights | None = None) -> dict[str, torch.Tensor]:
+    """Stage 1 (Eq. 3): {"loss", "obs"} (+ "flow")."""
     obs = obs_loss(out["obs"], batch["obs_target"], batch["obs_mask"])
-    return {"loss": obs, "obs": obs}
+    return _with_flow({"loss": obs, "obs": obs}, out, batch, weights or LossWeights())
 
 
 def finetune_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                   weights: LossWeights) -> dict[str, torch.Tensor]:
-    """Stage 2 (Eq. 4): {"loss", "act", "arm", "gripper", "kl", "obs", "progress"}."""
+    """Stage 2 (Eq. 4): {"loss", "act", "arm", "gripper", "kl", "obs", "progress"} (+ "flow")."""
     amask, valid = batch["action_mask"], batch["valid"]
     arm = _masked_mean(F.smooth_l1_loss(out["arm"].float(), batch["actions"][..., :-1].float(), reduction="none"), amask)
     gripper = _masked_mean(F.binary_cross_entropy_with_logits(
@@ -60,4 +77,5 @@ def finetune_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     obs = obs_loss(out["obs"], batch["obs_target"], batch["obs_mask"])
     progress = _masked_mean((out["progress"].float() - batch["progress"].float()) ** 2, valid)
     loss = act + weights.lambda_fwd * obs + weights.lambda_prog * progress
-    return {"loss": loss, "act": act, "arm": arm, "gripper": gripper, "kl": kl, "obs": obs, "progress": progress}
+    return _with_flow({"loss": loss, "act": act, "arm": arm, "gripper": gripper, "kl": kl, "obs": obs,
+                       "progress": progress}, out, batch, weights)

@@ -12,7 +12,8 @@ the non-query tokens of its own and earlier steps (and itself). Heads:
 - [ACT] -> action chunk a_{t..t+k-1} (k = chunk) through a GR-MG-style CVAE: arm 6 (EE frame, scaled),
   gripper logit (target 1 = open). Inference decodes with the prior mean (latent 0).
 - [OBS]_j -> z^_{t+j} for j = 1..fwd_n as `obs_targets` tokens (CLS + patch tokens average-pooled to an
-  obs_grid x obs_grid grid) of the frozen encoder's z, optionally layer-normalised (`obs_target_norm`).
+  obs_grid x obs_grid grid) of the frozen encoder's z, optionally layer-normalised (`obs_target_norm`); with
+  `flow_forecast` = K also each entity's centroid displacement from t to t + jK (the flow forecast).
 - [PROG] -> progress p^_t in [0, 1] (sigmoid).
 """
 
@@ -190,6 +191,8 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         if config.obs_residual:  # predicts z_{t+j} - z_t: starts exactly at the copy-current-z baseline
             nn.init.zeros_(self.obs_head[-1].weight)
             nn.init.zeros_(self.obs_head[-1].bias)
+        if config.flow_forecast:
+            self.flow_head = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, config.flow_slots * 2))
         self.prog_head = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 1))
         self.action_head = ActionCVAE(config)
         self._layout = self._token_layout(config.history)
@@ -254,7 +257,8 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         z_gripper (B, h, z_tokens, z_dim) with config.gripper_stream (None: its tokens masked out, as for videos);
         flow (B, h, flow_slots, config.flow_features) with config.flow_tokens (None: masked out); goal (B, z_tokens, z_dim), the goal
         image's z, with config.goal_token (required there).
-        Returns obs (B, h, fwd_n, obs_targets, z_dim), progress (B, h) and, with `with_actions`,
+        Returns obs (B, h, fwd_n, obs_targets, z_dim), progress (B, h), with config.flow_forecast flow_forecast
+        (B, h, fwd_n, flow_slots, 2) and, with `with_actions`,
         arm (B, h, k, 6), gripper_logit (B, h, k), plus mu / logvar (B, h, latent) when actions are given.
         """
         c = self.config
@@ -298,13 +302,16 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
             x = block(x, mask)
         x = self.norm(x).view(b, steps, c.tokens_per_step, c.hidden)
         i_act = 3 + c.resampler_latents + c.gripper_tokens + int(c.flow_tokens) + int(c.goal_token)
-        obs = self.obs_head(x[:, :, i_act + 1:i_act + 1 + c.fwd_n]).view(b, steps, c.fwd_n, c.obs_targets, c.z_dim)
+        x_obs = x[:, :, i_act + 1:i_act + 1 + c.fwd_n]
+        obs = self.obs_head(x_obs).view(b, steps, c.fwd_n, c.obs_targets, c.z_dim)
         if c.obs_residual:
             obs = obs + pool_obs_targets(z, c)[:, :, None].to(obs.dtype)
         out: dict[str, torch.Tensor] = {
             "obs": obs,
             "progress": torch.sigmoid(self.prog_head(x[:, :, -1]).squeeze(-1)),
         }
+        if c.flow_forecast:
+            out["flow_forecast"] = self.flow_head(x_obs).view(b, steps, c.fwd_n, c.flow_slots, 2)
         if with_actions:
             cond = x[:, :, i_act].reshape(b * steps, c.hidden)
             if actions is not None and c.cvae:

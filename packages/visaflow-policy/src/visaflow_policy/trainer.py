@@ -136,7 +136,7 @@ def _forward(model, batch: dict[str, torch.Tensor], stage: str, weights: LossWei
     if stage == "pretrain":
         out = model(batch["z"], batch["lang"], valid=batch["valid"], with_actions=False, flow=batch.get("flow"),
                     goal=batch.get("goal"))
-        return pretrain_loss(out, batch)
+        return pretrain_loss(out, batch, weights)
     out = model(batch["z"], batch["lang"], state=batch["state"], valid=batch["valid"],
                 actions=batch["actions"] if posterior else None, action_mask=batch["action_mask"],
                 z_gripper=batch.get("z_gripper"), flow=batch.get("flow"), goal=batch.get("goal"))
@@ -171,13 +171,16 @@ def flow_statistics(dataset: WindowDataset, min_std: float = 1e-2) -> dict[str, 
 
 
 def _baselines(batch: dict[str, torch.Tensor], stage: str, action_means: torch.Tensor | None) -> dict[str, torch.Tensor]:
-    """Trivial predictors scored like the model: copy-current z for [OBS]; task-mean action (B, 7) for [ACT]."""
+    """Trivial predictors scored like the model: copy-current z for [OBS]; no motion for the flow forecast;
+    task-mean action (B, 7) for [ACT]."""
     import torch.nn.functional as F
 
     from visaflow_policy.losses import _masked_mean, obs_loss
 
     current = batch["obs_current"][:, :, None].expand_as(batch["obs_target"])
     out = {"obs_copy_current_z": obs_loss(current, batch["obs_target"], batch["obs_mask"])}
+    if "flow_target" in batch:
+        out["flow_still"] = _masked_mean(batch["flow_target"].float() ** 2, batch["flow_mask"])
     if stage == "finetune" and action_means is not None:
         target, mask = batch["actions"], batch["action_mask"]
         mean = action_means[:, None, None].expand_as(target)
@@ -268,7 +271,7 @@ def _untrained_modules(model: VisaFlowModel) -> list[str]:
 def _summary(info: dict[str, Any]) -> str:
     """Markdown table of every loss term at the start and the end of the run, beside its trivial baseline."""
     start, end = info.get("eval_start") or {}, info["eval_end"]
-    baseline = {"obs": "baseline_obs_copy_current_z", "arm": "baseline_arm_task_mean",
+    baseline = {"obs": "baseline_obs_copy_current_z", "flow": "baseline_flow_still", "arm": "baseline_arm_task_mean",
                 "gripper": "baseline_gripper_task_mean"}
     rows = []
     for k, v in end.items():

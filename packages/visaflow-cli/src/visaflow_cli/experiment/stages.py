@@ -38,6 +38,11 @@ from visaflow_cli.experiment.factories import (
 log = logging.getLogger("visaflow")
 
 
+def _flow_line(end: dict[str, float]) -> str:
+    """', flow forecast MSE x (no motion y)' for a model that forecasts the flow, else ''."""
+    return f", flow forecast MSE {end['flow']:.4f} (no motion {end['baseline_flow_still']:.4f})" if "flow" in end else ""
+
+
 class Experiment:
     """The stages of one run folder for a set of arms; see the module docstring."""
 
@@ -196,7 +201,7 @@ class Experiment:
             end = info["eval_end"]
             self.echo(f"stage 1 ({variant}): {info['steps']} steps on {info['windows']} windows; scored on "
                       f"{info['eval_on']}: [OBS] MSE {end['obs']:.4f} (copy-current z "
-                      f"{end['baseline_obs_copy_current_z']:.4f})")
+                      f"{end['baseline_obs_copy_current_z']:.4f})" + _flow_line(end))
             return {"path": str(out), "steps": info["steps"], "eval_start": info["eval_start"],
                     "eval_end": info["eval_end"], "wall_s": info.get("wall_s")}
 
@@ -249,7 +254,7 @@ class Experiment:
             self.echo(f"  scored on {info['eval_on']}: arm Smooth L1 {end['arm']:.4f} (task-mean action "
                       f"{end['baseline_arm_task_mean']:.4f}), gripper BCE {end['gripper']:.4f} (task mean "
                       f"{end['baseline_gripper_task_mean']:.4f}), [OBS] MSE {end['obs']:.4f} (copy-current z "
-                      f"{end['baseline_obs_copy_current_z']:.4f})")
+                      f"{end['baseline_obs_copy_current_z']:.4f})" + _flow_line(end))
             self._plot_actions(out, store, info)
             return {"path": str(out), "steps": info["steps"], "clips": info["clips"], "eval_end": info["eval_end"],
                     "init": str(init) if init else None, "wall_s": info.get("wall_s")}
@@ -304,8 +309,9 @@ class Experiment:
                             self.config.get("device", "cpu"), overlay=overlay,
                             policy=self.arms[arm].get("policy", "visaflow"))
 
-    def evaluate(self, arm: str) -> dict[str, Any]:
-        """CALVIN's multistep protocol for the finetuned `arm` -> compact metrics dict."""
+    def evaluate(self, arm: str, workers: int | None = None) -> dict[str, Any]:
+        """CALVIN's multistep protocol for the finetuned `arm` -> compact metrics dict. `workers`: processes of the
+        local pool instead of eval.workers (the outcome does not depend on it, so it is not part of the stage key)."""
         from visaflow_envs.calvin.evaluate import evaluate_multistep
 
         model = self.finetune(arm)
@@ -320,7 +326,7 @@ class Experiment:
             results = evaluate_multistep(functools.partial(make_env, ev["env"], ev["scene"], options=ev.get("env_options")),
                                          self.agent_factory(arm),
                                          sequences=int(ev["sequences"]), seed=int(self.config["seed"]),
-                                         workers=int(ev["workers"]), out_dir=out, videos=0, progress=True,
+                                         workers=int(workers or ev["workers"]), out_dir=out, videos=0, progress=True,
                                          ep_len=int(ev["ep_len"]), render=True, label=arm, tasks=ev.get("tasks"),
                                          length=int(ev.get("length", 5)))
             (out / "sequences.json").write_text(json.dumps(results["sequence_results"], indent=1, default=str))
@@ -328,8 +334,8 @@ class Experiment:
             (out / "results.json").write_text(json.dumps(compact, indent=2, default=str))
             return compact
 
-        key = {"model": self.run.done(f"finetune-{slug(arm)}")["key"], "eval": ev, "seed": self.config["seed"],
-               "path": str(model)}
+        key = {"model": self.run.done(f"finetune-{slug(arm)}")["key"],
+               "eval": {k: v for k, v in ev.items() if k != "workers"}, "seed": self.config["seed"], "path": str(model)}
         return self._stage(f"eval-{slug(arm)}", out, key, fn)
 
     def _evaluate_franka(self, arm: str, out: Path) -> dict[str, Any]:
@@ -347,8 +353,10 @@ class Experiment:
     def run_all(self) -> dict[str, dict[str, Any]]:
         """Every arm through evaluation -> {arm: metrics}; eval.workers > 1 runs each arm over a local process pool.
 
-        train_workers > 1: the features are extracted here first, then the stage-1 models and then the stage-2
-        models train in that many processes at once (each single-threaded trainer leaves the other cores idle)."""
+        train_workers > 1: the features are extracted here first, then the stage-1 models train in that many
+        processes at once (each single-threaded trainer leaves the other cores idle), then the stage-2 models and
+        the evaluations share that many processes: an arm's evaluation (one process) starts as soon as its model is
+        trained, so no core waits for the last stage 2 or for the pool of one evaluation."""
         workers = int(self.config.get("train_workers", 1))
         if workers > 1:
             self._train_in_parallel(workers)
@@ -364,7 +372,30 @@ class Experiment:
             self.features("robot", variant)
         if staged:
             run_in_processes([self.job("pretrain", v) for v in staged], "stage 1", workers)
-        run_in_processes([self.job("finetune", a) for a in self.arms], "stage 2", workers)
+        if self.config["eval"]["env"] == "franka":
+            run_in_processes([self.job("finetune", a) for a in self.arms], "stage 2", workers)
+            return
+        self._finetune_then_evaluate(workers)
+
+    def _finetune_then_evaluate(self, workers: int) -> None:
+        """Every arm's stage 2, then its evaluation in one process, over `workers` spawned processes: an arm's
+        evaluation is queued when its stage 2 ends (the first error stops the run once the running jobs end)."""
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from multiprocessing import get_context
+
+        from tqdm.auto import tqdm
+
+        with (tqdm(total=2 * len(self.arms), desc="stage 2 and evaluation", unit="job", disable=None) as bar,
+              ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool):
+            pending = {pool.submit(_run_job, self.job("finetune", arm)): ("finetune", arm) for arm in self.arms}
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    kind, arm = pending.pop(future)
+                    future.result()
+                    bar.update(1)
+                    if kind == "finetune":
+                        pending[pool.submit(_run_job, self.job("evaluate", arm, 1))] = ("evaluate", arm)
 
     def job(self, method: str, *args) -> tuple:
         """A picklable job for `run_in_processes`: `Experiment.<method>(*args)` on this run folder, config and arms."""
