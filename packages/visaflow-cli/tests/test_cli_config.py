@@ -242,3 +242,15 @@ def test_a_run_folder_never_shows_another_process_a_half_written_config(tmp_path
     reader.join()
     assert errors == []
     assert not list(root.glob(".*.tmp"))
+
+
+def test_stage_1_is_trained_with_the_overrides_of_the_arms_that_start_from_it(tmp_path):
+    config = resolve()
+    arms = {"ViSA-Flow": {**ARMS["ViSA-Flow"], "overrides": {"flow_forecast": 4}},
+            "w/o pre": {**ARMS["w/o pre"], "overrides": {"flow_forecast": 4}},
+            "no-flow (GR-1-style)": ARMS["no-flow (GR-1-style)"]}
+    exp = Experiment(Run(tmp_path / "run", config), config, arms, echo=lambda _: None)
+    assert exp._stage1_models() == {"full": {"flow_forecast": 4}, "no_flow": {}}  # w/o pre has no stage 1
+    arms["w/o Hand-like"] = {"variant": "full", "pretrain": True}
+    with pytest.raises(ValueError, match="disagree on its model overrides"):
+        exp._stage1_models()

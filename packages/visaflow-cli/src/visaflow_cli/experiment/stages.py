@@ -227,7 +227,7 @@ class Experiment:
         init = spec.get("init")
         arm_overrides = spec.get("overrides") or {}
         if init is None and spec.get("pretrain"):
-            init = self.pretrain(variant, arm_overrides)
+            init = self.pretrain(variant, self._stage1_models()[variant])
         store = self.features("robot", variant)
         out = self.run.path("train", f"finetune-{slug(arm)}")
         train = self._train_config("finetune")
@@ -362,16 +362,28 @@ class Experiment:
             self._train_in_parallel(workers)
         return {arm: self.evaluate(arm) for arm in self.arms}
 
+    def _stage1_models(self) -> dict[str, dict[str, Any]]:
+        """{variant: the model overrides of its stage 1} for every variant an arm starts from (stage 1 is trained once
+        per variant, with the overrides of the arms that start from it, which must agree)."""
+        models: dict[str, dict[str, Any]] = {}
+        for arm, spec in self.arms.items():
+            if not spec.get("pretrain") or spec.get("init") is not None:
+                continue
+            overrides = spec.get("overrides") or {}
+            if models.setdefault(spec["variant"], overrides) != overrides:
+                raise ValueError(f"the arms that start from the {spec['variant']!r} stage 1 disagree on its model "
+                                 f"overrides ({models[spec['variant']]} vs {arm!r}'s {overrides}); give them the same")
+        return models
+
     def _train_in_parallel(self, workers: int) -> None:
         variants = list(dict.fromkeys(a["variant"] for a in self.arms.values()))
-        staged = [v for v in variants if any(a["variant"] == v and a.get("pretrain") and a.get("init") is None
-                                             for a in self.arms.values())]
+        staged = self._stage1_models()
         for variant in variants:
             if variant in staged:
                 self.features("human", variant)
             self.features("robot", variant)
         if staged:
-            run_in_processes([self.job("pretrain", v) for v in staged], "stage 1", workers)
+            run_in_processes([self.job("pretrain", v, o) for v, o in staged.items()], "stage 1", workers)
         if self.config["eval"]["env"] == "franka":
             run_in_processes([self.job("finetune", a) for a in self.arms], "stage 2", workers)
             return
