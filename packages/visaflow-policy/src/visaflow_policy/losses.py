@@ -35,13 +35,9 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (values * mask).sum() / mask.sum().clamp_min(1.0)
 
 
-def obs_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Eq. 3 MSE: pred / target (B, h, n, M, D), mask bool (B, h, n)."""
-    return _masked_mean((pred.float() - target.float()) ** 2, mask)
-
-
-def flow_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Flow forecast MSE: pred / target (B, h, n, slots, 2), mask bool (B, h, n, slots)."""
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """MSE over the entries where `mask` (pred's leading dims) is true: Eq. 3's [OBS] loss, pred / target
+    (B, h, n, M, D) with mask (B, h, n), and the flow forecast's, (B, h, n, slots, 2) with mask (B, h, n, slots)."""
     return _masked_mean((pred.float() - target.float()) ** 2, mask)
 
 
@@ -49,7 +45,7 @@ def _with_flow(terms: dict[str, torch.Tensor], out: dict[str, torch.Tensor], bat
                weights: LossWeights) -> dict[str, torch.Tensor]:
     """terms + {"flow"} (added to "loss" x lambda_flow) when the model forecasts the flow."""
     if "flow_forecast" in out:
-        terms["flow"] = flow_loss(out["flow_forecast"], batch["flow_target"], batch["flow_mask"])
+        terms["flow"] = masked_mse(out["flow_forecast"], batch["flow_target"], batch["flow_mask"])
         terms["loss"] = terms["loss"] + weights.lambda_flow * terms["flow"]
     return terms
 
@@ -57,7 +53,7 @@ def _with_flow(terms: dict[str, torch.Tensor], out: dict[str, torch.Tensor], bat
 def pretrain_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                   weights: LossWeights | None = None) -> dict[str, torch.Tensor]:
     """Stage 1 (Eq. 3): {"loss", "obs"} (+ "flow")."""
-    obs = obs_loss(out["obs"], batch["obs_target"], batch["obs_mask"])
+    obs = masked_mse(out["obs"], batch["obs_target"], batch["obs_mask"])
     return _with_flow({"loss": obs, "obs": obs}, out, batch, weights or LossWeights())
 
 
@@ -74,7 +70,7 @@ def finetune_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     else:  # the prior mean (evaluation of the actions the model would execute) or no CVAE
         kl = torch.zeros((), device=arm.device)
     act = weights.arm * arm + weights.gripper * gripper + weights.kl * kl
-    obs = obs_loss(out["obs"], batch["obs_target"], batch["obs_mask"])
+    obs = masked_mse(out["obs"], batch["obs_target"], batch["obs_mask"])
     progress = _masked_mean((out["progress"].float() - batch["progress"].float()) ** 2, valid)
     loss = act + weights.lambda_fwd * obs + weights.lambda_prog * progress
     return _with_flow({"loss": loss, "act": act, "arm": arm, "gripper": gripper, "kl": kl, "obs": obs,

@@ -175,10 +175,10 @@ def _baselines(batch: dict[str, torch.Tensor], stage: str, action_means: torch.T
     task-mean action (B, 7) for [ACT]."""
     import torch.nn.functional as F
 
-    from visaflow_policy.losses import _masked_mean, obs_loss
+    from visaflow_policy.losses import _masked_mean, masked_mse
 
     current = batch["obs_current"][:, :, None].expand_as(batch["obs_target"])
-    out = {"obs_copy_current_z": obs_loss(current, batch["obs_target"], batch["obs_mask"])}
+    out = {"obs_copy_current_z": masked_mse(current, batch["obs_target"], batch["obs_mask"])}
     if "flow_target" in batch:
         out["flow_still"] = _masked_mean(batch["flow_target"].float() ** 2, batch["flow_mask"])
     if stage == "finetune" and action_means is not None:

@@ -262,8 +262,7 @@ def demo_cmd(quick: bool, **kwargs) -> None:
     base["data"]["robot"] = [str(out / "data" / f"robot-{base['eval']['scene']}-{k}") for k in range(workers)]
     config = build_config(base, **kwargs)
     d, ev = config["demo"], config["eval"]
-    arms = {a: {**ARMS[a], **({"overrides": d["overrides"][a]} if d.get("overrides", {}).get(a) else {})}
-            for a in EXPERIMENTS["demo"]}
+    arms = {a: {**ARMS[a], "overrides": d.get("overrides", {}).get(a) or {}} for a in EXPERIMENTS["demo"]}
     plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False)
     run = Run(out, config, force=kwargs["force"])
     apply_threads(config)
