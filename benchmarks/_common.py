@@ -22,7 +22,7 @@ from visaflow_core.datasets.calvin_tasks import VALIDATION_INSTRUCTION
 _SCRATCH = tempfile.TemporaryDirectory(prefix="visaflow_bench_")
 SCRATCH = Path(_SCRATCH.name)
 INSTRUCTION = VALIDATION_INSTRUCTION["open_drawer"]
-_clips: dict[tuple[int, int], dict[str, Any]] = {}
+_clips: dict[tuple[int, int, int], dict[str, Any]] = {}
 _cache: dict[str, Any] = {}
 
 
@@ -77,19 +77,20 @@ def small_mae(root: Path | None = None, seed: int = 0) -> Path:
     return out
 
 
-def playtable_clip(num_frames: int = 32, seed: int = 0) -> dict[str, Any]:
-    """Expert rollout on the playtable (scene D, `INSTRUCTION`), cached per (num_frames, seed).
+def playtable_clip(num_frames: int = 32, seed: int = 0, static_size: int = 200) -> dict[str, Any]:
+    """Expert rollout on the playtable (scene D, `INSTRUCTION`), cached per (num_frames, seed, static_size).
 
-    Returns rgb_static uint8 (T, 200, 200, 3), rgb_gripper uint8 (T, 84, 84, 3), seg_static int16 (T, 200, 200),
-    robot_obs (T, 15), scene_obs (T, 24), rel_actions (T, 7) float32, entity_names {id: name}.
+    Returns rgb_static uint8 (T, S, S, 3) (S = static_size: CALVIN's 200, or the demo's 128), rgb_gripper uint8
+    (T, 84, 84, 3), seg_static int16 (T, S, S), robot_obs (T, 15), scene_obs (T, 24), rel_actions (T, 7) float32,
+    entity_names {id: name}.
     """
-    key = (num_frames, seed)
+    key = (num_frames, seed, static_size)
     if key in _clips:
         return _clips[key]
     from visaflow_envs.playtable import PlaytableEnv
     from visaflow_envs.playtable.expert import ExpertPolicy
 
-    env = PlaytableEnv(scene="D", seed=seed)
+    env = PlaytableEnv(scene="D", seed=seed, static_size=static_size)
     try:
         obs, _ = env.reset(seed=seed)
         expert = ExpertPolicy(env=env, seed=seed)

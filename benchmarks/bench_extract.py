@@ -1,12 +1,15 @@
 """extract: ViSA-Flow feature extraction frames/s vs encoding the raw frames alone (target overhead <= 25%).
 
-Four 32-frame playtable clips (one 128-frame rollout of the expert opening the drawer, cut in four; 200x200
-rgb_static with its entity segmentation). Candidate: `visaflow_encode.extract.extract` writing them to a fresh
-feature store the way every run extracts (local engine, `overlap=True`: clip k+1's sim grounding + segmentation on
-its frame 0, 256 points, lk tracking, Eq. 1 mask and Eq. 2 modulation in a thread while clip k is encoded, so it
-uses the second core). Baseline: `encoder.encode(frames)` on the same raw frames, one clip after the other.
-Beside them: the same extraction with `overlap=False` (one core), and one clip's `FlowPipeline` call (the
-definition of the 2026-12-18 results). All sides alternate, best of 3. Encoder: the embedded CPU default, pretrain-mae's SMALL_CONFIG ViT-MAE
+Sixteen 32-frame playtable clips (four 128-frame rollouts of the expert opening the drawer, seeds 0-3, each cut in
+four; 200x200 rgb_static with its entity segmentation). Candidate: `visaflow_encode.extract.extract` writing them to a
+fresh feature store the way every run extracts (local engine, `overlap=True`, `prepare_threads=2`: the next clips'
+sim grounding + segmentation on their frame 0, 256 points, lk tracking, Eq. 1 mask and Eq. 2 modulation in two
+threads while clip k is encoded, so it uses the second core). Baseline: `encoder.encode(frames)` on the same raw
+frames, one clip after the other. Beside them: the same extraction with one prepare thread (the 2026-12-21 default),
+with `overlap=False` (one core), the first four clips alone (the clip count of the 2026-12-21 results: filling and
+draining the pipeline weigh more there), one clip's `FlowPipeline` call (the definition of the 2026-12-18
+results), and the same comparison in `visaflow demo`'s setting (the rollouts rendered at 128 px, 128 points: there
+the encoder is the larger half). All sides alternate, best of 3. Encoder: the embedded CPU default, pretrain-mae's SMALL_CONFIG ViT-MAE
 (128 px, 65 tokens x 192, random weights: same cost as trained ones); the ViT-B/16 architecture of the
 `mae` plugin's default checkpoint is measured too and reported in the notes. 1 torch thread.
 Cheaper tracking settings (`TRACKER_VARIANTS`) are timed against the default lk side by side (best of 3,
@@ -17,6 +20,8 @@ from __future__ import annotations
 
 from _common import INSTRUCTION, SCRATCH, alternate, load_text, playtable_clip, small_mae, threads
 
+#: `visaflow demo`'s extraction: the playtable recorded at the embedded MAE's 128 px, 128 points a clip
+DEMO_SIZE, DEMO_POINTS = 128, 128
 #: name -> (lk options, num_points): cheaper settings whose masks differ from the default's
 TRACKER_VARIANTS = {"max_level_2": ({"max_level": 2}, 256), "fb_every_2": ({"fb_every": 2}, 256),
                     "win_size_11": ({"win_size": 11}, 256), "points_128": ({}, 128)}
@@ -43,13 +48,26 @@ def _tracker_variants(clip, repeats: int) -> dict:
             for name in TRACKER_VARIANTS}
 
 
-def _pipeline(encoder):
+def _pipeline(encoder, num_points: int = 256):
     """The benchmarked FlowPipeline: sim grounding and segmentation, default lk, `encoder`."""
     from visaflow_core import registry
     from visaflow_encode.pipeline import FlowPipeline
 
     return FlowPipeline(registry.create("grounder", "sim"), registry.create("segmenter", "sim"),
-                        registry.create("tracker", "lk"), encoder)
+                        registry.create("tracker", "lk"), encoder, num_points=num_points)
+
+
+def _clips(length: int, count: int, rollouts: int, static_size: int = 200) -> list:
+    """`rollouts` expert rollouts (seeds 0..) of length * count frames, each cut into `count` clips."""
+    from visaflow_core import Clip, EntitySegmentation
+
+    clips = []
+    for seed in range(rollouts):
+        data = playtable_clip(length * count, seed, static_size)
+        clips += [Clip(f"bench-{seed}-{k}", data["rgb_static"][sl], INSTRUCTION, "robot", "open_drawer",
+                       EntitySegmentation(data["seg_static"][sl], data["entity_names"]))
+                  for k, sl in enumerate(slice(i, i + length) for i in range(0, length * count, length))]
+    return clips
 
 
 def _measure(encoder, clip, repeats: int) -> dict:
@@ -64,48 +82,51 @@ def _measure(encoder, clip, repeats: int) -> dict:
             "z_shape": list(arrays["z"].shape), "visible_fraction": info["visible_fraction"]}
 
 
-def _store_extraction(encoder, clips, repeats: int) -> dict:
-    """extract() of `clips` with and without overlap vs encoding their raw frames; each call writes a new store."""
+def _store_extraction(encoder, clips, repeats: int, first: int = 4, num_points: int = 256) -> dict:
+    """extract() of `clips` (2 prepare threads, 1, serial; the `first` clips alone) vs encoding their raw frames;
+    each call writes a new store."""
     import shutil
 
     from visaflow_encode.extract import extract
 
-    pipe = _pipeline(encoder)
+    pipe = _pipeline(encoder, num_points)
     calls = [0]
 
-    def store(overlap: bool) -> dict:
+    def store(overlap: bool, threads: int = 2, subset=clips) -> dict:
         calls[0] += 1
         out = SCRATCH / f"extract-store-{calls[0]}"
-        summary = extract(clips, out, pipeline=pipe, overlap=overlap, progress=False)
+        summary = extract(subset, out, pipeline=pipe, overlap=overlap, prepare_threads=threads, progress=False)
         shutil.rmtree(out)
         return summary
 
-    def raw():
-        for c in clips:
+    def raw(subset=clips):
+        for c in subset:
             encoder.encode(c.frames)
 
     store(True), raw()  # warm-up
-    best = alternate({"raw": raw, "overlap": lambda: store(True), "serial": lambda: store(False)}, repeats)
+    best = alternate({"raw": raw, "overlap": lambda: store(True), "one_thread": lambda: store(True, 1),
+                      "serial": lambda: store(False), "raw_first": lambda: raw(clips[:first]),
+                      "overlap_first": lambda: store(True, subset=clips[:first])}, repeats)
     n = sum(len(c.frames) for c in clips)
     return {"clips": len(clips), "frames": n, "raw_fps": n / best["raw"], "overlap_fps": n / best["overlap"],
             "serial_fps": n / best["serial"], "overhead": best["overlap"] / best["raw"] - 1,
-            "serial_overhead": best["serial"] / best["raw"] - 1, "seconds": best}
+            "one_thread_overhead": best["one_thread"] / best["raw"] - 1,
+            "serial_overhead": best["serial"] / best["raw"] - 1, "first_clips": first,
+            "first_overhead": best["overlap_first"] / best["raw_first"] - 1, "seconds": best}
 
 
 def run(quick: bool = False) -> dict:
     from transformers import ViTMAEConfig, ViTMAEModel
-    from visaflow_core import Clip, EntitySegmentation, registry
+    from visaflow_core import registry
 
-    length, count = (4, 2) if quick else (32, 4)
-    data = playtable_clip(length * count)
-    clips = [Clip(f"bench-{k}", data["rgb_static"][sl], INSTRUCTION, "robot", "open_drawer",
-                  EntitySegmentation(data["seg_static"][sl], data["entity_names"]))
-             for k, sl in enumerate(slice(i, i + length) for i in range(0, length * count, length))]
+    length, count, rollouts = (4, 2, 2) if quick else (32, 4, 4)
+    clips = _clips(length, count, rollouts)
     clip = clips[0]
     repeats = 1 if quick else 3
     with threads(1):
         encoder = registry.create("encoder", "mae", weights=str(small_mae()))
         stored = _store_extraction(encoder, clips, repeats)
+        demo = _store_extraction(encoder, _clips(length, count, rollouts, DEMO_SIZE), repeats, num_points=DEMO_POINTS)
         small = _measure(encoder, clip, repeats)
         base = None
         if not quick:
@@ -116,8 +137,10 @@ def run(quick: bool = False) -> dict:
         variants = _tracker_variants(clip, repeats)
     st = small["stages_s"]
     notes = (f"{stored['clips']} clips x {length} frames into a feature store, small MAE {small['z_shape'][1]}x"
-             f"{small['z_shape'][2]} tokens: overhead {100 * stored['overhead']:.0f}% with the next clip prepared beside "
-             f"the encoder, {100 * stored['serial_overhead']:.0f}% without (one core); one clip's FlowPipeline call "
+             f"{small['z_shape'][2]} tokens: overhead {100 * stored['overhead']:.0f}% with the next clips prepared in 2 "
+             f"threads beside the encoder, {100 * stored['one_thread_overhead']:.0f}% in 1 thread, "
+             f"{100 * stored['serial_overhead']:.0f}% without (one core); the first {stored['first_clips']} clips alone "
+             f"{100 * stored['first_overhead']:.0f}% (2 threads); one clip's FlowPipeline call "
              f"{100 * small['overhead']:.0f}%; "
              f"stages for {len(clip.frames)} frames: ground {st['ground_s'] * 1e3:.0f} ms, lk {st['track_s'] * 1e3:.0f} ms, "
              f"mask {st['mask_s'] * 1e3:.0f} ms, modulate {st['modulate_s'] * 1e3:.0f} ms, encode {st['encode_s'] * 1e3:.0f} ms")
@@ -126,6 +149,9 @@ def run(quick: bool = False) -> dict:
                   f"overhead {100 * base['overhead']:.0f}%")
     notes += ("; cheaper lk (speed-up, mask IoU vs default): "
               + ", ".join(f"{k} {v['speedup']:.2f}x IoU {v['mask_iou']:.3f}" for k, v in variants.items()))
+    notes += (f"; the demo's setting ({DEMO_SIZE}-px frames, {DEMO_POINTS} points, the same clips re-rendered): overhead "
+              f"{100 * demo['overhead']:.0f}% (2 threads), {100 * demo['one_thread_overhead']:.0f}% (1 thread), "
+              f"{100 * demo['serial_overhead']:.0f}% serial")
     notes += f"; entities {small['entities']}; 1 torch and 1 OpenCV thread; {load_text()}"
     return {
         "what": f"extraction of {stored['frames']} playtable frames into a feature store (sim, lk, mae small)",
@@ -133,6 +159,6 @@ def run(quick: bool = False) -> dict:
         "candidate": "ViSA-Flow", "candidate_value": stored["overlap_fps"],
         "unit": "frames/s", "ratio": 1 + stored["overhead"], "target": "<= 1.25 (overhead <= 25%)",
         "met": stored["overhead"] <= 0.25,
-        "details": {"store": stored, "small_mae": small, "vit_b16": base, "tracker_variants": variants},
+        "details": {"store": stored, "demo_setting": demo, "small_mae": small, "vit_b16": base, "tracker_variants": variants},
         "notes": notes,
     }

@@ -174,11 +174,38 @@ def test_cli_extract_reports_unknown_plugins(tmp_path, calvin_dir, tiny_mae):
 
 
 def test_overlapped_extraction_writes_the_serial_store(tmp_path, clips, tiny_mae):
-    """The next clip prepared in a thread while this one is encoded changes no byte of the store."""
+    """The next clips prepared in 1-3 threads while this one is encoded change no byte of the store, and grounding
+    and segmentation never run in two threads at once (SAM's predictor keeps the image it was set)."""
+    import threading
+
+    from visaflow_encode.pipeline import FlowPipeline
+
     serial = extract(clips, tmp_path / "serial", spec(tiny_mae), overlap=False, clips_per_shard=3, progress=False)
-    overlapped = extract(clips, tmp_path / "overlap", spec(tiny_mae), clips_per_shard=3, progress=False)
-    assert serial["written"] == overlapped["written"] == 4
-    assert store_files(tmp_path / "serial") == store_files(tmp_path / "overlap")
+    assert serial["written"] == 4
+    pipeline = FlowPipeline.from_registry(**spec(tiny_mae))
+    segment, active, most = pipeline.segmenter.segment, [0], [0]
+    guard = threading.Lock()
+
+    def counted(*args, **kwargs):  # the sim segmenter, counting the calls in flight
+        with guard:
+            active[0] += 1
+            most[0] = max(most[0], active[0])
+        time.sleep(0.05)
+        try:
+            return segment(*args, **kwargs)
+        finally:
+            with guard:
+                active[0] -= 1
+
+    pipeline.segmenter.segment = counted
+    for threads in (1, 2, 3):
+        out = tmp_path / f"overlap-{threads}"
+        summary = extract(clips, out, spec(tiny_mae), pipeline=pipeline, prepare_threads=threads, clips_per_shard=3,
+                          progress=False)
+        assert summary["written"] == 4 and store_files(out) == store_files(tmp_path / "serial"), threads
+    assert most[0] == 1
+    with pytest.raises(ValueError, match="prepare_threads"):
+        extract(clips, tmp_path / "none", spec(tiny_mae), pipeline=pipeline, prepare_threads=0, progress=False)
 
 
 @pytest.mark.parametrize("overlap", [True, False])
@@ -198,8 +225,8 @@ def test_short_clips_and_non_finite_features_are_rejected_by_name_and_the_rest_s
         def config(self):
             return pipeline.config()
 
-        def prepare(self, clip):
-            return pipeline.prepare(clip)
+        def prepare(self, clip, ground_lock=None):
+            return pipeline.prepare(clip, ground_lock)
 
         def finish(self, clip, prepared):
             arrays, info = pipeline.finish(clip, prepared)

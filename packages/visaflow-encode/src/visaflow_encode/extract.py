@@ -9,9 +9,10 @@ holds instruction, instructions (the task's paraphrases from clip.meta["instruct
 [instruction]: list[str], non-empty), task, domain, length, phrases, entities found, points per
 entity, visible fraction and warnings.
 
-Locally (`overlap=True`, the default) clip k+1's grounding, tracking, Eq. 1 and Eq. 2 run in a thread while clip k
-is encoded, so on two cores extraction costs about max(track, encode) a clip rather than their sum (OpenCV and torch
-release the GIL); the records are the same as the serial path's.
+Locally (`overlap=True`, the default) the next clips' grounding, tracking, Eq. 1 and Eq. 2 run in `prepare_threads`
+threads (2) while clip k is encoded, so on two cores extraction costs about max(encode, (prepare + encode) / 2) a clip
+rather than their sum (OpenCV and torch release the GIL); grounding and segmentation take one lock (SAM's predictor
+keeps the image it was set), and the records are the same as the serial path's.
 
 Resumable: clips already in the store are skipped, and results are written in input order on both
 engines, so a run killed at any moment and restarted ends with the same store as an uninterrupted run.
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from collections import deque
 from collections.abc import Iterable
@@ -120,16 +122,16 @@ class _Worker:
 
 def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None = None, *,
             pipeline: FlowPipeline | None = None, engine: str = "local", num_workers: int = 2, overlap: bool = True,
-            address: str | None = None, clips_per_shard: int = 32, z_dtype: str = "float16",
+            prepare_threads: int = 2, address: str | None = None, clips_per_shard: int = 32, z_dtype: str = "float16",
             extras: Iterable[str] | None = None, meta: dict[str, Any] | None = None,
             progress: bool | None = None, total: int | None = None) -> dict[str, Any]:
     """Write the features of `clips` to the store at `out`; returns a summary (written, skipped, seconds, ...).
 
     spec: keyword arguments of `FlowPipeline.from_registry` (plugin names, options, radius, alpha, ...);
     required for engine="ray" (each worker builds its own pipeline). pipeline: a prebuilt pipeline
-    for engine="local" (spec then only describes it in the store meta). overlap (local): prepare the next clip in a
-    thread while this one is encoded. address: a Ray cluster address (None starts a local Ray). progress None: a bar
-    only on a terminal.
+    for engine="local" (spec then only describes it in the store meta). overlap (local): prepare the next
+    `prepare_threads` clips in threads while this one is encoded. address: a Ray cluster address (None starts a
+    local Ray). progress None: a bar only on a terminal.
     """
     if engine not in ("local", "ray"):
         raise ValueError(f"engine must be 'local' or 'ray', got {engine!r}")
@@ -144,13 +146,19 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
         if not overlap:
             return _write(clips, out, pipeline.config(), lambda clip: clip_record(pipeline, clip, z_dtype, extras),
                           None, spec, z_dtype, meta, clips_per_shard, progress, total, start, engine)
-        with ThreadPoolExecutor(1, thread_name_prefix="visaflow-prepare") as pool:
+        if prepare_threads < 1:
+            raise ValueError(f"prepare_threads must be >= 1, got {prepare_threads}")
+        ground_lock = threading.Lock()
+        with ThreadPoolExecutor(prepare_threads, thread_name_prefix="visaflow-prepare") as pool:
             def resolve(ref):
                 clip, prepared = ref
                 return clip_record(pipeline, clip, z_dtype, extras, prepared)
 
-            return _write(clips, out, pipeline.config(), lambda clip: (clip, pool.submit(pipeline.prepare, clip)),
-                          (resolve, 2), spec, z_dtype, meta, clips_per_shard, progress, total, start, engine)
+            def compute(clip: Clip):
+                return clip, pool.submit(pipeline.prepare, clip, ground_lock)
+
+            return _write(clips, out, pipeline.config(), compute, (resolve, prepare_threads + 1), spec, z_dtype, meta,
+                          clips_per_shard, progress, total, start, engine)
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     if address is None:

@@ -20,6 +20,7 @@ points a tracker loses are marked invisible and do not light the mask.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 import numpy as np
@@ -148,10 +149,12 @@ class FlowPipeline:
 
     def track(self, frames: np.ndarray, instruction: str, domain: str = "robot",
               segmentation: EntitySegmentation | None = None,
-              placeholders: Sequence[str] | None = None) -> tuple[Tracks, dict[str, Any]]:
-        """frames uint8 (T, H, W, 3) -> Tracks (T, N) of points grounded on frame 0, info."""
+              placeholders: Sequence[str] | None = None,
+              ground_lock: AbstractContextManager | None = None) -> tuple[Tracks, dict[str, Any]]:
+        """frames uint8 (T, H, W, 3) -> Tracks (T, N) of points grounded on frame 0, info (grounded under ground_lock)."""
         frames = check_video(frames, "frames")
-        queries, info = self.queries(frames[0], instruction, domain, segmentation, placeholders)
+        with ground_lock if ground_lock is not None else nullcontext():
+            queries, info = self.queries(frames[0], instruction, domain, segmentation, placeholders)
         tracks = self.tracker.track(frames, queries)
         if tracks.points.shape != (len(frames), len(queries), 2):
             raise ValueError(f"tracker returned points {tracks.points.shape}, expected {(len(frames), len(queries), 2)}")
@@ -176,12 +179,13 @@ class FlowPipeline:
         """phi on the gripper camera, unmodulated: frames uint8 (T, h, w, 3) -> z_gripper float32 (T, n_tokens, D)."""
         return self.encode(check_video(frames, "rgb_gripper"), chunk)
 
-    def prepare(self, clip: Clip) -> dict[str, Any]:
+    def prepare(self, clip: Clip, ground_lock: AbstractContextManager | None = None) -> dict[str, Any]:
         """Everything before the encoder (grounding, tracking, Eq. 1, Eq. 2) -> {"modulated": float32 (T, H, W, 3),
-        "tracks": Tracks (T, N), "info"}; `finish` encodes it. `extract` runs the next clip's `prepare` in a thread
-        while this clip is encoded (OpenCV and torch release the GIL)."""
+        "tracks": Tracks (T, N), "info"}; `finish` encodes it. `extract` runs the next clips' `prepare` in threads
+        while this clip is encoded (OpenCV and torch release the GIL); ground_lock, held around grounding and
+        segmentation, lets several threads prepare at once (SAM's predictor keeps the image it was set)."""
         tracks, info = self.track(clip.frames, clip.instruction, clip.domain, clip.segmentation,
-                                  clip.meta.get("placeholders"))
+                                  clip.meta.get("placeholders"), ground_lock)
         return {"modulated": self.modulated(clip.frames, tracks), "tracks": tracks, "info": info}
 
     def finish(self, clip: Clip, prepared: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
