@@ -82,9 +82,9 @@ def _measure(encoder, clip, repeats: int) -> dict:
             "z_shape": list(arrays["z"].shape), "visible_fraction": info["visible_fraction"]}
 
 
-def _store_extraction(encoder, clips, repeats: int, first: int = 4, num_points: int = 256) -> dict:
-    """extract() of `clips` (2 prepare threads, 1, serial; the `first` clips alone) vs encoding their raw frames;
-    each call writes a new store."""
+def _store_extraction(encoder, clips, repeats: int, first: int | None = 4, num_points: int = 256) -> dict:
+    """extract() of `clips` (2 prepare threads, 1, serial; the `first` clips alone unless None) vs encoding their raw
+    frames; each call writes a new store."""
     import shutil
 
     from visaflow_encode.extract import extract
@@ -104,15 +104,19 @@ def _store_extraction(encoder, clips, repeats: int, first: int = 4, num_points: 
             encoder.encode(c.frames)
 
     store(True), raw()  # warm-up
-    best = alternate({"raw": raw, "overlap": lambda: store(True), "one_thread": lambda: store(True, 1),
-                      "serial": lambda: store(False), "raw_first": lambda: raw(clips[:first]),
-                      "overlap_first": lambda: store(True, subset=clips[:first])}, repeats)
+    runs = {"raw": raw, "overlap": lambda: store(True), "one_thread": lambda: store(True, 1),
+            "serial": lambda: store(False)}
+    if first is not None:
+        runs |= {"raw_first": lambda: raw(clips[:first]), "overlap_first": lambda: store(True, subset=clips[:first])}
+    best = alternate(runs, repeats)
     n = sum(len(c.frames) for c in clips)
-    return {"clips": len(clips), "frames": n, "raw_fps": n / best["raw"], "overlap_fps": n / best["overlap"],
-            "serial_fps": n / best["serial"], "overhead": best["overlap"] / best["raw"] - 1,
-            "one_thread_overhead": best["one_thread"] / best["raw"] - 1,
-            "serial_overhead": best["serial"] / best["raw"] - 1, "first_clips": first,
-            "first_overhead": best["overlap_first"] / best["raw_first"] - 1, "seconds": best}
+    out = {"clips": len(clips), "frames": n, "raw_fps": n / best["raw"], "overlap_fps": n / best["overlap"],
+           "serial_fps": n / best["serial"], "overhead": best["overlap"] / best["raw"] - 1,
+           "one_thread_overhead": best["one_thread"] / best["raw"] - 1,
+           "serial_overhead": best["serial"] / best["raw"] - 1, "seconds": best}
+    if first is not None:
+        out |= {"first_clips": first, "first_overhead": best["overlap_first"] / best["raw_first"] - 1}
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -126,7 +130,8 @@ def run(quick: bool = False) -> dict:
     with threads(1):
         encoder = registry.create("encoder", "mae", weights=str(small_mae()))
         stored = _store_extraction(encoder, clips, repeats)
-        demo = _store_extraction(encoder, _clips(length, count, rollouts, DEMO_SIZE), repeats, num_points=DEMO_POINTS)
+        demo = _store_extraction(encoder, _clips(length, count, rollouts, DEMO_SIZE), repeats, first=None,
+                                 num_points=DEMO_POINTS)
         small = _measure(encoder, clip, repeats)
         base = None
         if not quick:
