@@ -75,6 +75,39 @@ def test_attention_is_causal_and_queries_are_not_attended():
     assert not torch.allclose(out["arm"], base["arm"], atol=1e-3)
 
 
+def test_act_reads_obs_lets_the_action_see_the_forecast_and_nothing_else_changes():
+    torch.manual_seed(0)
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16, act_reads_obs=True)
+    model = VisaFlowModel(cfg).eval()
+    x = _inputs(cfg, b=1)
+    base = model(**x)
+    # the [OBS] queries now reach the action; the [PROG] query still does not
+    with torch.no_grad():
+        model.obs_queries.add_(torch.randn_like(model.obs_queries))
+    moved = model(**x)
+    assert not torch.allclose(moved["arm"], base["arm"], atol=1e-3)
+    with torch.no_grad():
+        model.prog_query.add_(torch.randn_like(model.prog_query))
+    assert torch.allclose(model(**x)["arm"], moved["arm"], atol=1e-5)
+    # [ACT] is still no key, and the window is still causal
+    with torch.no_grad():
+        model.act_query.add_(torch.randn_like(model.act_query))
+    out = model(**x)
+    assert torch.allclose(out["obs"], moved["obs"], atol=1e-5)
+    later = {**x, "z": x["z"].clone()}
+    later["z"][:, -1] = torch.randn_like(later["z"][:, -1])
+    assert torch.allclose(model(**later)["arm"][:, :-1], out["arm"][:, :-1], atol=1e-5)
+    # off (the default): the mask is GR-1's, bit for bit
+    off = VisaFlowModel(VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16))
+    valid, state_valid = torch.ones(1, cfg.history, dtype=torch.bool), torch.ones(1, dtype=torch.bool)
+    extra = model.attention_mask(valid, state_valid) & ~off.attention_mask(valid, state_valid)
+    n = cfg.tokens_per_step
+    i_act = n - 2 - cfg.fwd_n
+    rows, cols = torch.nonzero(extra[0, 0], as_tuple=True)
+    assert len(rows) and (rows % n == i_act).all() and ((cols % n >= i_act + 1) & (cols % n <= i_act + cfg.fwd_n)).all()
+    assert (cols // n <= rows // n).all()
+
+
 def test_padding_and_missing_state_are_masked():
     torch.manual_seed(0)
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)

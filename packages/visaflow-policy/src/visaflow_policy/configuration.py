@@ -89,6 +89,10 @@ class VisaFlowConfig:
     # displacement of their centroid from step t to t + j K (flow_slots x 2, image units of [-1, 1] x
     # FLOW_FORECAST_SCALE): the semantic action flow's own motion, which a hand and a gripper share; 0: off
     flow_forecast: int = 0
+    # Seer-style foresight (Tian et al. 2024, predictive inverse dynamics): [ACT] of step t also attends the [OBS]
+    # queries of steps <= t, so the forecast that stage 1 trains on video feeds the action; False: GR-1's mask, in
+    # which no query is a key (checkpoints without the key load as before)
+    act_reads_obs: bool = False
 
     def __post_init__(self) -> None:
         for name in ("z_tokens", "z_dim", "lang_dim", "state_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",

@@ -199,17 +199,17 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
 
     # ----- sequence layout --------------------------------------------------------------------------------
     def _token_layout(self, steps: int) -> dict[str, torch.Tensor]:
-        """Per token of a `steps`-step sequence: time index, query flag, state flag, gripper-stream flag."""
+        """Per token of a `steps`-step sequence: time index and bool flags (query, state, gripper stream, flow, [ACT],
+        [OBS])."""
         c = self.config
         kinds = (["lang", "state", "cls"] + ["lat"] * c.resampler_latents + ["grip"] * c.gripper_tokens
                  + ["flow"] * int(c.flow_tokens) + ["goal"] * int(c.goal_token) + ["act"] + ["obs"] * c.fwd_n + ["prog"])
         per_step = len(kinds)
         time = torch.arange(steps).repeat_interleave(per_step)
-        query = torch.tensor([k in ("act", "obs", "prog") for k in kinds]).repeat(steps)
-        state = torch.tensor([k == "state" for k in kinds]).repeat(steps)
-        grip = torch.tensor([k == "grip" for k in kinds]).repeat(steps)
-        flow = torch.tensor([k == "flow" for k in kinds]).repeat(steps)
-        return {"time": time, "query": query, "state": state, "grip": grip, "flow": flow}
+        flags = {name: torch.tensor([k in kind for k in kinds]).repeat(steps)
+                 for name, kind in (("query", ("act", "obs", "prog")), ("state", ("state",)), ("grip", ("grip",)),
+                                    ("flow", ("flow",)), ("act", ("act",)), ("obs", ("obs",)))}
+        return {"time": time, **flags}
 
     def attention_mask(self, valid: torch.Tensor, state_valid: torch.Tensor,
                        gripper_valid: torch.Tensor | None = None, flow_valid: torch.Tensor | None = None) -> torch.Tensor:
@@ -217,11 +217,14 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         bool (B, 1, L, L), True = attend."""
         steps = valid.shape[1]
         n = steps * self.config.tokens_per_step
-        time, query, state, grip, flow = (v[:n].to(valid.device) for v in self._layout.values())
+        time, query, state, grip, flow, act, obs = (v[:n].to(valid.device) for v in self._layout.values())
         every = torch.ones(valid.shape[0], dtype=torch.bool, device=valid.device)
         gripper_valid = every if gripper_valid is None else gripper_valid
         flow_valid = every if flow_valid is None else flow_valid
-        allowed = (~query)[None, :] & (time[None, :] <= time[:, None])
+        keys = ~query[None, :]
+        if self.config.act_reads_obs:
+            keys = keys | (act[:, None] & obs[None, :])
+        allowed = keys & (time[None, :] <= time[:, None])
         key_ok = (valid[:, time] & (~state[None, :] | state_valid[:, None])
                   & (~grip[None, :] | gripper_valid[:, None]) & (~flow[None, :] | flow_valid[:, None]))
         eye = torch.eye(n, dtype=torch.bool, device=valid.device)
