@@ -97,10 +97,12 @@ def test_act_reads_obs_lets_the_action_see_the_forecast_and_nothing_else_changes
     later = {**x, "z": x["z"].clone()}
     later["z"][:, -1] = torch.randn_like(later["z"][:, -1])
     assert torch.allclose(model(**later)["arm"][:, :-1], out["arm"][:, :-1], atol=1e-5)
-    # off (the default): the mask is GR-1's, bit for bit
+    # against the default (GR-1's mask) the flag only adds keys: [ACT] rows x [OBS] columns, same or earlier steps
     off = VisaFlowModel(VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16))
     valid, state_valid = torch.ones(1, cfg.history, dtype=torch.bool), torch.ones(1, dtype=torch.bool)
-    extra = model.attention_mask(valid, state_valid) & ~off.attention_mask(valid, state_valid)
+    on_mask, off_mask = model.attention_mask(valid, state_valid), off.attention_mask(valid, state_valid)
+    assert not (off_mask & ~on_mask).any()
+    extra = on_mask & ~off_mask
     n = cfg.tokens_per_step
     i_act = n - 2 - cfg.fwd_n
     rows, cols = torch.nonzero(extra[0, 0], as_tuple=True)
