@@ -90,3 +90,21 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
                    "--sequences", "1", "--ep-len", "3", "--videos", "0", "--json", str(tmp_path / "eval.json"))
     assert ev.returncode == 0, ev.stderr[-3000:]
     assert len(json.loads((tmp_path / "eval.json").read_text())["success_rates"]) == 5
+
+    # --data-from: another model setting trained and evaluated on this run's recording, which is not made again
+    paired = tmp_path / "paired"
+    refused = _visaflow("demo", "--quick", "--data-from", str(out), "--seed", "1", "--out", str(paired))
+    assert refused.returncode != 0 and "seed: 0 -> 1" in refused.stderr and "Traceback" not in refused.stderr
+    assert not paired.exists()  # refused before the run folder is made
+    done = _visaflow("demo", "--quick", "--data-from", str(out), "--out", str(paired),
+                     "--set", "policy.overrides.act_reads_obs=true", "--set", "eval.sequences=1")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert not (paired / "data").exists() and f"recorded by {out}" in (paired / "results.md").read_text()
+    config = json.loads((paired / "config.json").read_text())
+    assert config["data"]["source"] == str(out / "data" / "hand")
+    assert config["data"]["robot"] == [str(out / "data" / "robot-D-0")]
+    for stage in ("demo-videos", "demo-robot"):
+        assert json.loads((paired / "stages" / f"{stage}.json").read_text())["result"]["from"] == str(out)
+    trained = json.loads((paired / "train" / "finetune-visa-flow" / "config.json").read_text())
+    assert trained["act_reads_obs"] is True
+    assert json.loads((paired / "results.json").read_text())["arms"]["ViSA-Flow"]["sequences"] == 1

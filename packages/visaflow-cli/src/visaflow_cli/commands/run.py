@@ -239,14 +239,47 @@ def _record_chains(args: tuple) -> dict:
                          language=None, env_options=ev.get("env_options"), progress=False, shard=shard)
 
 
+def _recording_keys(d: dict, ev: dict, seed: int, shards: int) -> dict[str, dict]:
+    """The inputs of the demo's two recording stages (their markers' keys)."""
+    return {"demo-videos": {k: d[k] for k in ("videos", "video_kind", "video_size", "video_frames")}
+            | {"seed": seed, "tasks": ev["tasks"]},
+            "demo-robot": {"chains": d["chains"], "noise": d["noise"], "seed": seed, "shards": shards,
+                           **{k: ev[k] for k in ("tasks", "length", "scene", "env_options")}}}
+
+
+def _recorded_by(run_dir: Path, keys: dict[str, dict]) -> dict[str, dict]:
+    """`run_dir`'s finished recording stages ({stage: marker}), checked to have the inputs `keys` names; a
+    click.UsageError says what is missing or which settings differ."""
+    from visaflow_cli.runs import config_differences
+
+    markers = {}
+    for name, key in keys.items():
+        marker = run_dir / "stages" / f"{name}.json"
+        if not marker.is_file():
+            raise click.UsageError(f"--data-from {run_dir}: no finished {name} stage ({marker} is missing): "
+                                   "not a `visaflow demo` run folder, or its recording did not finish.")
+        markers[name] = json.loads(marker.read_text())
+        diff = config_differences(markers[name]["key"], json.loads(json.dumps(key)))
+        if diff:
+            raise click.UsageError(f"--data-from {run_dir} recorded {name} with other settings:\n"
+                                   + "\n".join(f"  - {d}" for d in diff)
+                                   + "\nGive that run's recording settings (--seed, demo.*, eval.tasks/length/scene), "
+                                   "or --source/--robot to train on its data with other ones.")
+    return markers
+
+
 @click.command("demo")
 @click.option("--quick", is_flag=True, help="Toy size (< 5 minutes on 2 cores): 2 tasks, 2 sequences, EP_LEN 12.")
+@click.option("--data-from", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="Another demo run folder whose hand videos and expert chains to train on instead of recording "
+                   "them again (same recording settings): paired comparisons of model settings.")
 @common_options
-def demo_cmd(quick: bool, **kwargs) -> None:
+def demo_cmd(quick: bool, data_from: Path | None, **kwargs) -> None:
     """The whole method on CPU with nothing to download, on CALVIN's D->D split restricted to the playtable's
     articulated tasks: hand videos of those tasks, expert chains in scene D, the embedded MAE, sim grounding
     + LK tracking, stage 1, stage 2, and CALVIN's protocol (3-task chains) on scene D for ViSA-Flow, w/o pre
-    and a no-flow (GR-1-style) baseline."""
+    and a no-flow (GR-1-style) baseline. --source / --robot / --data-from use existing data instead of
+    recording it."""
     from visaflow_cli.config import DEFAULTS, DEMO, DEMO_QUICK, deep_merge
     from visaflow_cli.experiment.catalogue import ARMS, EXPERIMENTS
     from visaflow_cli.experiment.checks import validate
@@ -255,18 +288,23 @@ def demo_cmd(quick: bool, **kwargs) -> None:
     from visaflow_cli.runs import Run
 
     started = time.time()
+    if data_from and (kwargs["source"] or kwargs["robot"]):
+        raise click.UsageError("--data-from takes the run's hand videos and robot demos: give it or --source/--robot.")
     out = (kwargs["out"] or Path("runs") / ("demo-quick" if quick else "demo")).resolve()
     base = deep_merge(DEFAULTS, DEMO_QUICK if quick else DEMO)
     workers = int(base["demo"]["record_workers"])
-    base["data"]["source"] = str(out / "data" / "hand")
-    base["data"]["robot"] = [str(out / "data" / f"robot-{base['eval']['scene']}-{k}") for k in range(workers)]
+    home = data_from.resolve() if data_from else out
+    base["data"]["source"] = str(home / "data" / "hand")
+    base["data"]["robot"] = [str(home / "data" / f"robot-{base['eval']['scene']}-{k}") for k in range(workers)]
     config = build_config(base, **kwargs)
     d, ev = config["demo"], config["eval"]
+    seed = int(config["seed"])
+    keys = _recording_keys(d, ev, seed, workers)
+    reused = _recorded_by(home, keys) if data_from else {}
     arms = {a: {**ARMS[a], "overrides": d.get("overrides", {}).get(a) or {}} for a in EXPERIMENTS["demo"]}
     plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False)
     run = Run(out, config, force=kwargs["force"])
     apply_threads(config)
-    seed = int(config["seed"])
 
     def videos():
         from visaflow_envs.videos import generate_videos
@@ -286,16 +324,23 @@ def demo_cmd(quick: bool, **kwargs) -> None:
                    f"{sum(r['episodes'] for r in results)} annotated episodes / {sum(r['frames'] for r in results)} frames")
         return {"shards": results}
 
-    run.stage("demo-videos", videos, key={k: d[k] for k in ("videos", "video_kind", "video_size", "video_frames")}
-              | {"seed": seed, "tasks": ev["tasks"]})
-    run.stage("demo-robot", robot, key={"chains": d["chains"], "noise": d["noise"], "seed": seed, "shards": workers,
-                                        **{k: ev[k] for k in ("tasks", "length", "scene", "env_options")}})
+    for name, record, given in (("demo-videos", videos, kwargs["source"]), ("demo-robot", robot, kwargs["robot"])):
+        if name in reused:
+            click.echo(f"{name}: the recording of {home} (not recorded again)")
+            run.stage(name, lambda name=name: {**reused[name]["result"], "from": str(home)},
+                      key=keys[name] | {"from": str(home)})
+        elif not given:
+            run.stage(name, record, key=keys[name])
     plugins.update(validate(config, [a["variant"] for a in arms.values()], evaluate=False))
     exp = Experiment(run, config, arms, echo=click.echo, plugins=plugins)
     rows = exp.run_all()
-    notes = [(f"Demo data (CALVIN D->D on the tasks {', '.join(ev['tasks'])}): {d['videos']} generated hand videos "
-              f"({d['video_kind']}); {d['chains']} expert chains of {ev['length']} tasks in scene {ev['scene']}, "
-              "each task one annotated demo starting where the previous one ended (as CALVIN's play data); "
+    hand = (f"{d['videos']} generated hand videos ({d['video_kind']})" if not kwargs["source"]
+            else f"the hand videos of {config['data']['source']}")
+    chains = (f"{d['chains']} expert chains of {ev['length']} tasks in scene {ev['scene']}, each task one annotated "
+              "demo starting where the previous one ended (as CALVIN's play data)" if not kwargs["robot"]
+              else f"the robot demos of {', '.join(map(str, config['data']['robot']))}")
+    source = f" (recorded by {home})" if data_from else ""
+    notes = [(f"Demo data (CALVIN D->D on the tasks {', '.join(ev['tasks'])}): {hand}; {chains}{source}; "
               "the embedded MAE is the frozen encoder of every arm.")]
     finish(exp, "demo-quick" if quick else "demo", rows, started, notes)
 
