@@ -84,7 +84,11 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     wrong = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "-o", "tracker.win_size=15",
                       "--sequences", "1", "--ep-len", "3", "--videos", "0")
     assert wrong.returncode != 0 and "tracker_options.win_size" in wrong.stderr
-    ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "--chain-tasks", "open_drawer,turn_on_led",
+    typo = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "-o", "temporal_ensembl=0.5")
+    assert typo.returncode != 0 and "temporal_ensembl: not an option of --policy visaflow" in typo.stderr
+    # ACT's temporal ensemble over the predicted chunks, an option of the agent
+    ev = _visaflow("eval", "--policy", "visaflow", "-o", f"run_dir={model}", "-o", "temporal_ensemble=0.5",
+                   "--chain-tasks", "open_drawer,turn_on_led",
                    "--length", "2", "--env-arg", "static_size=128", "--env-arg", "gripper_camera=false",
                    "--env-arg", "segmentation=on_demand",
                    "--sequences", "1", "--ep-len", "3", "--videos", "0", "--json", str(tmp_path / "eval.json"))

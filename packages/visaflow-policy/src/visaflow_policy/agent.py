@@ -4,9 +4,13 @@ Each `step(obs, instruction)`: a new instruction re-grounds (`featurizer.reset`)
 otherwise the featurizer streams (`featurizer.step`). The rolling history of z (n_tokens, D) and state
 (robot_obs tcp pose + gripper) is left-padded to the model's history exactly as training windows are;
 the first action of the predicted chunk (CVAE prior mean) is converted from the end-effector frame to
-CALVIN's world-frame relative action with the current robot_obs and returned. A model with the gripper
-stream also reads obs["rgb_gripper"], encoded by `featurizer.encode_gripper` (visaflow-encode's StreamingFlow);
-one with flow tokens reads the featurizer's last tracked points (`last_points`, `last_visible`, `info`).
+CALVIN's world-frame relative action with the current robot_obs and returned. With `temporal_ensemble=m` (the
+agent's option, else the model config's; ACT's temporal ensembling, Zhao et al. 2023) the action of step t is
+instead the weighted mean of the entries that the last `chunk` predictions made for step t (in step t's
+end-effector frame, as trained), weights exp(-m i) with i = 0 the oldest, and the gripper opens when their
+weighted mean open probability is > 0.5. A model with the gripper stream also reads obs["rgb_gripper"], encoded
+by `featurizer.encode_gripper` (visaflow-encode's StreamingFlow); one with flow tokens reads the featurizer's
+last tracked points (`last_points`, `last_visible`, `info`).
 """
 
 from __future__ import annotations
@@ -68,7 +72,7 @@ class VisaFlowAgent(FeaturizedAgent):
     """
 
     def __init__(self, run_dir: str | os.PathLike, featurizer: Any, language: Any = None, device: str = "cpu",
-                 entity_names: dict[int, str] | None = None):
+                 entity_names: dict[int, str] | None = None, temporal_ensemble: float | None = None):
         if featurizer is None or not all(hasattr(featurizer, m) for m in ("reset", "step")):
             raise TypeError(
                 "VisaFlowAgent needs a featurizer with reset(frame, instruction, **context) and step(frame, **context) "
@@ -85,6 +89,12 @@ class VisaFlowAgent(FeaturizedAgent):
         self._state: deque[np.ndarray] = deque(maxlen=cfg.history)
         self._gripper: deque[np.ndarray] = deque(maxlen=cfg.history)
         self._flow: deque[np.ndarray] = deque(maxlen=cfg.history)
+        m = cfg.temporal_ensemble if temporal_ensemble is None else temporal_ensemble
+        if m is not None and (isinstance(m, bool) or not isinstance(m, int | float) or not m >= 0):
+            raise ValueError(f"temporal_ensemble must be a number >= 0 (ACT's m; 0 = a plain mean), got {m!r}")
+        self.temporal_ensemble = None if m is None else float(m)
+        # EE-frame arm chunks (chunk, 6) and open probabilities (chunk,) of the last `chunk` steps, oldest first
+        self._chunks: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=cfg.chunk)
         if cfg.flow_tokens and not all(hasattr(featurizer, a) for a in ("last_points", "last_visible", "info")):
             raise TypeError(f"the policy in {self.run_dir} uses flow tokens; its featurizer needs last_points, "
                             f"last_visible and info (visaflow-encode's StreamingFlow has them)")
@@ -106,6 +116,7 @@ class VisaFlowAgent(FeaturizedAgent):
         self._state.clear()
         self._gripper.clear()
         self._flow.clear()
+        self._chunks.clear()
         self._instruction = None
 
     def _padded(self, history: deque[np.ndarray]) -> torch.Tensor:
@@ -142,6 +153,21 @@ class VisaFlowAgent(FeaturizedAgent):
                              z_gripper=self._padded(self._gripper) if cfg.gripper_stream else None,
                              flow=self._padded(self._flow) if cfg.flow_tokens else None,
                              goal=self.goal_input(instruction))
-        arm = out["arm"][0, -1, 0].float().cpu().numpy()
-        gripper_open = bool(out["gripper_logit"][0, -1, 0] > 0)
-        return ee_to_world_action(robot_obs, arm, gripper_open)
+        arm = out["arm"][0, -1].float().cpu().numpy()  # (chunk, 6), EE frame
+        logit = out["gripper_logit"][0, -1].float().cpu().numpy()  # (chunk,)
+        if self.temporal_ensemble is None:
+            return ee_to_world_action(robot_obs, arm[0], bool(logit[0] > 0))
+        return self._ensembled(robot_obs, arm, logit)
+
+    def _ensembled(self, robot_obs: np.ndarray, arm: np.ndarray, logit: np.ndarray) -> np.ndarray:
+        """ACT's temporal ensemble: this step's chunk (arm (chunk, 6), logit (chunk,)) joins the last ones and the
+        entries that each predicted for this step are averaged -> CALVIN rel action (7,). A chunk's entry j is in
+        the end-effector frame of the step it is for (as the training targets are), so the mean is converted with
+        this step's robot_obs."""
+        self._chunks.append((arm, 1.0 / (1.0 + np.exp(-logit))))
+        n = len(self._chunks)  # the k-th oldest chunk was predicted n-1-k steps ago: its entry n-1-k is for now
+        arms = np.stack([c[0][n - 1 - k] for k, c in enumerate(self._chunks)])
+        opens = np.array([c[1][n - 1 - k] for k, c in enumerate(self._chunks)])
+        w = np.exp(-self.temporal_ensemble * np.arange(n))
+        w /= w.sum()
+        return ee_to_world_action(robot_obs, w @ arms, bool(w @ opens > 0.5))

@@ -93,6 +93,9 @@ class VisaFlowConfig:
     # queries of steps <= t, so the forecast that stage 1 trains on video feeds the action; False: GR-1's mask, in
     # which no query is a key (checkpoints without the key load as before)
     act_reads_obs: bool = False
+    # inference only (LeRobot's ACT `temporal_ensemble_coeff`): the agent executes the exp(-m i)-weighted mean of
+    # what the last `chunk` predictions said for the step (ACT, Zhao et al. 2023); None: the newest chunk's first
+    temporal_ensemble: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("z_tokens", "z_dim", "lang_dim", "state_dim", "hidden", "layers", "heads", "history", "chunk", "fwd_n",
@@ -101,6 +104,8 @@ class VisaFlowConfig:
                 raise ValueError(f"VisaFlowConfig.{name} must be >= 1, got {getattr(self, name)}")
         if int(self.flow_forecast) < 0:
             raise ValueError(f"VisaFlowConfig.flow_forecast must be >= 0 (0: off), got {self.flow_forecast}")
+        if self.temporal_ensemble is not None and not self.temporal_ensemble >= 0:
+            raise ValueError(f"VisaFlowConfig.temporal_ensemble must be >= 0 (ACT's m; None: off), got {self.temporal_ensemble}")
         if not 0.0 <= self.z_dropout <= 1.0:
             raise ValueError(f"VisaFlowConfig.z_dropout must be in [0, 1], got {self.z_dropout}")
         if self.hidden % self.heads:

@@ -91,6 +91,8 @@ def _config_for_spec(spec: dict[str, Any], language: dict[str, Any]) -> dict[str
 
 #: registered policies that run over a flow featurizer built from their model folder's flow.json
 FEATURIZED = ("visaflow", "gr-mg", "diffusion")
+#: `-o KEY=VALUE` options of each featurized agent besides run_dir and device
+AGENT_OPTIONS = {"visaflow": ("temporal_ensemble",), "gr-mg": ("temporal_ensemble",), "diffusion": ()}
 
 
 def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str | None, policy: str = "visaflow",
@@ -110,6 +112,11 @@ def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str
     if "run_dir" not in options:
         raise click.UsageError(f"--policy {policy} needs -o run_dir=DIR (a `visaflow finetune` / `visaflow run` "
                                "model folder, e.g. RUN/train/finetune-visa-flow)")
+    agent_options = {k: v for k, v in options.items() if k not in ("run_dir", "device")}
+    unknown = sorted(set(agent_options) - set(AGENT_OPTIONS.get(policy, ())))
+    if unknown:
+        known = ", ".join(("run_dir", "device", *AGENT_OPTIONS.get(policy, ())))
+        raise click.UsageError(f"-o {', '.join(unknown)}: not an option of --policy {policy} (its options: {known})")
     run_dir = Path(str(options["run_dir"]))
     saved = run_dir / "flow.json"
     if saved.is_file():
@@ -125,7 +132,8 @@ def visaflow_policy_factory(env_name: str, options: dict[str, Any], variant: str
         validate(config, ["full"] if saved.is_file() else [variant or "full"], source=False, robot=False, evaluate=False)
     except SetupError as exc:
         raise click.ClickException(str(exc)) from exc
-    return AgentFactory(str(run_dir), spec, language, str(options.get("device", "cpu")), policy=policy)
+    return AgentFactory(str(run_dir), spec, language, str(options.get("device", "cpu")), policy=policy,
+                        agent_options=agent_options)
 
 
 def franka_policy_factory(name: str, options: dict[str, Any], seed: int) -> Callable[[str], Any]:

@@ -78,13 +78,14 @@ class AgentFactory:
     baseline such as `gr-mg` / `diffusion`) over a streaming featurizer.
 
     Picklable (Ray workers build their own copy); the pipeline and agent are built once per process.
-    overlay=True wraps the agent so each step also records a flow-overlay frame (see report.py).
+    overlay=True wraps the agent so each step also records a flow-overlay frame (see report.py); agent_options go to
+    the agent (e.g. the `visaflow` agent's temporal_ensemble).
     """
 
     def __init__(self, run_dir: str, spec: dict[str, Any], language: dict[str, Any], device: str = "cpu",
-                 overlay: bool = False, policy: str = "visaflow"):
+                 overlay: bool = False, policy: str = "visaflow", agent_options: dict[str, Any] | None = None):
         self.run_dir, self.spec, self.language, self.device, self.overlay = run_dir, spec, language, device, overlay
-        self.policy = policy
+        self.policy, self.agent_options = policy, dict(agent_options or {})
         self._agent = None
 
     def __call__(self, env, seed: int):
@@ -97,7 +98,7 @@ class AgentFactory:
             featurizer = StreamingFlow(build_pipeline(self.spec), domain="robot")
             language = registry.create("language", self.language["name"], **self.language.get("options", {}))
             agent = registry.create("policy", self.policy, run_dir=self.run_dir, featurizer=featurizer,
-                                    language=language, device=self.device)
+                                    language=language, device=self.device, **self.agent_options)
             self._agent = OverlayAgent(agent, featurizer) if self.overlay else agent
         self._agent.entity_names = getattr(env, "entity_names", None)
         if self.overlay:
