@@ -85,6 +85,15 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
+def _node_alive(port: int) -> bool:
+    """Whether `ray status` reaches the head node on 127.0.0.1:`port` and sees its node."""
+    status = [str(Path(sys.executable).with_name("ray")), "status", f"--address=127.0.0.1:{port}"]
+    try:
+        return subprocess.run(status, check=False, capture_output=True, timeout=30).returncode == 0
+    except subprocess.TimeoutExpired:
+        return False
+
+
 def test_same_numbers_over_a_ray_head_node_on_localhost(local_run):
     pytest.importorskip("ray")
     port, temp = _free_port(), tempfile.mkdtemp(prefix="vfray", dir="/tmp")  # Ray's socket paths must stay short
@@ -98,6 +107,10 @@ def test_same_numbers_over_a_ray_head_node_on_localhost(local_run):
         deadline = time.monotonic() + 90
         while not list(Path(temp).glob("session_*/logs/raylet.out")) and time.monotonic() < deadline:
             time.sleep(0.5)
+        # on a loaded machine the raylet registers with the GCS well after its log appears, and a driver that
+        # connects before it does fails ("No node info found"): wait until `ray status` sees the node
+        while time.monotonic() < deadline and not _node_alive(port):
+            time.sleep(1)
         res = evaluate_multistep(make_env, make_expert, SEQUENCES, seed=3, workers=2, videos=0, progress=False, ep_len=150,
                                  render=False, address=f"127.0.0.1:{port}")
         assert not ray.is_initialized()  # the driver's connection is closed again
