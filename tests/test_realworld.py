@@ -45,11 +45,11 @@ def test_realworld_quick_writes_results_chart_and_one_video_per_arm_and_setting(
         return json.loads((folder / "config.json").read_text())
 
     visa = model_config(out / "settings" / "pick_eggplant" / "train" / "finetune-visa-flow")
-    assert (visa["flow_tokens"], visa["flow_axis"], visa["z_dropout"]) == (True, True, 0.5)
+    assert (visa["flow_tokens"], visa["flow_axis"], visa["z_dropout"], visa["temporal_ensemble"]) == (True, True, 0.5, 0.01)
     assert len(visa["flow_mean"]) == len(visa["flow_std"]) == visa["flow_slots"] * 8  # 6 features + the axis
     assert model_config(out / "train" / "pretrain-full")["flow_axis"] is True
     grmg = model_config(out / "settings" / "pick_eggplant" / "train" / "finetune-gr-mg")
-    assert (grmg["flow_tokens"], grmg["flow_axis"], grmg["z_dropout"]) == (False, False, 0.0)
+    assert (grmg["flow_tokens"], grmg["flow_axis"], grmg["z_dropout"], grmg["temporal_ensemble"]) == (False, False, 0.0, None)
 
     # a trained baseline is evaluated by `visaflow eval` too, its flow settings from the model's flow.json
     model = out / "settings" / "pick_eggplant" / "train" / "finetune-diffusion-policy"

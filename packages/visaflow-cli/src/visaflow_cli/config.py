@@ -111,8 +111,9 @@ REALWORLD: dict[str, Any] = {
         "workers": 2,  # processes that record, extract, train and evaluate at once (one setting or arm each)
         "arms": ["ViSA-Flow", "GR-MG", "Diffusion Policy"],  # the arms trained and evaluated on every setting
         # each arm's own model config fields (its stage 1's too): ViSA-Flow reads its flow as per-entity tokens and
-        # learns to act without image features half the time (the cli README's "Why PickEggplant fails, measured")
-        "overrides": {"ViSA-Flow": {"flow_tokens": True, "flow_axis": True, "z_dropout": 0.5}},
+        # learns to act without image features half the time (the cli README's "Why PickEggplant fails, measured"),
+        # and executes ACT's temporal ensemble of its chunks (the README's "Temporal ensembling, measured")
+        "overrides": {"ViSA-Flow": {"flow_tokens": True, "flow_axis": True, "z_dropout": 0.5, "temporal_ensemble": 0.01}},
         # the paper fine-tunes 30 epochs on the single-stage tasks, 50 on the long-horizon one
         "epochs": {"single": 30, "sequence": 50},
         "mae": {"epochs": 4, "batch_size": 64, "max_frames": 3000, "lr": 1.5e-3,
