@@ -89,10 +89,9 @@ class VisaFlowAgent(FeaturizedAgent):
         self._state: deque[np.ndarray] = deque(maxlen=cfg.history)
         self._gripper: deque[np.ndarray] = deque(maxlen=cfg.history)
         self._flow: deque[np.ndarray] = deque(maxlen=cfg.history)
-        m = cfg.temporal_ensemble if temporal_ensemble is None else temporal_ensemble
-        if m is not None and (isinstance(m, bool) or not isinstance(m, int | float) or not m >= 0):
-            raise ValueError(f"temporal_ensemble must be a number >= 0 (ACT's m; 0 = a plain mean), got {m!r}")
-        self.temporal_ensemble = None if m is None else float(m)
+        if temporal_ensemble is not None:  # checked by the config, as a trained model's own value is
+            cfg = cfg.replace(temporal_ensemble=temporal_ensemble)
+        self.temporal_ensemble = None if cfg.temporal_ensemble is None else float(cfg.temporal_ensemble)
         # EE-frame arm chunks (chunk, 6) and open probabilities (chunk,) of the last `chunk` steps, oldest first
         self._chunks: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=cfg.chunk)
         if cfg.flow_tokens and not all(hasattr(featurizer, a) for a in ("last_points", "last_visible", "info")):

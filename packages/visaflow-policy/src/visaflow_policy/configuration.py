@@ -104,8 +104,10 @@ class VisaFlowConfig:
                 raise ValueError(f"VisaFlowConfig.{name} must be >= 1, got {getattr(self, name)}")
         if int(self.flow_forecast) < 0:
             raise ValueError(f"VisaFlowConfig.flow_forecast must be >= 0 (0: off), got {self.flow_forecast}")
-        if self.temporal_ensemble is not None and not self.temporal_ensemble >= 0:
-            raise ValueError(f"VisaFlowConfig.temporal_ensemble must be >= 0 (ACT's m; None: off), got {self.temporal_ensemble}")
+        m = self.temporal_ensemble
+        if m is not None and (isinstance(m, bool) or not isinstance(m, int | float) or not m >= 0):
+            raise ValueError(f"VisaFlowConfig.temporal_ensemble must be a number >= 0 (ACT's m; 0 = a plain mean; "
+                             f"None: off), got {m!r}")
         if not 0.0 <= self.z_dropout <= 1.0:
             raise ValueError(f"VisaFlowConfig.z_dropout must be in [0, 1], got {self.z_dropout}")
         if self.hidden % self.heads:
