@@ -47,7 +47,7 @@ DEFAULTS: dict[str, Any] = {
         "robot_format": "calvin",
         "robot_split": "training",
         "percent": 10,
-        "per_task": None,  # the first K robot demos of each task (instead of `percent`), e.g. for learning curves
+        "per_task": None,  # the first K robot demos of each task, counted over all robot folders (instead of `percent`)
     },
     "extract": {"engine": "local", "workers": 2, "z_dtype": "float16"},
     "policy": {"config": "tiny", "overrides": {}},

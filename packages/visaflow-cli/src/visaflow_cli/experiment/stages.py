@@ -38,6 +38,23 @@ from visaflow_cli.experiment.factories import (
 log = logging.getLogger("visaflow")
 
 
+def select_robot_demos(roots: list[Path], split: str, percent: float | None = None,
+                       per_task: int | None = None) -> list[tuple[str, Any, Any]]:
+    """The robot demos an experiment trains on -> [(folder name, CalvinDataset, annotation)], in folder order.
+
+    CALVIN's first-K-per-task rule (`select_split`) runs once over the folders' annotations in that order, so K is
+    the number of a task's demos in all: the demo's recording shards each hold every task, and a rule per folder
+    would take K from each."""
+    from visaflow_core.datasets.calvin import CalvinDataset, select_split
+
+    pool = []
+    for root in roots:
+        ds = CalvinDataset(root, split)
+        pool += [(root.name, ds, a) for a in ds.annotations]
+    kept = {id(a) for a in select_split([a for *_, a in pool], percent=percent, per_task=per_task)}
+    return [c for c in pool if id(c[2]) in kept]
+
+
 def _flow_line(end: dict[str, float]) -> str:
     """', flow forecast MSE x (no motion y)' for a model that forecasts the flow, else ''."""
     return f", flow forecast MSE {end['flow']:.4f} (no motion {end['baseline_flow_still']:.4f})" if "flow" in end else ""
@@ -102,14 +119,9 @@ class Experiment:
             ds = SthV2Dataset(data["source"], data.get("source_split", "train"), stride=data.get("source_stride", 1),
                               max_frames=data.get("source_max_frames"), size=data.get("source_size"))
             return ds.iter_clips(), len(ds)
-        from visaflow_core.datasets.calvin import CalvinDataset, select_split
-
-        chosen = []
         per_task = data.get("per_task")
-        percent = None if per_task else self.robot_percent(variant)
-        for root in robot_roots(self.config):
-            ds = CalvinDataset(root, data.get("robot_split", "training"))
-            chosen += [(root.name, ds, a) for a in select_split(ds.annotations, percent=percent, per_task=per_task)]
+        chosen = select_robot_demos(robot_roots(self.config), data.get("robot_split", "training"),
+                                    percent=None if per_task else self.robot_percent(variant), per_task=per_task)
 
         def clip(folder: str, ds, annotation):
             # CALVIN clip ids (<split>_<start>_<end>) are unique within one folder only: prefix the folder
