@@ -38,6 +38,11 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     assert results["eval"]["tasks"] == ["open_drawer", "turn_on_led"] and results["eval"]["length"] == 2
     amp = results["amplification"]  # Eq. 1/2 visibly changes z: amplified vs raw features of the same frames
     assert amp["clips"] > 0 and amp["relative_to_norm"] > 0 and amp["relative_to_clip_spread"] > 0
+    paired = results["paired"]  # ViSA-Flow minus w/o pre over the sequences both ran, as the table's note says
+    assert paired["arms"] == ["ViSA-Flow", "w/o pre"] and paired["sequences"] == 2
+    lengths = {arm: m["avg_len"] for arm, m in results["arms"].items()}
+    assert paired["mean"] == pytest.approx(lengths["ViSA-Flow"] - lengths["w/o pre"])
+    assert paired["ci95"][0] <= paired["mean"] <= paired["ci95"][1] and "paired over their 2 common" in done.stdout
     fig5 = results["fig5"]["ViSA-Flow"]
     assert fig5["steps"] > 0 and 0.0 <= fig5["within_2_frames"] <= 1.0
 

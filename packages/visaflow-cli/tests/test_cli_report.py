@@ -7,7 +7,7 @@ import json
 import numpy as np
 from visaflow_cli.config import resolve
 from visaflow_cli.experiment.checks import missing_paths
-from visaflow_cli.report import draw_overlay, training_curves, write_results
+from visaflow_cli.report import draw_overlay, paired_difference, training_curves, write_results
 from visaflow_envs.calvin.metrics import summarize
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -58,3 +58,18 @@ def test_missing_paths_tells_paths_from_hub_ids(tmp_path):
                "config": str(tmp_path / "none.py"), "text_encoder": "./bert", "mode": "offline"}
     assert missing_paths(options) == [("config", str(tmp_path / "none.py")), ("text_encoder", "./bert")]
     assert missing_paths({"weights": "random"}) == []
+
+
+def test_paired_difference_compares_the_same_sequences(tmp_path):
+    def evaluation(name, completed):
+        folder = tmp_path / name
+        folder.mkdir()
+        runs = [{"index": i, "tasks": ["open_drawer", f"t{i}"], "completed": c} for i, c in enumerate(completed)]
+        (folder / "sequences.json").write_text(json.dumps(runs))
+        return folder
+
+    a, b = evaluation("a", [3, 1, 0, 2]), evaluation("b", [1, 1, 2, 0, 3])  # b's fifth sequence: a never ran it
+    d = paired_difference(a, b)
+    assert d["sequences"] == 4 and d["mean"] == (2 + 0 - 2 + 2) / 4 and (d["ahead"], d["behind"]) == (2, 1)
+    assert d["ci95"][0] < d["mean"] < d["ci95"][1]
+    assert paired_difference(a, a) == {"mean": 0.0, "ci95": [0.0, 0.0], "sequences": 4, "ahead": 0, "behind": 0}

@@ -242,6 +242,27 @@ def amplification_distance(amplified_store: str | os.PathLike, raw_store: str | 
             "relative_to_clip_spread": float(np.mean(rel_spread))}
 
 
+def paired_difference(first: str | os.PathLike, second: str | os.PathLike) -> dict[str, Any]:
+    """Avg. Len. of one evaluation minus another's over the sequences both ran (same index and tasks, so the same
+    start state: a paired comparison), with a seeded percentile bootstrap over those sequences.
+
+    first / second: evaluation folders holding sequences.json -> {"mean", "ci95": [lo, hi], "sequences", "ahead",
+    "behind"} (ahead / behind: sequences where `first` completed more / fewer subtasks)."""
+    from visaflow_envs.calvin.metrics import bootstrap_interval
+
+    def completed(folder):
+        runs = json.loads((Path(folder) / "sequences.json").read_text())
+        return {(r["index"], tuple(r["tasks"])): int(r["completed"]) for r in runs}
+
+    a, b = completed(first), completed(second)
+    common = sorted(a.keys() & b.keys())
+    if not common:
+        raise ValueError(f"{first} and {second} share no evaluation sequence")
+    diff = np.array([a[k] - b[k] for k in common], dtype=np.float64)
+    return {"mean": float(diff.mean()), "ci95": list(bootstrap_interval(diff)), "sequences": len(common),
+            "ahead": int((diff > 0).sum()), "behind": int((diff < 0).sum())}
+
+
 def write_results(root: str | os.PathLike, experiment: str, rows: dict[str, dict[str, Any]],
                   config: dict[str, Any], extra: dict[str, Any] | None = None, notes: Sequence[str] = ()) -> str:
     """results.json, results.md and success_rates.png in `root`; returns the Markdown table."""

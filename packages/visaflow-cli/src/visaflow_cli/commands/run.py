@@ -62,6 +62,7 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
         amplification_distance,
         fig5,
         overlay_rollouts,
+        paired_difference,
         training_curves,
         write_results,
     )
@@ -96,6 +97,15 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
         a = extra["amplification"]
         notes = [*notes, (f"Eq. 1/2's amplification moves z by {100 * a['relative_to_norm']:.1f}% of its norm, "
                           f"{a['relative_to_clip_spread']:.2f}x a clip's own spread of z (robot clips, amplified vs raw).")]
+    full, wo_pre = (next((a for a in rows if name in a), None) for name in ("ViSA-Flow", "w/o pre"))
+    paired = None
+    if full and wo_pre and all((run.path("eval", slug(a)) / "sequences.json").is_file() for a in (full, wo_pre)):
+        d = extra["paired"] = {"arms": [full, wo_pre], **paired_difference(run.path("eval", slug(full)),
+                                                                           run.path("eval", slug(wo_pre)))}
+        paired = (f"{full} minus {wo_pre}, paired over their {d['sequences']} common sequences: Avg. Len. "
+                  f"{d['mean']:+.2f} (95% bootstrap {d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f}); {full} completed more "
+                  f"subtasks in {d['ahead']} sequences, fewer in {d['behind']}.")
+        notes = [*notes, paired]
     extra["stage_seconds"] = {p.stem: json.loads(p.read_text()).get("seconds")
                               for p in sorted(run.path("stages").glob("*.json"))}
     extra["wall_s"] = round(time.time() - started, 1)
@@ -107,6 +117,8 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
     table = write_results(run.root, experiment, rows, config, extra, notes=["Arms:", *arm_notes, "", *notes])
     click.echo("")
     click.echo(table, nl=False)
+    if paired:
+        click.echo(f"\n{paired}")
     click.echo(f"\n{experiment}: {extra['wall_s'] / 60:.1f} min; run folder {run.root} (results.md, results.json, "
                f"success_rates.png, training_curves.png, fig5_*.png, videos/)")
 
