@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 from visaflow_policy import NonFiniteLossError, TrainConfig, finetune, pretrain
-from visaflow_policy.datasets import WindowDataset, collect_clips, open_stores, split_holdout
+from visaflow_policy.datasets import WindowDataset, clips_past, collect_clips, open_stores, split_holdout
 
 
 def _train(stage, **overrides):
@@ -120,6 +120,24 @@ def test_holdout_keeps_small_tasks_whole(robot_store):
     tasks = {c[2]["task"] for c in held}
     assert held and len(train) + len(held) == n and tasks == {c[2]["task"] for c in clips}
     assert not {c[1] for c in held} & {c[1] for c in train}
+
+
+def test_holdout_past_scores_the_demos_a_few_demo_run_never_saw(tmp_path, robot_store, tiny_config, tiny_language):
+    clips = collect_clips(open_stores([robot_store]), "finetune")  # 8 clips, tasks alternating: 4 a task
+    first = {c[1] for c in collect_clips(open_stores([robot_store]), "finetune", per_task=3)}
+    past = clips_past(clips, 3)
+    assert [c[1] for c in past] == [c[1] for c in clips if c[1] not in first] and len(past) == 2
+    info = finetune(robot_store, tmp_path / "k2", config=tiny_config, language=tiny_language,
+                    train=_train("finetune", max_steps=2), per_task=2, holdout_past=3)
+    assert info["clips"] == 4 and info["eval_on"] == "2 held-out clips"
+    assert set(info["held_out_clips"]) == {c[1] for c in past} and not set(info["held_out_clips"]) & first
+    assert json.loads((tmp_path / "k2" / "train_config.json").read_text())["holdout_past"] == 3
+    whole = finetune(robot_store, tmp_path / "k4", config=tiny_config, language=tiny_language,
+                     train=_train("finetune", max_steps=1), per_task=4, holdout_past=4)
+    assert whole["eval_on"] == "the 8 training clips (no task has more than 4 clips)" and whole["held_out_clips"] == []
+    with pytest.raises(ValueError, match="holdout_past=1 needs per_task <= 1"):
+        finetune(robot_store, tmp_path / "bad", config=tiny_config, language=tiny_language,
+                 train=_train("finetune", max_steps=1), per_task=2, holdout_past=1)
 
 
 def test_language_sampled_per_window_from_the_paraphrases(robot_store, tiny_config, tiny_language):

@@ -132,6 +132,18 @@ def split_holdout(clips: list, fraction: float, min_clips: int = 10) -> tuple[li
     return [c for i, c in enumerate(clips) if i not in held], [c for i, c in enumerate(clips) if i in held]
 
 
+def clips_past(clips: list, first: int) -> list:
+    """The clips past each task's first `first`, in store order: the demos a `per_task=first` run never trained on."""
+    counts: dict[str, int] = {}
+    kept = []
+    for clip in clips:
+        task = clip_task(clip[2])
+        counts[task] = counts.get(task, 0) + 1
+        if counts[task] > first:
+            kept.append(clip)
+    return kept
+
+
 #: the clips a WindowDataset keeps decoded (LRU, per process): a byte budget, so short and long clips both fit
 CACHE_BYTES = 2 << 30
 

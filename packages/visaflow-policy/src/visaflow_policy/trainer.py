@@ -35,6 +35,7 @@ from visaflow_policy.configuration import VisaFlowConfig
 from visaflow_policy.datasets import (
     WindowDataset,
     clip_task,
+    clips_past,
     collect_clips,
     open_stores,
     split_holdout,
@@ -302,13 +303,20 @@ def run_training(
     per_task: int | None = None,
     domain: str | None = None,
     window_stride: int = 1,
+    holdout_past: int | None = None,
 ) -> dict[str, Any]:
     """Train g_psi for `stage` on the feature stores; writes the run folder and returns the run info.
 
     config: a VisaFlowConfig or preset name; None = the `init` checkpoint's architecture (else tiny).
     With `init`, every tensor whose name and shape match is loaded and the rest reported.
     language: a LanguageEncoder object (default: built from config.language).
+    per_task: train on the first K clips of each task. holdout_past (>= per_task): train on all of those and score
+    the clips past each task's first `holdout_past` instead of holding out `train.holdout` of the K (learning curves
+    at few demos, all scored on one held-out set).
     """
+    if holdout_past is not None and (per_task is None or holdout_past < per_task):
+        raise ValueError(f"holdout_past={holdout_past} needs per_task <= {holdout_past} (got per_task={per_task}): "
+                         f"otherwise the held-out clips would be trained on")
     train = train or TrainConfig.for_stage(stage)
     out_dir = Path(out_dir)
     init_dir = Path(init) if init is not None else None
@@ -339,7 +347,13 @@ def run_training(
     cfg = cfg.replace(z_tokens=n_tokens, z_dim=z_dim, lang_dim=lang_dim)
 
     clips = collect_clips(stores, stage, per_task=per_task, domain=domain, gripper=cfg.gripper_stream)
-    train_clips, held_out = split_holdout(clips, train.holdout, train.holdout_min_clips)
+    if holdout_past is None:
+        train_clips, held_out = split_holdout(clips, train.holdout, train.holdout_min_clips)
+        no_holdout = f"no task has {train.holdout_min_clips} clips to hold some out"
+    else:
+        every = collect_clips(stores, stage, domain=domain, gripper=cfg.gripper_stream)
+        train_clips, held_out = clips, clips_past(every, holdout_past)
+        no_holdout = f"no task has more than {holdout_past} clips"
     dataset = WindowDataset(train_clips, cfg, language, stage, window_stride=window_stride, sample_language=True)
     eval_set = WindowDataset(held_out or train_clips, cfg, language, stage)
     if stage == "finetune" and cfg.state_mean is None:
@@ -388,7 +402,7 @@ def run_training(
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "train_config.json").write_text(json.dumps(
             {"stage": stage, "stores": [str(s.root) for s in stores], "init": str(init_dir) if init_dir else None,
-             "per_task": per_task, "domain": domain, "window_stride": window_stride, "world_size": d.world,
+             "per_task": per_task, "holdout_past": holdout_past, "domain": domain, "window_stride": window_stride, "world_size": d.world,
              "model": cfg.to_dict(), "train": train.to_dict(), "versions": _versions()}, indent=2))
 
     from tqdm.auto import tqdm
@@ -447,7 +461,7 @@ def run_training(
         "stage": stage, "out_dir": str(out_dir), "steps": step, "total_steps": total,
         "steps_per_epoch": steps_per_epoch, "epochs": step / steps_per_epoch, "windows": len(dataset),
         "clips": len(dataset.clips), "eval_on": f"{len(held_out)} held-out clips" if held_out else
-        f"the {len(train_clips)} training clips (no task has {train.holdout_min_clips} clips to hold some out)",
+        f"the {len(train_clips)} training clips ({no_holdout})",
         "held_out_clips": [cid for _, cid, _ in held_out],
         "tasks": len(dataset.tasks), "world_size": d.world, "parameters": model.num_parameters(),
         "init": init_report, "resumed_from": resumed_from, "stopped_at": stopped_at,
@@ -542,7 +556,9 @@ def parse_command_line(argv: Sequence[str] | None = None) -> tuple[argparse.Name
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default=None, help="model preset (default: the --init checkpoint's, else tiny)")
     p.add_argument("--init", default=None, help="stage-1 run folder (finetune)")
-    p.add_argument("--per-task", type=int, default=None)
+    p.add_argument("--per-task", type=int, default=None, help="train on the first K clips of each task")
+    p.add_argument("--holdout-past", type=int, default=None,
+                   help="score the clips past each task's first N (N >= --per-task) instead of holding out of the K")
     p.add_argument("--language", default=None, help="language encoder name (default: the preset's, minilm)")
     p.add_argument("--language-weights", default=None, help="local folder or hub id of the language encoder")
     _add_train_options(p)
@@ -561,7 +577,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if model_cfg is not None and (a.language or a.language_weights):
         model_cfg = model_cfg.replace(language=a.language or model_cfg.language,
                                       language_options={"weights": a.language_weights} if a.language_weights else {})
-    info = run_training(a.stage, a.store, a.out, config=model_cfg, train=cfg, init=a.init, per_task=a.per_task)
+    info = run_training(a.stage, a.store, a.out, config=model_cfg, train=cfg, init=a.init, per_task=a.per_task,
+                        holdout_past=a.holdout_past)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(info, indent=2))
     if torch.distributed.is_initialized():
