@@ -402,7 +402,8 @@ def run_training(
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "train_config.json").write_text(json.dumps(
             {"stage": stage, "stores": [str(s.root) for s in stores], "init": str(init_dir) if init_dir else None,
-             "per_task": per_task, "holdout_past": holdout_past, "domain": domain, "window_stride": window_stride, "world_size": d.world,
+             "per_task": per_task, "holdout_past": holdout_past, "domain": domain, "window_stride": window_stride,
+             "world_size": d.world,
              "model": cfg.to_dict(), "train": train.to_dict(), "versions": _versions()}, indent=2))
 
     from tqdm.auto import tqdm
