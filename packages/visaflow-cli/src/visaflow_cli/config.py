@@ -47,7 +47,9 @@ DEFAULTS: dict[str, Any] = {
         "robot_format": "calvin",
         "robot_split": "training",
         "percent": 10,
-        "per_task": None,  # the first K robot demos of each task, counted over all robot folders (instead of `percent`)
+        # train on the first K robot demos of each task, counted over all robot folders (instead of `percent`), and
+        # score stage 2 on the demos past them
+        "per_task": None,
     },
     "extract": {"engine": "local", "workers": 2, "z_dtype": "float16"},
     "policy": {"config": "tiny", "overrides": {}},

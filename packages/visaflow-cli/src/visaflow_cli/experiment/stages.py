@@ -119,9 +119,10 @@ class Experiment:
             ds = SthV2Dataset(data["source"], data.get("source_split", "train"), stride=data.get("source_stride", 1),
                               max_frames=data.get("source_max_frames"), size=data.get("source_size"))
             return ds.iter_clips(), len(ds)
-        per_task = data.get("per_task")
+        # every demo of the percentage: with data.per_task, stage 2 trains on each task's first K of them and scores
+        # the rest (`_stage2_selection`)
         chosen = select_robot_demos(robot_roots(self.config), data.get("robot_split", "training"),
-                                    percent=None if per_task else self.robot_percent(variant), per_task=per_task)
+                                    percent=self.robot_percent(variant))
 
         def clip(folder: str, ds, annotation):
             # CALVIN clip ids (<split>_<start>_<end>) are unique within one folder only: prefix the folder
@@ -140,8 +141,7 @@ class Experiment:
         data = self.config["data"]
         source = ([data["source"], data.get("source_split"), data.get("source_stride"), data.get("source_max_frames"),
                    data.get("source_size")] if domain == "human"
-                  else [[str(r) for r in robot_roots(self.config)], data.get("robot_split"), self.robot_percent(variant),
-                        data.get("per_task")])
+                  else [[str(r) for r in robot_roots(self.config)], data.get("robot_split"), self.robot_percent(variant)])
         out = self.run.path("features", f"{domain}-{variant}")
         ex = self.config.get("extract", {})
 
@@ -231,7 +231,6 @@ class Experiment:
         `diffusion` (Diffusion Policy, its own loss over the same windows; config section `diffusion.overrides`).
         The arm's 'overrides' are its own model config fields, on top of `policy.overrides` (VisaFlowConfig) or
         `diffusion.overrides` (DiffusionConfig)."""
-        from visaflow_core.datasets.calvin import per_task_for_percent
         from visaflow_policy.trainer import finetune
 
         spec = self.arms[arm]
@@ -243,7 +242,7 @@ class Experiment:
         store = self.features("robot", variant)
         out = self.run.path("train", f"finetune-{slug(arm)}")
         train = self._train_config("finetune")
-        per_task = per_task_for_percent(spec["percent"]) if spec.get("percent") is not None else None
+        per_task, holdout_past = self._stage2_selection(spec)
         diffusion = {**self.config.get("diffusion", {}).get("overrides", {}), **arm_overrides}
 
         def fn():
@@ -253,7 +252,7 @@ class Experiment:
             if policy == "gr-mg":
                 config = config.replace(goal_token=True)
             info = finetune([store], out, init=init, config=config, train=train, language=self.language,
-                            per_task=per_task)
+                            per_task=per_task, holdout_past=holdout_past)
             if policy == "gr-mg":
                 from visaflow_policy.baselines.grmg import write_goal_bank
                 from visaflow_policy.datasets import open_stores
@@ -275,6 +274,8 @@ class Experiment:
                "init_key": self.run.done(f"pretrain-{variant}")["key"] if spec.get("init") is None and spec.get("pretrain") else None,
                "train": train.to_dict(), "per_task": per_task, "policy": self.config["policy"],
                "language": self.config["language"]}
+        if holdout_past is not None:
+            key["holdout_past"] = holdout_past
         if policy != "visaflow":
             key["arm_policy"] = policy
         if policy == "diffusion":
@@ -283,6 +284,17 @@ class Experiment:
             key["overrides"] = arm_overrides
         self._stage(f"finetune-{slug(arm)}", out, key, fn)
         return out
+
+    def _stage2_selection(self, spec: dict[str, Any]) -> tuple[int | None, int | None]:
+        """(per_task, holdout_past) of an arm's stage 2: K from the arm's 'percent', capped by data.per_task; with
+        data.per_task = N set, the demos past each task's first N are the held-out set (the robot store holds every
+        demo of the percentage, so a few-demo arm is scored on demos it never saw, not on its training clips)."""
+        from visaflow_core.datasets.calvin import per_task_for_percent
+
+        limit = self.config["data"].get("per_task")
+        own = per_task_for_percent(spec["percent"]) if spec.get("percent") is not None else None
+        given = [k for k in (own, limit) if k is not None]
+        return (min(given) if given else None), limit
 
     def _train_diffusion(self, arm: str, store: Path, out: Path, train, per_task: int | None, variant: str,
                          overrides: dict[str, Any]) -> dict:
