@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from click.testing import CliRunner
 from visaflow_cli.config import resolve
 from visaflow_cli.experiment.checks import missing_paths
+from visaflow_cli.main import cli
 from visaflow_cli.report import draw_overlay, paired_difference, training_curves, write_results
 from visaflow_envs.calvin.metrics import summarize
 
@@ -73,3 +75,30 @@ def test_paired_difference_compares_the_same_sequences(tmp_path):
     assert d["sequences"] == 4 and d["mean"] == (2 + 0 - 2 + 2) / 4 and (d["ahead"], d["behind"]) == (2, 1)
     assert d["ci95"][0] < d["mean"] < d["ci95"][1]
     assert paired_difference(a, a) == {"mean": 0.0, "ci95": [0.0, 0.0], "sequences": 4, "ahead": 0, "behind": 0}
+
+
+def test_compare_pairs_the_arms_of_two_run_folders(tmp_path):
+    def run(name, completed):  # a run folder: results.json's arms and each arm's eval/<slug>/sequences.json
+        root = tmp_path / name
+        for arm, done in completed.items():
+            folder = root / "eval" / {"ViSA-Flow": "visa-flow", "w/o pre": "wo-pre"}[arm]
+            folder.mkdir(parents=True)
+            runs = [{"index": i, "tasks": ["open_drawer", f"t{i}"], "completed": c} for i, c in enumerate(done)]
+            (folder / "sequences.json").write_text(json.dumps(runs))
+        (root / "results.json").write_text(json.dumps({"arms": {arm: {} for arm in completed}}))
+        return root
+
+    more = run("more", {"ViSA-Flow": [3, 2, 1], "w/o pre": [1, 1, 1]})
+    base = run("base", {"ViSA-Flow": [1, 2, 1], "w/o pre": [1, 1, 1]})
+    out = tmp_path / "compare.json"
+    result = CliRunner().invoke(cli, ["compare", str(more), str(base), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "ViSA-Flow: Avg. Len. +0.67" in result.output and "w/o pre: Avg. Len. +0.00" in result.output
+    report = json.loads(out.read_text())
+    assert report["ViSA-Flow"]["sequences"] == 3 and report["ViSA-Flow"]["ahead"] == 1
+    one = CliRunner().invoke(cli, ["compare", str(more / "eval" / "visa-flow"), str(more / "eval" / "wo-pre")])
+    assert one.exit_code == 0 and "Avg. Len. +1.00" in one.output  # two evaluation folders
+    unknown = CliRunner().invoke(cli, ["compare", str(more), str(base), "--arm", "no-flow"])
+    assert unknown.exit_code == 2 and "both have: 'ViSA-Flow', 'w/o pre'" in unknown.output
+    mixed = CliRunner().invoke(cli, ["compare", str(more), str(tmp_path)])
+    assert mixed.exit_code == 2 and "neither sequences.json" in mixed.output
