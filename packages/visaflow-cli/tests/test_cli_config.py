@@ -254,3 +254,11 @@ def test_stage_1_is_trained_with_the_overrides_of_the_arms_that_start_from_it(tm
     arms["w/o Hand-like"] = {"variant": "full", "pretrain": True}
     with pytest.raises(ValueError, match="disagree on its model overrides"):
         exp._stage1_models()
+
+
+def test_a_stage_can_train_with_its_own_seed(tmp_path):
+    config = build_config(None, overrides=("seed=7", "finetune.seed=1"))  # seed 7's data and evaluation
+    exp = Experiment(Run(tmp_path / "run", config), config, {}, echo=lambda _: None)
+    assert exp._train_config("finetune").seed == 1 and exp._train_config("pretrain").seed == 7
+    with pytest.raises(click.UsageError, match="finetune.seed must be an integer, got 'one'"):
+        build_config(None, overrides=("finetune.seed=one",))

@@ -54,8 +54,9 @@ DEFAULTS: dict[str, Any] = {
     "extract": {"engine": "local", "workers": 2, "z_dtype": "float16"},
     "policy": {"config": "tiny", "overrides": {}},
     # schedules in epochs over the training windows (`steps` caps them); see visaflow-policy's README
-    "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4, "logger": None},
-    "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3, "logger": None},
+    # seed: the stage's training seed (None: the run's `seed`, which also draws the data and the evaluation)
+    "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4, "logger": None, "seed": None},
+    "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3, "logger": None, "seed": None},
     # tasks / length: sequences of a task subset, `length` tasks long (None / 5: CALVIN's 34 tasks, 5 long)
     "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360,
              "tasks": None, "length": 5, "env_options": {}},
@@ -192,7 +193,8 @@ OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
     "threads": (int,), "flow.radius": (int, float), "flow.alpha": (int, float), "flow.points": (int,),
     "data.source": (str,), "data.robot": (str, list), "data.source_max_frames": (int,), "data.source_size": (int,),
     "data.per_task": (int,), "pretrain.steps": (int,), "finetune.steps": (int,),
-    "pretrain.logger": (str,), "finetune.logger": (str,), "eval.tasks": (list,),
+    "pretrain.logger": (str,), "finetune.logger": (str,), "pretrain.seed": (int,), "finetune.seed": (int,),
+    "eval.tasks": (list,),
     "reproduce.tasks": (list,), "reproduce.max_per_task": (int,),
 }
 

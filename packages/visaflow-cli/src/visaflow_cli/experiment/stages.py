@@ -174,7 +174,8 @@ class Experiment:
                  if section.get(k) is not None}
         return TrainConfig.for_stage(
             stage, epochs=float(section["epochs"]), max_steps=int(steps) if steps else None,
-            batch_size=int(section["batch_size"]), lr=float(section["lr"]), seed=int(self.config["seed"]),
+            batch_size=int(section["batch_size"]), lr=float(section["lr"]),
+            seed=int(self.config["seed"] if section.get("seed") is None else section["seed"]),
             device=self.config.get("device", "cpu"), log_every=10 if not steps else max(1, min(10, int(steps) // 20)),
             checkpoint_every=500 if not steps else max(1, int(steps) // 2), eval_windows=256, **extra,
         )
