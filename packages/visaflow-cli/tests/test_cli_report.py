@@ -101,4 +101,6 @@ def test_compare_pairs_the_arms_of_two_run_folders(tmp_path):
     unknown = CliRunner().invoke(cli, ["compare", str(more), str(base), "--arm", "no-flow"])
     assert unknown.exit_code == 2 and "both have: 'ViSA-Flow', 'w/o pre'" in unknown.output
     mixed = CliRunner().invoke(cli, ["compare", str(more), str(tmp_path)])
-    assert mixed.exit_code == 2 and "neither sequences.json" in mixed.output
+    assert mixed.exit_code == 2 and "is not a run folder" in mixed.output
+    eval_and_run = CliRunner().invoke(cli, ["compare", str(more / "eval" / "visa-flow"), str(base)])
+    assert eval_and_run.exit_code == 2 and "is not a run folder" in eval_and_run.output

@@ -19,10 +19,12 @@ def _pairs(first: Path, second: Path, arms: tuple[str, ...]) -> list[tuple[str, 
         return [("", first, second)]
     listed = []
     for root in (first, second):
-        if not (root / "results.json").is_file():
-            raise click.UsageError(f"{root} holds neither sequences.json (an evaluation folder) nor results.json "
-                                   "(a run folder); give two of one kind")
-        listed.append(list(json.loads((root / "results.json").read_text())["arms"]))
+        results = root / "results.json"
+        arms_run = json.loads(results.read_text()).get("arms") if results.is_file() else None
+        if not isinstance(arms_run, dict):
+            raise click.UsageError(f"{root} is not a run folder (no results.json with arms): give two run folders, "
+                                   "or two evaluation folders (each holding sequences.json)")
+        listed.append(list(arms_run))
     both = [a for a in listed[0] if a in listed[1]]
     missing = [a for a in arms if a not in both]
     if missing:
