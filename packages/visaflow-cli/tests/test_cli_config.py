@@ -19,7 +19,7 @@ from visaflow_cli.config import (
 )
 from visaflow_cli.experiment.catalogue import ARMS, VARIANTS, flow_spec, scale_arms, slug
 from visaflow_cli.experiment.stages import Experiment
-from visaflow_cli.runs import Run
+from visaflow_cli.runs import Run, config_differences
 
 
 def test_parse_override_types():
@@ -262,3 +262,10 @@ def test_a_stage_can_train_with_its_own_seed(tmp_path):
     assert exp._train_config("finetune").seed == 1 and exp._train_config("pretrain").seed == 7
     with pytest.raises(click.UsageError, match="finetune.seed must be an integer, got 'one'"):
         build_config(None, overrides=("finetune.seed=one",))
+
+
+
+def test_a_setting_added_at_its_default_none_is_no_difference():
+    old = {"finetune": {"lr": 1e-3}}
+    assert config_differences(old, {"finetune": {"lr": 1e-3, "seed": None}}) == []  # an older run folder resumes
+    assert config_differences(old, {"finetune": {"lr": 1e-3, "seed": 1}}) == ["finetune.seed: '<unset>' -> 1"]

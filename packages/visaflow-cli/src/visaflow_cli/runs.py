@@ -55,11 +55,13 @@ class RunConflictError(RuntimeError):
 
 
 def config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
-    """'key: old -> new' for every leaf where two JSON-like configs differ."""
+    """'key: old -> new' for every leaf where two JSON-like configs differ; a key one side lacks and the other holds as
+    None is no difference (a setting added since, at its default), so a newer version resumes an older run folder."""
     if isinstance(old, dict) and isinstance(new, dict):
         return [d for k in {**old, **new} for d in config_differences(old.get(k, "<unset>"), new.get(k, "<unset>"),
                                                                         f"{prefix}{k}.")]
-    return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} -> {new!r}"]
+    same = old == new or (old, new) in (("<unset>", None), (None, "<unset>"))
+    return [] if same else [f"{prefix.rstrip('.')}: {old!r} -> {new!r}"]
 
 
 def write_atomic(path: Path, text: str) -> None:
