@@ -77,19 +77,22 @@ def test_paired_difference_compares_the_same_sequences(tmp_path):
     assert paired_difference(a, a) == {"mean": 0.0, "ci95": [0.0, 0.0], "sequences": 4, "ahead": 0, "behind": 0}
 
 
-def test_compare_pairs_the_arms_of_two_run_folders(tmp_path):
-    def run(name, completed):  # a run folder: results.json's arms and each arm's eval/<slug>/sequences.json
-        root = tmp_path / name
-        for arm, done in completed.items():
-            folder = root / "eval" / {"ViSA-Flow": "visa-flow", "w/o pre": "wo-pre"}[arm]
-            folder.mkdir(parents=True)
-            runs = [{"index": i, "tasks": ["open_drawer", f"t{i}"], "completed": c} for i, c in enumerate(done)]
-            (folder / "sequences.json").write_text(json.dumps(runs))
-        (root / "results.json").write_text(json.dumps({"arms": {arm: {} for arm in completed}}))
-        return root
+def run_folder(root, completed, config=None):
+    """A run folder as the demo writes it: results.json's arms, each arm's eval/<slug>/sequences.json, config.json."""
+    for arm, done in completed.items():
+        folder = root / "eval" / {"ViSA-Flow": "visa-flow", "w/o pre": "wo-pre"}[arm]
+        folder.mkdir(parents=True)
+        runs = [{"index": i, "tasks": ["open_drawer", f"t{i}"], "completed": c} for i, c in enumerate(done)]
+        (folder / "sequences.json").write_text(json.dumps(runs))
+    (root / "results.json").write_text(json.dumps({"arms": {arm: {} for arm in completed}}))
+    if config is not None:
+        (root / "config.json").write_text(json.dumps(config))
+    return root
 
-    more = run("more", {"ViSA-Flow": [3, 2, 1], "w/o pre": [1, 1, 1]})
-    base = run("base", {"ViSA-Flow": [1, 2, 1], "w/o pre": [1, 1, 1]})
+
+def test_compare_pairs_the_arms_of_two_run_folders(tmp_path):
+    more = run_folder(tmp_path / "more", {"ViSA-Flow": [3, 2, 1], "w/o pre": [1, 1, 1]})
+    base = run_folder(tmp_path / "base", {"ViSA-Flow": [1, 2, 1], "w/o pre": [1, 1, 1]})
     out = tmp_path / "compare.json"
     result = CliRunner().invoke(cli, ["compare", str(more), str(base), "--json", str(out)])
     assert result.exit_code == 0, result.output
@@ -104,3 +107,26 @@ def test_compare_pairs_the_arms_of_two_run_folders(tmp_path):
     assert mixed.exit_code == 2 and "is not a run folder" in mixed.output
     eval_and_run = CliRunner().invoke(cli, ["compare", str(more / "eval" / "visa-flow"), str(base)])
     assert eval_and_run.exit_code == 2 and "is not a run folder" in eval_and_run.output
+
+
+def test_pool_gives_each_arm_over_training_seeds_and_the_difference_paired_within_each(tmp_path):
+    seeds = [run_folder(tmp_path / f"ft{t}", arms, {"seed": 7, "finetune": {"seed": t}}) for t, arms in [
+        (1, {"ViSA-Flow": [2, 2, 1, 1], "w/o pre": [1, 1, 1, 1]}),
+        (2, {"ViSA-Flow": [0, 1, 0, 1], "w/o pre": [1, 0, 1, 0]}),
+        (3, {"ViSA-Flow": [2, 1, 2, 1], "w/o pre": [0, 0, 1, 1]})]]
+    out = tmp_path / "pool.json"
+    result = CliRunner().invoke(cli, ["pool", *map(str, seeds), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "(seed 7, stage 2 seed 2)" in result.output
+    assert "| ViSA-Flow | 1.50 | 0.50 | 1.50 | 1.17 | 0.58 |" in result.output
+    assert "| ViSA-Flow minus w/o pre | +0.50 | +0.00 | +1.00 | +0.50 |" in result.output
+    assert "ViSA-Flow minus w/o pre: ahead in 2 of 3 runs, behind in 0" in result.output
+    pooled = json.loads(out.read_text())
+    lo, hi = pooled["arms"]["ViSA-Flow"]["ci95"]
+    assert lo < 1.17 < hi and pooled["runs"] == 3
+    assert pooled["differences"]["ViSA-Flow minus w/o pre"]["runs"] == [0.5, 0.0, 1.0]
+    reversed_ = CliRunner().invoke(cli, ["pool", *map(str, seeds), "--arm", "w/o pre", "--arm", "ViSA-Flow"])
+    assert reversed_.exit_code == 0 and "| w/o pre minus ViSA-Flow | -0.50 | +0.00 | -1.00 | -0.50 |" in reversed_.output
+    partial = run_folder(tmp_path / "partial", {"ViSA-Flow": [1, 1, 1, 1]})
+    missing = CliRunner().invoke(cli, ["pool", str(seeds[0]), str(partial), "--arm", "w/o pre"])
+    assert missing.exit_code == 2 and "not in every run folder; all have: 'ViSA-Flow'" in missing.output

@@ -62,3 +62,20 @@ def test_avg_len_interval_is_a_seeded_bootstrap_and_never_a_point():
     assert lo == 0.0 and hi == pytest.approx(5 * metrics.wilson_interval(0, 6)[1])
     lo, hi = metrics.ci95([2] * 20)["avg_len"]
     assert lo < 2.0 < hi
+
+
+def test_two_level_interval_holds_the_spread_between_groups():
+    # three training seeds whose sequences each agree within a seed but differ between seeds
+    groups = [[0] * 20, [1] * 20, [2] * 20]
+    lo, hi = metrics.two_level_bootstrap_interval(groups)
+    assert (lo, hi) == metrics.two_level_bootstrap_interval(groups)  # seeded
+    assert lo == 0.0 and hi == 2.0  # drawing seeds alone can give all-0 or all-2
+    pooled_lo, pooled_hi = metrics.bootstrap_interval(np.concatenate(groups))
+    assert pooled_hi - pooled_lo < 1.0 < hi - lo  # pooling the 60 values as one sample hides the seeds' spread
+    # one group: a one-level bootstrap of its values
+    values = [0, 1, 0, 2, 3, 1, 0, 1]
+    lo, hi = metrics.two_level_bootstrap_interval([values])
+    assert lo < np.mean(values) < hi
+    assert lo == pytest.approx(metrics.bootstrap_interval(values)[0], abs=0.15)
+    with pytest.raises(ValueError, match="none of them empty"):
+        metrics.two_level_bootstrap_interval([[1, 2], []])

@@ -242,6 +242,12 @@ def amplification_distance(amplified_store: str | os.PathLike, raw_store: str | 
             "relative_to_clip_spread": float(np.mean(rel_spread))}
 
 
+def _completed(folder: str | os.PathLike) -> dict[tuple, int]:
+    """{(sequence index, its tasks): subtasks completed} of an evaluation folder's sequences.json."""
+    runs = json.loads((Path(folder) / "sequences.json").read_text())
+    return {(r["index"], tuple(r["tasks"])): int(r["completed"]) for r in runs}
+
+
 def paired_difference(first: str | os.PathLike, second: str | os.PathLike) -> dict[str, Any]:
     """Avg. Len. of one evaluation minus another's over the sequences both ran (same index and tasks, so the same
     start state: a paired comparison), with a seeded percentile bootstrap over those sequences.
@@ -250,17 +256,48 @@ def paired_difference(first: str | os.PathLike, second: str | os.PathLike) -> di
     "behind"} (ahead / behind: sequences where `first` completed more / fewer subtasks)."""
     from visaflow_envs.calvin.metrics import bootstrap_interval
 
-    def completed(folder):
-        runs = json.loads((Path(folder) / "sequences.json").read_text())
-        return {(r["index"], tuple(r["tasks"])): int(r["completed"]) for r in runs}
+    diff = _paired(first, second)
+    return {"mean": float(diff.mean()), "ci95": list(bootstrap_interval(diff)), "sequences": len(diff),
+            "ahead": int((diff > 0).sum()), "behind": int((diff < 0).sum())}
 
-    a, b = completed(first), completed(second)
+
+def _paired(first: str | os.PathLike, second: str | os.PathLike) -> np.ndarray:
+    """(n,) subtasks completed by `first` minus `second` over the n sequences both evaluation folders ran."""
+    a, b = _completed(first), _completed(second)
     common = sorted(a.keys() & b.keys())
     if not common:
         raise ValueError(f"{first} and {second} share no evaluation sequence")
-    diff = np.array([a[k] - b[k] for k in common], dtype=np.float64)
-    return {"mean": float(diff.mean()), "ci95": list(bootstrap_interval(diff)), "sequences": len(common),
-            "ahead": int((diff > 0).sum()), "behind": int((diff < 0).sum())}
+    return np.array([a[k] - b[k] for k in common], dtype=np.float64)
+
+
+def pooled_arms(evaluations: dict[str, Sequence[Path]]) -> dict[str, Any]:
+    """Arms evaluated in several runs (training seeds, or data seeds) pooled: per arm its Avg. Len. in each run, the
+    mean over runs, their SD and a two-level bootstrap interval (runs, then sequences); per arm after the first, the
+    first arm minus it, paired within each run over the sequences both ran, with the same two-level interval.
+
+    evaluations: {arm: [its evaluation folder in run 1, ..., run R]} (every arm in the same runs, in the same order).
+    -> {"arms": {arm: {"runs": [R], "mean", "sd", "ci95"}}, "differences": {"A minus B": {"runs": [R], "mean",
+    "ci95", "ahead_runs", "behind_runs"}}, "runs": R}."""
+    from visaflow_envs.calvin.metrics import two_level_bootstrap_interval
+
+    names = list(evaluations)
+    if not names or len({len(f) for f in evaluations.values()}) != 1 or not evaluations[names[0]]:
+        raise ValueError("pooled_arms needs at least one arm, each evaluated in the same runs")
+    arms = {}
+    for arm, folders in evaluations.items():
+        lengths = [np.array(list(_completed(f).values()), dtype=np.float64) for f in folders]
+        per_run = [float(x.mean()) for x in lengths]
+        arms[arm] = {"runs": per_run, "mean": float(np.mean(per_run)),
+                     "sd": float(np.std(per_run, ddof=1)) if len(per_run) > 1 else 0.0,
+                     "ci95": list(two_level_bootstrap_interval(lengths))}
+    differences = {}
+    for arm in names[1:]:
+        diffs = [_paired(a, b) for a, b in zip(evaluations[names[0]], evaluations[arm])]
+        per_run = [float(d.mean()) for d in diffs]
+        differences[f"{names[0]} minus {arm}"] = {
+            "runs": per_run, "mean": float(np.mean(per_run)), "ci95": list(two_level_bootstrap_interval(diffs)),
+            "ahead_runs": sum(d > 0 for d in per_run), "behind_runs": sum(d < 0 for d in per_run)}
+    return {"arms": arms, "differences": differences, "runs": len(evaluations[names[0]])}
 
 
 def write_results(root: str | os.PathLike, experiment: str, rows: dict[str, dict[str, Any]],

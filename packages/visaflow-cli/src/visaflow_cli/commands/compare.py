@@ -1,4 +1,5 @@
-"""`visaflow compare A B`: one evaluation's Avg. Len. minus another's, paired over the sequences both ran."""
+"""`visaflow compare A B`: one evaluation's Avg. Len. minus another's, paired over the sequences both ran;
+`visaflow pool RUN...`: the arms of several runs (training seeds, data seeds) pooled, with intervals over runs."""
 
 from __future__ import annotations
 
@@ -6,6 +7,15 @@ import json
 from pathlib import Path
 
 import click
+
+
+def _arms_of(root: Path, advice: str) -> list[str]:
+    """The arms a run folder's results.json lists, in its order; a usage error ending in `advice` if it has none."""
+    results = root / "results.json"
+    arms_run = json.loads(results.read_text()).get("arms") if results.is_file() else None
+    if not isinstance(arms_run, dict):
+        raise click.UsageError(f"{root} is not a run folder (no results.json with arms): {advice}")
+    return list(arms_run)
 
 
 def _pairs(first: Path, second: Path, arms: tuple[str, ...]) -> list[tuple[str, Path, Path]]:
@@ -17,14 +27,8 @@ def _pairs(first: Path, second: Path, arms: tuple[str, ...]) -> list[tuple[str, 
         if arms:
             raise click.UsageError("--arm picks arms of two run folders; FIRST and SECOND are evaluation folders")
         return [("", first, second)]
-    listed = []
-    for root in (first, second):
-        results = root / "results.json"
-        arms_run = json.loads(results.read_text()).get("arms") if results.is_file() else None
-        if not isinstance(arms_run, dict):
-            raise click.UsageError(f"{root} is not a run folder (no results.json with arms): give two run folders, "
-                                   "or two evaluation folders (each holding sequences.json)")
-        listed.append(list(arms_run))
+    advice = "give two run folders, or two evaluation folders (each holding sequences.json)"
+    listed = [_arms_of(first, advice), _arms_of(second, advice)]
     both = [a for a in listed[0] if a in listed[1]]
     missing = [a for a in arms if a not in both]
     if missing:
@@ -67,4 +71,64 @@ def compare(first: Path, second: Path, arms: tuple[str, ...], json_out: Path | N
         click.echo(f"wrote {json_out}")
 
 
-COMMANDS = [compare]
+def _seeds(root: Path) -> str:
+    """'seed S, stage 2 seed T' of a run folder's resolved config (T: finetune.seed, else the run's seed)."""
+    config = json.loads((root / "config.json").read_text()) if (root / "config.json").is_file() else {}
+    seed = config.get("seed")
+    train = (config.get("finetune") or {}).get("seed")
+    return f"seed {seed}, stage 2 seed {seed if train is None else train}"
+
+
+@click.command("pool")
+@click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--arm", "arms", multiple=True, help="Arm to pool (repeatable, in this order; the first is compared "
+              "with each other; default: every arm all runs ran, in the first run's order).")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path), help="Write the pooled table here.")
+def pool(runs: tuple[Path, ...], arms: tuple[str, ...], json_out: Path | None) -> None:
+    """Pool the arms of several run folders of one setting (runs at several `--set finetune.seed=T` on the same
+    data, or at several --seed): each arm's Avg. Len. per run, the mean over runs, their SD and a 95% two-level bootstrap (runs,
+    then their sequences), and the first arm minus each other arm, paired within each run. One trained model per
+    arm says little: a training seed alone moves an arm's Avg. Len. by up to 0.65 at 8 demos a task."""
+    from visaflow_cli.experiment.catalogue import slug
+    from visaflow_cli.report import pooled_arms
+
+    listed = [_arms_of(root, "give run folders of a finished demo or run") for root in runs]
+    shared = [a for a in listed[0] if all(a in other for other in listed[1:])]
+    missing = [a for a in arms if a not in shared]
+    if missing:
+        raise click.UsageError(f"arm(s) {', '.join(map(repr, missing))} not in every run folder; all have: "
+                               f"{', '.join(map(repr, shared)) or 'none'}")
+    chosen = list(arms) or shared
+    if not chosen:
+        raise click.UsageError("the run folders share no arm")
+    evaluations = {arm: [root / "eval" / slug(arm) for root in runs] for arm in chosen}
+    for folders in evaluations.values():
+        for folder in folders:
+            if not (folder / "sequences.json").is_file():
+                raise click.ClickException(f"{folder} has no sequences.json: evaluate the arm first")
+    try:
+        pooled = pooled_arms(evaluations)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    for k, root in enumerate(runs, start=1):
+        click.echo(f"run {k}: {root} ({_seeds(root)})")
+    header = " | ".join(f"run {k}" for k in range(1, len(runs) + 1))
+    lines = [f"| Arm | {header} | mean | SD | 95% two-level bootstrap |",
+             "|---|" + "---|" * len(runs) + "---|---|---|"]
+    for arm, row in pooled["arms"].items():
+        cells = " | ".join(f"{v:.2f}" for v in row["runs"])
+        lines.append(f"| {arm} | {cells} | {row['mean']:.2f} | {row['sd']:.2f} | "
+                     f"{row['ci95'][0]:.2f}-{row['ci95'][1]:.2f} |")
+    for name, row in pooled["differences"].items():
+        cells = " | ".join(f"{v:+.2f}" for v in row["runs"])
+        lines.append(f"| {name} | {cells} | {row['mean']:+.2f} | | {row['ci95'][0]:+.2f} to {row['ci95'][1]:+.2f} |")
+    click.echo("\n".join(lines))
+    for name, row in pooled["differences"].items():
+        click.echo(f"{name}: ahead in {row['ahead_runs']} of {pooled['runs']} runs, behind in {row['behind_runs']}")
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps({"runs": [str(r) for r in runs], **pooled}, indent=2))
+        click.echo(f"wrote {json_out}")
+
+
+COMMANDS = [compare, pool]

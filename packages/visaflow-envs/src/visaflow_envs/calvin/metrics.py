@@ -64,6 +64,29 @@ def bootstrap_interval(values: Sequence[float], resamples: int = BOOTSTRAP_RESAM
     return float(lo), float(hi)
 
 
+def two_level_bootstrap_interval(groups: Sequence[Sequence[float]], resamples: int = BOOTSTRAP_RESAMPLES,
+                                 seed: int = 0, level: float = 0.95) -> tuple[float, float]:
+    """Percentile interval of the mean of group means (e.g. groups = training seeds, values = their sequences).
+
+    Each resample draws len(groups) groups with replacement, then each drawn group's values with replacement, so
+    the interval holds the spread between groups as well as within them (a one-level bootstrap over one group's
+    values holds the latter only). With one group it is a one-level bootstrap of that group's values; with few groups
+    (3 seeds give 10 distinct draws of groups) it is coarse, and says so by being wide."""
+    arrays = [np.asarray(g, dtype=np.float64).reshape(-1) for g in groups]
+    if not arrays or any(a.size == 0 for a in arrays):
+        raise ValueError("two_level_bootstrap_interval needs at least one group, none of them empty")
+    rng = np.random.default_rng(seed)
+    k = len(arrays)
+    # within[g, r * k + j]: group g's resampled mean for slot j of resample r, one fresh draw per slot
+    within = np.stack([rng.choice(a, size=(resamples * k, a.size), replace=True).mean(axis=1) for a in arrays])
+    picked = rng.integers(0, k, size=(resamples, k))
+    slots = np.arange(resamples * k).reshape(resamples, k)
+    means = within[picked, slots].mean(axis=1)
+    tail = (1 - level) / 2 * 100
+    lo, hi = np.percentile(means, [tail, 100 - tail])
+    return float(lo), float(hi)
+
+
 def ci95(lengths: Sequence[int], horizon: int = SEQUENCE_LENGTH) -> dict[str, list]:
     """{"success_rates": [[lo, hi]] * horizon (Wilson), "avg_len": [lo, hi] (bootstrap; see the module)}."""
     arr = _lengths(lengths, horizon)
