@@ -114,6 +114,9 @@ def test_pool_gives_each_arm_over_training_seeds_and_the_difference_paired_withi
         (1, {"ViSA-Flow": [2, 2, 1, 1], "w/o pre": [1, 1, 1, 1]}),
         (2, {"ViSA-Flow": [0, 1, 0, 1], "w/o pre": [1, 0, 1, 0]}),
         (3, {"ViSA-Flow": [2, 1, 2, 1], "w/o pre": [0, 0, 1, 1]})]]
+    for root, (loss, on) in zip(seeds, [(0.004, "128 held-out clips"), (0.005, "training windows")]):
+        (root / "train" / "finetune-visa-flow").mkdir(parents=True)
+        (root / "train" / "finetune-visa-flow" / "run.json").write_text(json.dumps({"eval_on": on, "eval_end": {"arm": loss}}))
     out = tmp_path / "pool.json"
     result = CliRunner().invoke(cli, ["pool", *map(str, seeds), "--json", str(out)])
     assert result.exit_code == 0, result.output
@@ -125,6 +128,10 @@ def test_pool_gives_each_arm_over_training_seeds_and_the_difference_paired_withi
     lo, hi = pooled["arms"]["ViSA-Flow"]["ci95"]
     assert lo < 1.17 < hi and pooled["runs"] == 3
     assert pooled["differences"]["ViSA-Flow minus w/o pre"]["runs"] == [0.5, 0.0, 1.0]
+    # stage 2's offline score beside it, only where it was scored on held-out clips
+    assert "ViSA-Flow: stage 2's held-out arm Smooth L1 per run (offline): 0.0040, -, -" in result.output
+    assert pooled["arms"]["ViSA-Flow"]["held_out_arm_loss"] == [0.004, None, None]
+    assert "w/o pre: stage 2's held-out" not in result.output
     reversed_ = CliRunner().invoke(cli, ["pool", *map(str, seeds), "--arm", "w/o pre", "--arm", "ViSA-Flow"])
     assert reversed_.exit_code == 0 and "| w/o pre minus ViSA-Flow | -0.50 | +0.00 | -1.00 | -0.50 |" in reversed_.output
     partial = run_folder(tmp_path / "partial", {"ViSA-Flow": [1, 1, 1, 1]})

@@ -79,6 +79,15 @@ def _seeds(root: Path) -> str:
     return f"seed {seed}, stage 2 seed {seed if train is None else train}"
 
 
+def _held_out_arm_loss(train_dir: Path) -> float | None:
+    """Stage 2's arm Smooth L1 on its held-out clips at the end of training (run.json), None when not recorded or
+    scored on its training windows (no held-out clips: runs before `data.per_task` held demos out)."""
+    run = train_dir / "run.json"
+    record = json.loads(run.read_text()) if run.is_file() else {}
+    value = (record.get("eval_end") or {}).get("arm")
+    return None if value is None or "held-out" not in str(record.get("eval_on")) else float(value)
+
+
 @click.command("pool")
 @click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--arm", "arms", multiple=True, help="Arm to pool (repeatable, in this order; the first is compared "
@@ -125,6 +134,11 @@ def pool(runs: tuple[Path, ...], arms: tuple[str, ...], json_out: Path | None) -
     click.echo("\n".join(lines))
     for name, row in pooled["differences"].items():
         click.echo(f"{name}: ahead in {row['ahead_runs']} of {pooled['runs']} runs, behind in {row['behind_runs']}")
+    for arm, row in pooled["arms"].items():
+        row["held_out_arm_loss"] = [_held_out_arm_loss(root / "train" / f"finetune-{slug(arm)}") for root in runs]
+        if any(v is not None for v in row["held_out_arm_loss"]):
+            cells = ", ".join("-" if v is None else f"{v:.4f}" for v in row["held_out_arm_loss"])
+            click.echo(f"{arm}: stage 2's held-out arm Smooth L1 per run (offline): {cells}")
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps({"runs": [str(r) for r in runs], **pooled}, indent=2))
