@@ -18,6 +18,17 @@ def _arms_of(root: Path, advice: str) -> list[str]:
     return list(arms_run)
 
 
+def _chosen_arms(listed: list[list[str]], arms: tuple[str, ...], where: str, who: str) -> list[str]:
+    """The arms asked for (default: those every listing holds, in the first one's order); an arm some listing
+    lacks is a usage error naming the shared ones. Empty when nothing is shared and nothing was asked for."""
+    shared = [a for a in listed[0] if all(a in other for other in listed[1:])]
+    missing = [a for a in arms if a not in shared]
+    if missing:
+        raise click.UsageError(f"arm(s) {', '.join(map(repr, missing))} not in {where}; {who} have: "
+                               f"{', '.join(map(repr, shared)) or 'none'}")
+    return list(arms) or shared
+
+
 def _pairs(first: Path, second: Path, arms: tuple[str, ...]) -> list[tuple[str, Path, Path]]:
     """[(label, first eval folder, second eval folder)]: the two folders themselves when they hold sequences.json,
     else the arms (`arms`, default: every arm both results.json list) of two run folders."""
@@ -29,12 +40,7 @@ def _pairs(first: Path, second: Path, arms: tuple[str, ...]) -> list[tuple[str, 
         return [("", first, second)]
     advice = "give two run folders, or two evaluation folders (each holding sequences.json)"
     listed = [_arms_of(first, advice), _arms_of(second, advice)]
-    both = [a for a in listed[0] if a in listed[1]]
-    missing = [a for a in arms if a not in both]
-    if missing:
-        raise click.UsageError(f"arm(s) {', '.join(map(repr, missing))} not in both run folders; both have: "
-                               f"{', '.join(map(repr, both)) or 'none'}")
-    chosen = list(arms) or both
+    chosen = _chosen_arms(listed, arms, "both run folders", "both")
     if not chosen:
         raise click.UsageError(f"{first} ({', '.join(listed[0])}) and {second} ({', '.join(listed[1])}) share no arm")
     return [(arm, first / "eval" / slug(arm), second / "eval" / slug(arm)) for arm in chosen]
@@ -102,12 +108,7 @@ def pool(runs: tuple[Path, ...], arms: tuple[str, ...], json_out: Path | None) -
     from visaflow_cli.report import pooled_arms
 
     listed = [_arms_of(root, "give run folders of a finished demo or run") for root in runs]
-    shared = [a for a in listed[0] if all(a in other for other in listed[1:])]
-    missing = [a for a in arms if a not in shared]
-    if missing:
-        raise click.UsageError(f"arm(s) {', '.join(map(repr, missing))} not in every run folder; all have: "
-                               f"{', '.join(map(repr, shared)) or 'none'}")
-    chosen = list(arms) or shared
+    chosen = _chosen_arms(listed, arms, "every run folder", "all")
     if not chosen:
         raise click.UsageError("the run folders share no arm")
     evaluations = {arm: [root / "eval" / slug(arm) for root in runs] for arm in chosen}
