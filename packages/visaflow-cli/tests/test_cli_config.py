@@ -264,7 +264,6 @@ def test_a_stage_can_train_with_its_own_seed(tmp_path):
         build_config(None, overrides=("finetune.seed=one",))
 
 
-
 def test_a_setting_added_at_its_default_none_is_no_difference():
     old = {"finetune": {"lr": 1e-3}}
     assert config_differences(old, {"finetune": {"lr": 1e-3, "seed": None}}) == []  # an older run folder resumes

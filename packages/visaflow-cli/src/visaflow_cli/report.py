@@ -256,14 +256,15 @@ def paired_difference(first: str | os.PathLike, second: str | os.PathLike) -> di
     "behind"} (ahead / behind: sequences where `first` completed more / fewer subtasks)."""
     from visaflow_envs.calvin.metrics import bootstrap_interval
 
-    diff = _paired(first, second)
+    diff = _paired(_completed(first), _completed(second), first, second)
     return {"mean": float(diff.mean()), "ci95": list(bootstrap_interval(diff)), "sequences": len(diff),
             "ahead": int((diff > 0).sum()), "behind": int((diff < 0).sum())}
 
 
-def _paired(first: str | os.PathLike, second: str | os.PathLike) -> np.ndarray:
-    """(n,) subtasks completed by `first` minus `second` over the n sequences both evaluation folders ran."""
-    a, b = _completed(first), _completed(second)
+def _paired(a: dict[tuple, int], b: dict[tuple, int], first: str | os.PathLike, second: str | os.PathLike
+            ) -> np.ndarray:
+    """(n,) subtasks completed in `a` minus `b` (`_completed` of the evaluation folders `first`, `second`) over the n
+    sequences both ran."""
     common = sorted(a.keys() & b.keys())
     if not common:
         raise ValueError(f"{first} and {second} share no evaluation sequence")
@@ -283,16 +284,18 @@ def pooled_arms(evaluations: dict[str, Sequence[Path]]) -> dict[str, Any]:
     names = list(evaluations)
     if not names or len({len(f) for f in evaluations.values()}) != 1 or not evaluations[names[0]]:
         raise ValueError("pooled_arms needs at least one arm, each evaluated in the same runs")
+    completed = {arm: [_completed(f) for f in folders] for arm, folders in evaluations.items()}
     arms = {}
-    for arm, folders in evaluations.items():
-        lengths = [np.array(list(_completed(f).values()), dtype=np.float64) for f in folders]
+    for arm, runs in completed.items():
+        lengths = [np.array(list(c.values()), dtype=np.float64) for c in runs]
         per_run = [float(x.mean()) for x in lengths]
         arms[arm] = {"runs": per_run, "mean": float(np.mean(per_run)),
                      "sd": float(np.std(per_run, ddof=1)) if len(per_run) > 1 else 0.0,
                      "ci95": list(two_level_bootstrap_interval(lengths))}
     differences = {}
     for arm in names[1:]:
-        diffs = [_paired(a, b) for a, b in zip(evaluations[names[0]], evaluations[arm])]
+        diffs = [_paired(a, b, first, second) for a, b, first, second in
+                 zip(completed[names[0]], completed[arm], evaluations[names[0]], evaluations[arm])]
         per_run = [float(d.mean()) for d in diffs]
         differences[f"{names[0]} minus {arm}"] = {
             "runs": per_run, "mean": float(np.mean(per_run)), "ci95": list(two_level_bootstrap_interval(diffs)),

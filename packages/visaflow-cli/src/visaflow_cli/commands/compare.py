@@ -29,6 +29,13 @@ def _chosen_arms(listed: list[list[str]], arms: tuple[str, ...], where: str, who
     return list(arms) or shared
 
 
+def _require_evaluated(folders) -> None:
+    """A click error naming the first evaluation folder that holds no sequences.json."""
+    for folder in folders:
+        if not (folder / "sequences.json").is_file():
+            raise click.ClickException(f"{folder} has no sequences.json: evaluate the arm first")
+
+
 def _pairs(first: Path, second: Path, arms: tuple[str, ...]) -> list[tuple[str, Path, Path]]:
     """[(label, first eval folder, second eval folder)]: the two folders themselves when they hold sequences.json,
     else the arms (`arms`, default: every arm both results.json list) of two run folders."""
@@ -60,9 +67,7 @@ def compare(first: Path, second: Path, arms: tuple[str, ...], json_out: Path | N
 
     report = {}
     for label, a, b in _pairs(first, second, arms):
-        for folder in (a, b):
-            if not (folder / "sequences.json").is_file():
-                raise click.ClickException(f"{folder} has no sequences.json: evaluate the arm first")
+        _require_evaluated((a, b))
         try:
             d = paired_difference(a, b)
         except ValueError as e:
@@ -113,9 +118,7 @@ def pool(runs: tuple[Path, ...], arms: tuple[str, ...], json_out: Path | None) -
         raise click.UsageError("the run folders share no arm")
     evaluations = {arm: [root / "eval" / slug(arm) for root in runs] for arm in chosen}
     for folders in evaluations.values():
-        for folder in folders:
-            if not (folder / "sequences.json").is_file():
-                raise click.ClickException(f"{folder} has no sequences.json: evaluate the arm first")
+        _require_evaluated(folders)
     try:
         pooled = pooled_arms(evaluations)
     except ValueError as e:
