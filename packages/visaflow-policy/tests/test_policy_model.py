@@ -274,6 +274,24 @@ def test_save_load_roundtrip_and_load_matching(tmp_path):
         VisaFlowModel.from_pretrained(tmp_path)
 
 
+def test_load_matching_blends_the_loaded_weights_with_the_fresh_ones():
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
+    torch.manual_seed(0)
+    stage1 = VisaFlowModel(cfg).state_dict()
+    torch.manual_seed(1)
+    fresh = VisaFlowModel(cfg)
+    start = {k: v.clone() for k, v in fresh.state_dict().items()}
+    fresh.load_matching(stage1, blend=0.25)
+    name = "blocks.0.qkv.weight"
+    assert not torch.equal(stage1[name], start[name])
+    assert torch.allclose(fresh.state_dict()[name], 0.25 * stage1[name] + 0.75 * start[name])
+    plain = VisaFlowModel(cfg)
+    plain.load_matching(stage1)
+    assert all(torch.equal(plain.state_dict()[k], v) for k, v in stage1.items())
+    with pytest.raises(ValueError, match=r"blend must lie in \[0, 1\]"):
+        plain.load_matching(stage1, blend=1.5)
+
+
 def test_ee_frame_actions_roundtrip():
     rng = np.random.default_rng(0)
     euler = rng.uniform(-1, 1, (20, 3))

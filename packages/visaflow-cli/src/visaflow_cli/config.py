@@ -56,7 +56,9 @@ DEFAULTS: dict[str, Any] = {
     # schedules in epochs over the training windows (`steps` caps them); see visaflow-policy's README
     # seed: the stage's training seed (None: the run's `seed`, which also draws the data and the evaluation)
     "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4, "logger": None, "seed": None},
-    "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3, "logger": None, "seed": None},
+    # init_blend: an arm from a stage 1 starts at init_blend * stage 1 + (1 - init_blend) * its fresh initialisation
+    "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3, "logger": None, "seed": None,
+                 "init_blend": 1.0},
     # tasks / length: sequences of a task subset, `length` tasks long (None / 5: CALVIN's 34 tasks, 5 long)
     "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360,
              "tasks": None, "length": 5, "env_options": {}},

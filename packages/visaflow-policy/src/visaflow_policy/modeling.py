@@ -388,12 +388,18 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         return [self.flow_proj(flow)[:, :, None]], torch.ones(b, dtype=torch.bool, device=flow.device)
 
     # ----- persistence: save_pretrained / from_pretrained / push_to_hub come from HubModel (hub.py) ----------
-    def load_matching(self, state: dict[str, torch.Tensor]) -> dict[str, list[str]]:
-        """Copy every tensor of `state` whose name and shape match; report loaded / new / mismatched / unused."""
+    def load_matching(self, state: dict[str, torch.Tensor], blend: float = 1.0) -> dict[str, list[str]]:
+        """Copy every tensor of `state` whose name and shape match; report loaded / new / mismatched / unused.
+        `blend` < 1: each matching floating tensor becomes blend * state + (1 - blend) * this model's own value
+        (its fresh initialisation, when called right after construction); 1 = a plain copy."""
+        if not 0.0 <= blend <= 1.0:
+            raise ValueError(f"blend must lie in [0, 1] (the stage-1 weights' share), got {blend}")
         own = self.state_dict()
         loaded = [k for k, v in state.items() if k in own and own[k].shape == v.shape]
         mismatched = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
-        self.load_state_dict({k: state[k] for k in loaded}, strict=False)
+        mixed = {k: blend * state[k].to(own[k].dtype) + (1.0 - blend) * own[k]
+                 if blend < 1.0 and own[k].is_floating_point() else state[k] for k in loaded}
+        self.load_state_dict(mixed, strict=False)
         return {
             "loaded": sorted(loaded),
             "new": sorted(k for k in own if k not in state or k in mismatched),

@@ -244,6 +244,7 @@ class Experiment:
         out = self.run.path("train", f"finetune-{slug(arm)}")
         train = self._train_config("finetune")
         per_task, holdout_past = self._stage2_selection(spec)
+        blend = float(self.config["finetune"].get("init_blend", 1.0)) if init else 1.0
         diffusion = {**self.config.get("diffusion", {}).get("overrides", {}), **arm_overrides}
 
         def fn():
@@ -253,7 +254,7 @@ class Experiment:
             if policy == "gr-mg":
                 config = config.replace(goal_token=True)
             info = finetune([store], out, init=init, config=config, train=train, language=self.language,
-                            per_task=per_task, holdout_past=holdout_past)
+                            per_task=per_task, holdout_past=holdout_past, init_blend=blend)
             if policy == "gr-mg":
                 from visaflow_policy.baselines.grmg import write_goal_bank
                 from visaflow_policy.datasets import open_stores
@@ -261,8 +262,10 @@ class Experiment:
                 write_goal_bank(out, open_stores([store]), per_task)
             self._write_flow(out, variant)
             end = info["eval_end"]
+            start = (f", from {init}" + (f" blended {blend:g} with a fresh start" if blend < 1.0 else "")
+                     if init else ", from scratch")
             self.echo(f"stage 2 ({arm}): {info['steps']} steps ({info['epochs']:.0f} epochs) on {info['clips']} clips "
-                      f"/ {info['windows']} windows" + (f", from {init}" if init else ", from scratch"))
+                      f"/ {info['windows']} windows{start}")
             self.echo(f"  scored on {info['eval_on']}: arm Smooth L1 {end['arm']:.4f} (task-mean action "
                       f"{end['baseline_arm_task_mean']:.4f}), gripper BCE {end['gripper']:.4f} (task mean "
                       f"{end['baseline_gripper_task_mean']:.4f}), [OBS] MSE {end['obs']:.4f} (copy-current z "
@@ -277,6 +280,8 @@ class Experiment:
                "language": self.config["language"]}
         if holdout_past is not None:
             key["holdout_past"] = holdout_past
+        if blend != 1.0:  # only then, so that the run folders of a plain warm start keep their keys
+            key["init_blend"] = blend
         if policy != "visaflow":
             key["arm_policy"] = policy
         if policy == "diffusion":
