@@ -268,3 +268,17 @@ def test_a_setting_added_at_its_default_none_is_no_difference():
     old = {"finetune": {"lr": 1e-3}}
     assert config_differences(old, {"finetune": {"lr": 1e-3, "seed": None}}) == []  # an older run folder resumes
     assert config_differences(old, {"finetune": {"lr": 1e-3, "seed": 1}}) == ["finetune.seed: '<unset>' -> 1"]
+
+
+def test_init_blend_defaults_to_the_plain_warm_start_and_is_checked_before_training(tmp_path):
+    config = build_config(None)
+    exp = Experiment(Run(tmp_path / "run", config), config, {}, echo=lambda _: None)
+    assert config["finetune"]["init_blend"] is None and exp._init_blend() == 1.0
+    assert config_differences({"finetune": {"lr": 1e-3}}, {"finetune": {"lr": 1e-3, "init_blend": None}}) == []
+    half = build_config(None, overrides=("finetune.init_blend=0.5",))
+    assert Experiment(Run(tmp_path / "half", half), half, {}, echo=lambda _: None)._init_blend() == 0.5
+    wrong = build_config(None, overrides=("finetune.init_blend=2",))
+    with pytest.raises(ConfigError, match=r"finetune.init_blend must lie in \[0, 1\]"):
+        Experiment(Run(tmp_path / "wrong", wrong), wrong, {}, echo=lambda _: None)._init_blend()
+    with pytest.raises(click.UsageError, match="finetune.init_blend must be an integer or a number"):
+        build_config(None, overrides=("finetune.init_blend=half",))

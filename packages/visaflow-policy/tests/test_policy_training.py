@@ -49,6 +49,12 @@ def test_stage1_beats_copying_z_then_stage2_trains_from_it(tmp_path, human_store
     scratch = finetune(robot_store, tmp_path / "scratch", init=None, config=tiny_config, language=tiny_language,
                        train=_train("finetune", max_steps=5))
     assert scratch["init"] is None and scratch["steps"] == 5
+    fresh = finetune(robot_store, tmp_path / "blend0", init=run1, config=tiny_config, language=tiny_language,
+                     train=_train("finetune", max_steps=2), init_blend=0.0)  # blend 0: the same seed's fresh start
+    assert fresh["init"]["blend"] == 0.0 and fresh["eval_start"] == scratch["eval_start"]
+    half = finetune(robot_store, tmp_path / "blend05", init=run1, config=tiny_config, language=tiny_language,
+                    train=_train("finetune", max_steps=2), init_blend=0.5)
+    assert half["eval_start"]["act"] not in (scratch["eval_start"]["act"], info2["eval_start"]["act"])
     card = (tmp_path / "scratch" / "README.md").read_text()  # the model card carries the run's settings and numbers
     assert '"stage": "finetune"' in card and '"max_steps": 5' in card and "### results" in card
 

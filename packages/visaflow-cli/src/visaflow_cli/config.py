@@ -57,8 +57,9 @@ DEFAULTS: dict[str, Any] = {
     # seed: the stage's training seed (None: the run's `seed`, which also draws the data and the evaluation)
     "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4, "logger": None, "seed": None},
     # init_blend: an arm from a stage 1 starts at init_blend * stage 1 + (1 - init_blend) * its fresh initialisation
+    # (None: 1, the plain warm start)
     "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3, "logger": None, "seed": None,
-                 "init_blend": 1.0},
+                 "init_blend": None},
     # tasks / length: sequences of a task subset, `length` tasks long (None / 5: CALVIN's 34 tasks, 5 long)
     "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360,
              "tasks": None, "length": 5, "env_options": {}},
@@ -196,6 +197,7 @@ OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
     "data.source": (str,), "data.robot": (str, list), "data.source_max_frames": (int,), "data.source_size": (int,),
     "data.per_task": (int,), "pretrain.steps": (int,), "finetune.steps": (int,),
     "pretrain.logger": (str,), "finetune.logger": (str,), "pretrain.seed": (int,), "finetune.seed": (int,),
+    "finetune.init_blend": (int, float),
     "eval.tasks": (list,),
     "reproduce.tasks": (list,), "reproduce.max_per_task": (int,),
 }

@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from visaflow_cli.config import ConfigError
 from visaflow_cli.experiment.catalogue import flow_spec, slug
 from visaflow_cli.experiment.factories import (
     AgentFactory,
@@ -238,13 +239,13 @@ class Experiment:
         variant, policy = spec["variant"], spec.get("policy", "visaflow")
         init = spec.get("init")
         arm_overrides = spec.get("overrides") or {}
+        blend = self._init_blend() if init is not None or spec.get("pretrain") else 1.0
         if init is None and spec.get("pretrain"):
             init = self.pretrain(variant, self._stage1_models()[variant])
         store = self.features("robot", variant)
         out = self.run.path("train", f"finetune-{slug(arm)}")
         train = self._train_config("finetune")
         per_task, holdout_past = self._stage2_selection(spec)
-        blend = float(self.config["finetune"].get("init_blend", 1.0)) if init else 1.0
         diffusion = {**self.config.get("diffusion", {}).get("overrides", {}), **arm_overrides}
 
         def fn():
@@ -290,6 +291,13 @@ class Experiment:
             key["overrides"] = arm_overrides
         self._stage(f"finetune-{slug(arm)}", out, key, fn)
         return out
+
+    def _init_blend(self) -> float:
+        """finetune.init_blend (None: 1, the plain warm start), checked before any stage trains."""
+        blend = self.config["finetune"].get("init_blend")
+        if blend is not None and not 0.0 <= blend <= 1.0:
+            raise ConfigError(f"finetune.init_blend must lie in [0, 1] (the stage-1 weights' share), got {blend}")
+        return 1.0 if blend is None else float(blend)
 
     def _stage2_selection(self, spec: dict[str, Any]) -> tuple[int | None, int | None]:
         """(per_task, holdout_past) of an arm's stage 2: K from the arm's 'percent', capped by data.per_task; with
