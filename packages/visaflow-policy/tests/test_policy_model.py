@@ -274,6 +274,24 @@ def test_save_load_roundtrip_and_load_matching(tmp_path):
         VisaFlowModel.from_pretrained(tmp_path)
 
 
+def test_z_standardise_feeds_the_network_the_standardised_features():
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
+    rng = np.random.default_rng(0)
+    mean, std = rng.normal(size=(2, 32)), rng.uniform(0.5, 2.0, (2, 32))
+    torch.manual_seed(0)
+    raw = VisaFlowModel(cfg).eval()
+    standardised = VisaFlowModel(cfg.replace(z_standardise=True, z_mean=mean.tolist(), z_std=std.tolist())).eval()
+    standardised.load_state_dict(raw.state_dict())  # z_mean / z_std are config, not weights
+    x = _inputs(cfg)
+    shifted = {**x, "z": x["z"] * torch.tensor(std[[0] + [1] * 16], dtype=torch.float32)
+               + torch.tensor(mean[[0] + [1] * 16], dtype=torch.float32)}
+    assert torch.allclose(standardised(**shifted)["arm"], raw(**x)["arm"], atol=1e-5)
+    with pytest.raises(ValueError, match="z_mean needs 2 rows of z_dim = 32 values"):
+        cfg.replace(z_standardise=True, z_mean=[[0.0] * 32])
+    with pytest.raises(ValueError, match="z_std must be positive"):
+        cfg.replace(z_standardise=True, z_std=[[1.0] * 32, [0.0] * 32])
+
+
 def test_load_matching_blends_the_loaded_weights_with_the_fresh_ones():
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
     torch.manual_seed(0)

@@ -240,3 +240,22 @@ def test_flow_forecast_targets_and_its_stage_1(tmp_path, make_store, tiny_config
     from visaflow_policy import VisaFlowModel
 
     assert not hasattr(VisaFlowModel(cfg.replace(flow_forecast=0)), "flow_head")  # off: the model as before
+
+
+def test_each_stage_standardises_z_with_its_own_clips(tmp_path, human_store, robot_store, tiny_config, tiny_language):
+    config = tiny_config.replace(z_standardise=True)
+    run1 = tmp_path / "stage1"
+    pretrain(human_store, run1, config=config, language=tiny_language, train=_train("pretrain", max_steps=2))
+    run2 = tmp_path / "stage2"
+    finetune(robot_store, run2, init=run1, config=config, language=tiny_language, train=_train("finetune", max_steps=2))
+    for run, store, stage in ((run1, human_store, "pretrain"), (run2, robot_store, "finetune")):
+        saved = json.loads((run / "config.json").read_text())
+        clips = json.loads((run / "run.json").read_text())["held_out_clips"]
+        trained = [c for c in collect_clips(open_stores(store), stage) if c[1] not in clips]
+        z = torch.cat([torch.from_numpy(s.load(cid, keys=["z"])["z"]).double() for s, cid, _ in trained])
+        assert torch.allclose(torch.tensor(saved["z_mean"]), torch.stack([z[:, 0].mean(0), z[:, 1:].mean((0, 1))]).float(),
+                              atol=1e-4)
+        assert torch.allclose(torch.tensor(saved["z_std"]),
+                              torch.stack([z[:, 0].std(0, unbiased=False), z[:, 1:].std((0, 1), unbiased=False)]).float().clamp_min(1e-3),
+                              atol=1e-4)
+    assert json.loads((run1 / "config.json").read_text())["z_mean"] != json.loads((run2 / "config.json").read_text())["z_mean"]

@@ -83,6 +83,13 @@ class VisaFlowConfig:
     flow_normalise: bool = True
     flow_mean: list[float] | None = None
     flow_std: list[float] | None = None
+    # per-stage standardisation of the image features (AdaBN-style alignment of the two domains): each stage's
+    # trainer fills z_mean / z_std from the clips it trains on, per feature, one row for the CLS token and one for
+    # the patch tokens (one row for all tokens without z_has_cls), and z enters as (z - mean) / std, so stage 1's
+    # hand clips and stage 2's robot frames reach the network at the same place and scale; False: raw z
+    z_standardise: bool = False
+    z_mean: list[list[float]] | None = None
+    z_std: list[list[float]] | None = None
     # GR-MG's goal conditioning: one token per step from the goal image's z (its CLS token; `gr-mg` baseline)
     goal_token: bool = False
     # flow forecast: with K > 0 each [OBS]_j also predicts where each grounded entity's tracked points go, the
@@ -127,8 +134,19 @@ class VisaFlowConfig:
                                  f"{self.flow_slots * self.flow_features} values, got {len(value)}")
         if self.flow_std is not None and min(self.flow_std) <= 0:
             raise ValueError("VisaFlowConfig.flow_std must be positive")
+        for name in ("z_mean", "z_std"):
+            value = getattr(self, name)
+            if value is not None and (len(value) != self.z_rows or any(len(row) != self.z_dim for row in value)):
+                raise ValueError(f"VisaFlowConfig.{name} needs {self.z_rows} rows of z_dim = {self.z_dim} values")
+        if self.z_std is not None and min(min(row) for row in self.z_std) <= 0:
+            raise ValueError("VisaFlowConfig.z_std must be positive")
         if self.z_has_cls and self.z_tokens < 2:
             raise ValueError("z_has_cls needs at least one patch token besides the CLS token (z_tokens >= 2)")
+
+    @property
+    def z_rows(self) -> int:
+        """Rows of z_mean / z_std: the CLS token and the patch tokens (2), or all tokens alike (1)."""
+        return 2 if self.z_has_cls else 1
 
     @property
     def n_patches(self) -> int:

@@ -163,6 +163,12 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         n_arm = config.state_dim - 1  # normalisation statistics live in the config (non-persistent buffers)
         self.register_buffer("state_mean", torch.tensor(config.state_mean or [0.0] * n_arm), persistent=False)
         self.register_buffer("state_std", torch.tensor(config.state_std or [1.0] * n_arm), persistent=False)
+        if config.z_standardise:  # (z_tokens, z_dim): the CLS row on token 0, the patch row on the others
+            rows = torch.tensor(config.z_mean or [[0.0] * d] * config.z_rows), \
+                torch.tensor(config.z_std or [[1.0] * d] * config.z_rows)
+            which = torch.tensor([0] + [config.z_rows - 1] * (config.z_tokens - 1))
+            self.register_buffer("z_mean", rows[0][which], persistent=False)
+            self.register_buffer("z_std", rows[1][which], persistent=False)
         self.gripper_proj = nn.Linear(2, h)
         self.state_proj = nn.Linear(2 * h, h)
         self.cls_proj = nn.Linear(d, h)
@@ -274,7 +280,7 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
             raise ValueError(f"lang must be (B, {c.lang_dim}), got {tuple(lang.shape)}")
         if valid is None:
             valid = torch.ones(b, steps, dtype=torch.bool, device=z.device)
-        zn = self.z_norm(z)
+        zn = self.z_norm(self._standardise(z))
         if c.z_dropout >= 1.0 or (self.training and c.z_dropout > 0):  # 1.0: never sees z (an ablation)
             keep = torch.rand(b, device=z.device) >= c.z_dropout
             zn = zn * keep[:, None, None, None].to(zn.dtype)
@@ -340,7 +346,7 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         if goal is None or tuple(goal.shape) != (b, c.z_tokens, c.z_dim):
             raise ValueError(f"a goal_token model needs goal (B, {c.z_tokens}, {c.z_dim}), got "
                              f"{None if goal is None else tuple(goal.shape)}")
-        zn = self.z_norm(goal)
+        zn = self.z_norm(self._standardise(goal))
         cls = zn[:, 0] if c.z_has_cls else zn.mean(1)
         return [self.goal_proj(cls)[:, None, None].expand(b, steps, 1, c.hidden)]
 
@@ -386,6 +392,12 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
             return shared
         flow = (flow.flatten(2).to(dtype) - self.flow_mean.to(dtype)) / self.flow_std.to(dtype)
         return [self.flow_proj(flow)[:, :, None]], torch.ones(b, dtype=torch.bool, device=flow.device)
+
+    def _standardise(self, z: torch.Tensor) -> torch.Tensor:
+        """z (..., z_tokens, z_dim) -> (z - z_mean) / z_std with config.z_standardise, else z itself."""
+        if not self.config.z_standardise:
+            return z
+        return (z - self.z_mean.to(z.dtype)) / self.z_std.to(z.dtype)
 
     # ----- persistence: save_pretrained / from_pretrained / push_to_hub come from HubModel (hub.py) ----------
     def load_matching(self, state: dict[str, torch.Tensor], blend: float = 1.0) -> dict[str, list[str]]:

@@ -171,6 +171,26 @@ def flow_statistics(dataset: WindowDataset, min_std: float = 1e-2) -> dict[str, 
     return {"flow_mean": flows.mean(0).tolist(), "flow_std": np.maximum(flows.std(0), min_std).tolist()}
 
 
+def z_statistics(dataset: WindowDataset, min_std: float = 1e-3) -> dict[str, list[list[float]]]:
+    """{"z_mean", "z_std"}: per-feature statistics of z over every frame of the dataset's clips, one row for the CLS
+    token and one for the patch tokens (config.z_rows; std floored at `min_std`)."""
+    cfg = dataset.config
+    sums = np.zeros((cfg.z_rows, cfg.z_dim))
+    squares = np.zeros((cfg.z_rows, cfg.z_dim))
+    counts = np.zeros((cfg.z_rows, 1))
+    for store, cid, _ in dataset.clips:
+        z = np.asarray(store.load(cid, keys=["z"])["z"], np.float64)  # (T, z_tokens, z_dim)
+        parts = [z[:, 0], z[:, 1:]] if cfg.z_has_cls else [z]
+        for row, part in enumerate(parts):
+            flat = part.reshape(-1, cfg.z_dim)
+            sums[row] += flat.sum(0)
+            squares[row] += (flat ** 2).sum(0)
+            counts[row] += len(flat)
+    mean = sums / counts
+    std = np.sqrt(np.maximum(squares / counts - mean ** 2, 0.0))
+    return {"z_mean": mean.tolist(), "z_std": np.maximum(std, min_std).tolist()}
+
+
 def _baselines(batch: dict[str, torch.Tensor], stage: str, action_means: torch.Tensor | None) -> dict[str, torch.Tensor]:
     """Trivial predictors scored like the model: copy-current z for [OBS]; no motion for the flow forecast;
     task-mean action (B, 7) for [ACT]."""
@@ -363,6 +383,8 @@ def run_training(
         cfg = cfg.replace(**state_statistics(dataset))
     if cfg.flow_tokens and cfg.flow_normalise:  # every stage its own clips' (stage 1's hands are not the gripper)
         cfg = cfg.replace(**flow_statistics(dataset))
+    if cfg.z_standardise:  # every stage its own clips' too: hand video and robot frames at one scale
+        cfg = cfg.replace(**z_statistics(dataset))
     model = VisaFlowModel(cfg)
     init_report = None
     if init_dir is not None:
