@@ -164,11 +164,11 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         self.register_buffer("state_mean", torch.tensor(config.state_mean or [0.0] * n_arm), persistent=False)
         self.register_buffer("state_std", torch.tensor(config.state_std or [1.0] * n_arm), persistent=False)
         if config.z_standardise:  # (z_tokens, z_dim): the CLS row on token 0, the patch row on the others
-            rows = torch.tensor(config.z_mean or [[0.0] * d] * config.z_rows), \
-                torch.tensor(config.z_std or [[1.0] * d] * config.z_rows)
+            mean = torch.tensor(config.z_mean or [[0.0] * d] * config.z_rows)
+            std = torch.tensor(config.z_std or [[1.0] * d] * config.z_rows)
             which = torch.tensor([0] + [config.z_rows - 1] * (config.z_tokens - 1))
-            self.register_buffer("z_mean", rows[0][which], persistent=False)
-            self.register_buffer("z_std", rows[1][which], persistent=False)
+            self.register_buffer("z_mean", mean[which], persistent=False)
+            self.register_buffer("z_std", std[which], persistent=False)
         self.gripper_proj = nn.Linear(2, h)
         self.state_proj = nn.Linear(2 * h, h)
         self.cls_proj = nn.Linear(d, h)
