@@ -65,6 +65,35 @@ def test_lk_backward_check_every_k_frames_still_follows_motion_and_occlusion(tex
         registry.create("tracker", "lk", fb_every=0)
 
 
+def _step_motion(speed: float, still: int = 6) -> np.ndarray:
+    """Affine matrices (T, 2, 3): still for `still` frames, then `speed` px per frame (0.8, -0.6) x speed."""
+    m = np.tile(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), (T, 1, 1))
+    moved = np.maximum(np.arange(T) - still, 0) * speed
+    m[:, 0, 2], m[:, 1, 2] = 0.8 * moved, -0.6 * moved
+    return m
+
+
+def test_lk_slow_points_first_changes_nothing_for_fast_points_and_follows_a_sudden_start(texture, queries):
+    plain = registry.create("tracker", "lk", slow_max_level=3)  # the option off: every point gets the full pyramid
+    fast_video, fast_gt = _motion(texture, queries, translate=(-3.0 * (T - 1), 1.5 * (T - 1)))  # 3.4 px a frame
+    default, off = registry.create("tracker", "lk").track(fast_video, queries), plain.track(fast_video, queries)
+    # every point moves more than slow_speed (2 px) in every step: the full pyramid, bit for bit the plain result
+    assert np.array_equal(default.points, off.points) and np.array_equal(default.visible, off.visible)
+    assert tapvid_metrics(fast_gt, np.ones(fast_gt.shape[:2], bool), default.points, default.visible)["delta_avg"] > 0.95
+    # still, then 10 px a frame: the slow points' shallow pass fails at the start and the full pyramid takes them
+    m = _step_motion(10.0, still=11)
+    video, gt = warp_video(texture, m), warp_points(queries[:, 1:], m)
+    everything = np.ones(gt.shape[:2], bool)
+    for tracker in (registry.create("tracker", "lk"), plain):
+        tracks = tracker.track(video, queries)
+        metrics = tapvid_metrics(gt, everything, tracks.points, tracks.visible)
+        assert metrics["delta_avg"] > 0.95 and metrics["pts_within_1"] > 0.9, metrics
+    with pytest.raises(ValueError, match="slow_speed"):
+        registry.create("tracker", "lk", slow_speed=-1.0)
+    with pytest.raises(ValueError, match="slow_max_level"):
+        registry.create("tracker", "lk", slow_max_level=-1)
+
+
 def test_lk_object_moving_over_static_background(texture):
     obj = random_texture(40, 40, seed=7)
     video = np.stack([texture] * T)

@@ -6,7 +6,12 @@ inside the frame and its patch still looks like the previous one (normalised cro
 `ncc_threshold`). The backward pass runs only on the points the forward pass kept (LK tracks each point
 on its own, so the result is the same), and with `fb_every=k` only on every k-th frame (the NCC check
 still runs on every frame). A lost point moves with the median motion of its nearest visible neighbours and is
-re-acquired when a search around that estimate finds its last visible appearance again. With
+re-acquired when a search around that estimate finds its last visible appearance again.
+Slow points first (`slow_max_level`, `slow_speed`): a point that moved at most `slow_speed` px in its last tracked
+step is tracked with the pyramid levels 0..`slow_max_level` only (one level by default: no pyramid), since a
+coarse level cannot help a motion that small; whatever fails any check there, and every point that moved more (or
+whose motion is not known: the first step, after a loss), is tracked with the full 0..`max_level` pyramid, giving
+exactly what that point would get without the option. `slow_max_level >= max_level` turns it off. With
 `reseed=True` a point lost for `reseed_after` frames is moved to a fresh corner inside the convex hull
 of its visible neighbours (the entity's last known region), so an entity keeps its point density.
 State is the previous grey frame plus O(N) arrays: memory does not grow with video length.
@@ -25,13 +30,14 @@ def _gray(frame: np.ndarray) -> np.ndarray:
 
 
 def _patches(image: np.ndarray, centers: np.ndarray, size: int) -> np.ndarray:
-    """Bilinear patches float32 (M, size, size) of image (H, W) centred on centers (M, 2) (x, y)."""
+    """Bilinear patches float32 (M, size, size) of image float32 (H, W) centred on centers (M, 2) (x, y)."""
     d = np.arange(size, dtype=np.float32) - (size - 1) / 2
-    mx = (centers[:, 0, None, None] + d[None, None, :]).astype(np.float32)
-    my = (centers[:, 1, None, None] + d[None, :, None]).astype(np.float32)
-    mx, my = np.broadcast_to(mx, (len(centers), size, size)), np.broadcast_to(my, (len(centers), size, size))
-    out = cv2.remap(image.astype(np.float32), np.ascontiguousarray(mx.reshape(-1, size)),
-                    np.ascontiguousarray(my.reshape(-1, size)), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mx = np.empty((len(centers), size, size), np.float32)
+    my = np.empty((len(centers), size, size), np.float32)
+    mx[...] = centers[:, 0, None, None].astype(np.float32) + d[None, None, :]
+    my[...] = centers[:, 1, None, None].astype(np.float32) + d[None, :, None]
+    out = cv2.remap(image, mx.reshape(-1, size), my.reshape(-1, size), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(len(centers), size, size)
 
 
@@ -62,22 +68,41 @@ class LKSession(QuerySession):
         super().__init__(frame, queries)
         self.cfg = tracker
         self._prev = _gray(frame)
+        self._prev_f = self._prev.astype(np.float32)  # what the patches sample
         n = len(self.points)
         p = tracker.template_size
         self._templates = np.zeros((n, p, p), np.float32)
         self._textured = np.zeros(n, bool)
         self._lost_frames = np.zeros(n, np.int64)
+        self._speed = np.full(n, np.inf, np.float32)  # px moved in the last tracked step (inf: not known)
         self.reseeded = 0
 
-    def _lk(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pyramidal LK of pts (M, 2) from grey a to grey b -> (new points (M, 2), converged bool (M,))."""
+    def _lk(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pyramidal LK (pyramid levels 0..level) of pts (M, 2) from grey a to grey b -> (new points (M, 2),
+        converged bool (M,))."""
         cfg = self.cfg
         nxt, status, _ = cv2.calcOpticalFlowPyrLK(
             a, b, np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2), None,
-            winSize=(cfg.win_size, cfg.win_size), maxLevel=cfg.max_level,
+            winSize=(cfg.win_size, cfg.win_size), maxLevel=level,
             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, cfg.max_iters, cfg.eps),
         )
         return nxt.reshape(-1, 2), status.reshape(-1).astype(bool)
+
+    def _checked(self, gray: np.ndarray, gray_f: np.ndarray, p0: np.ndarray, level: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Track p0 (M, 2) from the previous frame into gray (uint8; gray_f: float32) with pyramid levels 0..level
+        -> (p1 (M, 2), kept bool (M,)): converged, inside the frame, back within fb_threshold (on fb_every frames)
+        and NCC >= ncc_threshold."""
+        cfg = self.cfg
+        p1, ok = self._lk(self._prev, gray, p0, level)
+        ok &= self._inside(p1)
+        if ok.any() and self.t % cfg.fb_every == 0:
+            p0b, ok2 = self._lk(gray, self._prev, p1[ok], level)
+            ok[ok] = ok2 & (np.linalg.norm(p0b - p0[ok], axis=1) < cfg.fb_threshold)
+        if ok.any():
+            s = cfg.template_size
+            ok[ok] = _ncc(_patches(self._prev_f, p0[ok], s), _patches(gray_f, p1[ok], s)) >= cfg.ncc_threshold
+        return p1, ok
 
     def _inside(self, pts: np.ndarray) -> np.ndarray:
         h, w = self.shape
@@ -87,38 +112,40 @@ class LKSession(QuerySession):
         """frame uint8 (H, W, 3) -> (points float32 (N, 2), visible bool (N,))."""
         cfg = self.cfg
         gray = _gray(self._next_frame(frame))
+        gray_f = gray.astype(np.float32)
         prev_pts = self.points.copy()
         tracked = np.zeros(len(prev_pts), bool)
         idx = np.flatnonzero(self.visible)
         if idx.size:
             p0 = prev_pts[idx]
-            p1, ok = self._lk(self._prev, gray, p0)
-            ok &= self._inside(p1)
-            if ok.any() and self.t % cfg.fb_every == 0:
-                p0b, ok2 = self._lk(gray, self._prev, p1[ok])
-                ok[ok] = ok2 & (np.linalg.norm(p0b - p0[ok], axis=1) < cfg.fb_threshold)
-            if ok.any():
-                s = cfg.template_size
-                ok[ok] = _ncc(_patches(self._prev, p0[ok], s), _patches(gray, p1[ok], s)) >= cfg.ncc_threshold
+            p1, ok = np.empty_like(p0), np.zeros(len(p0), bool)
+            slow = (self._speed[idx] <= cfg.slow_speed if cfg.slow_max_level < cfg.max_level
+                    else np.zeros(len(p0), bool))
+            if slow.any():
+                p1[slow], ok[slow] = self._checked(gray, gray_f, p0[slow], cfg.slow_max_level)
+            rest = np.flatnonzero(~ok)  # the fast points, and what the shallow pyramid lost, get the full one
+            if rest.size:
+                p1[rest], ok[rest] = self._checked(gray, gray_f, p0[rest], cfg.max_level)
+            self._speed[idx] = np.where(ok, np.linalg.norm(p1 - p0, axis=1), np.inf)
             self.points[idx[ok]] = p1[ok]
             tracked[idx[ok]] = True
             lost_now = idx[~ok]
             if lost_now.size:  # remember how the point looked when last seen
-                self._templates[lost_now] = _patches(self._prev, prev_pts[lost_now], cfg.template_size)
+                self._templates[lost_now] = _patches(self._prev_f, prev_pts[lost_now], cfg.template_size)
                 self._textured[lost_now] = self._templates[lost_now].std(axis=(1, 2)) >= cfg.min_texture
                 self._lost_frames[lost_now] = 0
         lost = np.flatnonzero(self.active & ~tracked)
         if lost.size:
             self.points[lost] += self._lost_motion(prev_pts, lost, np.flatnonzero(tracked))
             self._lost_frames[lost] += 1
-            back = self._reacquire(gray, lost)
+            back = self._reacquire(gray_f, lost)
             tracked[back] = True
             self._lost_frames[back] = 0
             if cfg.reseed:
                 tracked |= self._reseed(gray, np.setdiff1d(lost, back), tracked)
         self.visible = tracked
         self._activate()
-        self._prev = gray
+        self._prev, self._prev_f = gray, gray_f
         return self._output()
 
     def _lost_motion(self, prev_pts: np.ndarray, lost: np.ndarray, good: np.ndarray) -> np.ndarray:
@@ -128,14 +155,14 @@ class LKSession(QuerySession):
         nb = good[_knn(prev_pts[lost], prev_pts[good], self.cfg.neighbours)]
         return np.median(self.points[nb] - prev_pts[nb], axis=1).astype(np.float32)
 
-    def _reacquire(self, gray: np.ndarray, lost: np.ndarray) -> np.ndarray:
+    def _reacquire(self, gray_f: np.ndarray, lost: np.ndarray) -> np.ndarray:
         """Indices of lost points whose last visible appearance is found again near their estimate."""
         cfg = self.cfg
         cand = lost[self._textured[lost] & self._inside(self.points[lost])]
         if cand.size == 0:
             return cand
         r, s = cfg.search_radius, cfg.template_size
-        regions = _patches(gray, self.points[cand], s + 2 * r)
+        regions = _patches(gray_f, self.points[cand], s + 2 * r)
         found = np.zeros(len(cand), bool)
         for j, i in enumerate(cand):
             score = cv2.matchTemplate(regions[j], self._templates[i], cv2.TM_CCOEFF_NORMED)
@@ -196,7 +223,8 @@ class LKTracker(StreamingTracker):
 
     win_size/max_level/max_iters/eps: cv2.calcOpticalFlowPyrLK settings; fb_threshold: px round-trip
     error; ncc_threshold: patch similarity (template_size px patches) to stay visible frame to frame;
-    fb_every: the forward-backward check on every k-th frame (1: every frame);
+    fb_every: the forward-backward check on every k-th frame (1: every frame); slow_max_level / slow_speed px:
+    points that moved at most slow_speed px in their last step try pyramid levels 0..slow_max_level first;
     reacquire_threshold / search_radius px / min_texture (patch std): re-acquiring lost points;
     neighbours: moves lost points and spans the re-seeding hull; reseed / reseed_after / min_distance
     px: re-seeding (off by default: a re-seeded point is a new physical point).
@@ -207,23 +235,26 @@ class LKTracker(StreamingTracker):
     def __init__(self, win_size: int = 15, max_level: int = 3, max_iters: int = 30, eps: float = 0.01,
                  fb_threshold: float = 1.0, ncc_threshold: float = 0.7, reacquire_threshold: float = 0.9,
                  template_size: int = 9, min_texture: float = 4.0, search_radius: int = 6, neighbours: int = 8,
-                 reseed: bool = False, reseed_after: int = 3, min_distance: float = 3.0, fb_every: int = 1):
+                 reseed: bool = False, reseed_after: int = 3, min_distance: float = 3.0, fb_every: int = 1,
+                 slow_max_level: int = 0, slow_speed: float = 2.0):
         if win_size < 3 or win_size % 2 == 0:
             raise ValueError(f"win_size must be an odd number >= 3, got {win_size}")
         if template_size < 3 or template_size % 2 == 0:
             raise ValueError(f"template_size must be an odd number >= 3, got {template_size}")
         if fb_threshold <= 0 or not 0 < ncc_threshold <= 1 or not 0 < reacquire_threshold <= 1:
             raise ValueError("fb_threshold must be > 0 px; ncc_threshold and reacquire_threshold in (0, 1]")
-        if max_level < 0 or search_radius < 1 or neighbours < 1 or reseed_after < 1 or fb_every < 1:
-            raise ValueError("max_level >= 0, search_radius >= 1, neighbours >= 1, reseed_after >= 1 and fb_every >= 1 "
-                             "are required")
+        if min(max_level, slow_max_level) < 0 or min(search_radius, neighbours, reseed_after, fb_every) < 1:
+            raise ValueError("max_level >= 0, slow_max_level >= 0, search_radius >= 1, neighbours >= 1, "
+                             "reseed_after >= 1 and fb_every >= 1 are required")
+        if not slow_speed >= 0:
+            raise ValueError(f"slow_speed must be >= 0 px, got {slow_speed}")
         self.win_size, self.max_level, self.max_iters, self.eps = int(win_size), int(max_level), int(max_iters), float(eps)
         self.fb_threshold, self.ncc_threshold = float(fb_threshold), float(ncc_threshold)
         self.reacquire_threshold = float(reacquire_threshold)
         self.template_size, self.min_texture = int(template_size), float(min_texture)
         self.search_radius, self.neighbours = int(search_radius), int(neighbours)
         self.reseed, self.reseed_after, self.min_distance = bool(reseed), int(reseed_after), float(min_distance)
-        self.fb_every = int(fb_every)
+        self.fb_every, self.slow_max_level, self.slow_speed = int(fb_every), int(slow_max_level), float(slow_speed)
 
     def start(self, frame: np.ndarray, queries: np.ndarray) -> LKSession:
         """First frame uint8 (H, W, 3), queries (N, 3) (t, x, y) -> a session with .step(frame)."""
