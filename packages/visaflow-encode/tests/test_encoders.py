@@ -136,3 +136,56 @@ def test_default_mae_is_the_embedded_encoder_and_needs_no_flags():
     assert z.shape == (2, 65, 192) and np.isfinite(z).all() and z.std() > 0
     log = json.loads((embedded_mae_path() / "training.json").read_text())
     assert log["eval_end"]["loss"] < log["eval_end"]["mean_image"]  # it learned: below the best constant image
+
+
+def _tiny_timm(tmp_path):
+    import timm
+    from safetensors.torch import save_file
+
+    kwargs = {"img_size": 32, "patch_size": 8, "depth": 1}
+    save_file(timm.create_model("vit_tiny_patch16_224", pretrained=False, **kwargs).state_dict(), tmp_path / "vit.safetensors")
+    return {"backend": "timm", "timm_model": "vit_tiny_patch16_224", "weights": str(tmp_path / "vit.safetensors"),
+            "model_kwargs": kwargs}
+
+
+def _tiny_dino(tmp_path):
+    import torch
+    from transformers import Dinov2Config, Dinov2Model
+
+    torch.manual_seed(0)
+    Dinov2Model(Dinov2Config(image_size=28, patch_size=7, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                             intermediate_size=64)).save_pretrained(tmp_path / "dino")
+    return {"weights": str(tmp_path / "dino")}
+
+
+@pytest.mark.parametrize("kind", ["mae", "mae-bf16", "timm", "dino"])
+def test_traced_encoders_give_the_eager_tokens_bit_for_bit_at_every_batch_size(kind, tiny_mae, tmp_path):
+    import pickle
+
+    import torch
+
+    name, options = {"mae": ("mae", {"weights": str(tiny_mae), "bf16": False}),
+                     "mae-bf16": ("mae", {"weights": str(tiny_mae), "bf16": True}),
+                     "timm": ("mae", {**_tiny_timm(tmp_path), "bf16": False}),
+                     "dino": ("dino", {**_tiny_dino(tmp_path), "bf16": False})}[kind]
+    traced = registry.create("encoder", name, batch_size=4, **options)
+    eager = registry.create("encoder", name, batch_size=4, trace=False, **options)
+    assert isinstance(traced._forward, torch.jit.ScriptFunction) and not isinstance(eager._forward, torch.jit.ScriptFunction)
+    x = frames(9, 40, 60)  # batches of 4, 4 and 1 (the trace was made on 2)
+    assert np.array_equal(traced.encode(x), eager.encode(x))
+    assert np.array_equal(traced.encode(x.astype(np.float32) * 0.7), eager.encode(x.astype(np.float32) * 0.7))
+    copy = pickle.loads(pickle.dumps(traced))  # the traced function is made again on loading
+    assert isinstance(copy._forward, torch.jit.ScriptFunction) and np.array_equal(copy.encode(x[:3]), eager.encode(x[:3]))
+
+
+def test_an_encoder_that_cannot_be_traced_runs_eager_with_a_warning(tiny_mae, monkeypatch, caplog):
+    import torch
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("not traceable")
+
+    monkeypatch.setattr(torch.jit, "trace", refuse)
+    with caplog.at_level("WARNING", logger="visaflow_encode.encoders"):
+        enc = registry.create("encoder", "mae", weights=str(tiny_mae), bf16=False)
+    assert "torch.jit.trace failed (not traceable); running eager" in caplog.text
+    assert not isinstance(enc._forward, torch.jit.ScriptFunction) and enc.encode(frames(2)).shape[0] == 2
