@@ -174,22 +174,28 @@ def test_cli_extract_reports_unknown_plugins(tmp_path, calvin_dir, tiny_mae):
 
 
 def test_overlapped_extraction_writes_the_serial_store(tmp_path, clips, tiny_mae):
-    """The next clips prepared in 1-3 threads while this one is encoded change no byte of the store, and grounding
-    and segmentation never run in two threads at once (SAM's predictor keeps the image it was set)."""
+    """The next clips prepared in 1-3 threads while this one is encoded change no byte of the store, grounding
+    and segmentation never run in two threads at once (SAM's predictor keeps the image it was set), and on Linux the
+    prepare threads run nicer than the encoding one."""
+    import os
+    import sys
     import threading
 
+    from visaflow_encode.extract import PREPARE_NICE
     from visaflow_encode.pipeline import FlowPipeline
 
     serial = extract(clips, tmp_path / "serial", spec(tiny_mae), overlap=False, clips_per_shard=3, progress=False)
     assert serial["written"] == 4
     pipeline = FlowPipeline.from_registry(**spec(tiny_mae))
-    segment, active, most = pipeline.segmenter.segment, [0], [0]
+    segment, active, most, nice = pipeline.segmenter.segment, [0], [0], set()
     guard = threading.Lock()
 
-    def counted(*args, **kwargs):  # the sim segmenter, counting the calls in flight
+    def counted(*args, **kwargs):  # the sim segmenter, counting the calls in flight and noting its thread's nice value
         with guard:
             active[0] += 1
             most[0] = max(most[0], active[0])
+            if sys.platform.startswith("linux"):
+                nice.add(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
         time.sleep(0.05)
         try:
             return segment(*args, **kwargs)
@@ -204,6 +210,8 @@ def test_overlapped_extraction_writes_the_serial_store(tmp_path, clips, tiny_mae
                           progress=False)
         assert summary["written"] == 4 and store_files(out) == store_files(tmp_path / "serial"), threads
     assert most[0] == 1
+    if sys.platform.startswith("linux"):
+        assert nice == {min(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) + PREPARE_NICE, 19)}
     with pytest.raises(ValueError, match="prepare_threads"):
         extract(clips, tmp_path / "none", spec(tiny_mae), pipeline=pipeline, prepare_threads=0, progress=False)
 

@@ -12,7 +12,10 @@ entity, visible fraction and warnings.
 Locally (`overlap=True`, the default) the next clips' grounding, tracking, Eq. 1 and Eq. 2 run in `prepare_threads`
 threads (2) while clip k is encoded, so on two cores extraction costs about max(encode, (prepare + encode) / 2) a clip
 rather than their sum (OpenCV and torch release the GIL); grounding and segmentation take one lock (SAM's predictor
-keeps the image it was set), and the records are the same as the serial path's.
+keeps the image it was set), and the records are the same as the serial path's. On Linux the prepare threads run at
+`PREPARE_NICE` (10) above this process's nice value, so when the threads outnumber the cores the encoder, the one
+stage every clip waits for, keeps its core (the extract benchmark's overhead 41 / 27 / 15 % -> 22 / 20 / 9 % in three
+runs side by side).
 
 Resumable: clips already in the store are skipped, and results are written in input order on both
 engines, so a run killed at any moment and restarted ends with the same store as an uninterrupted run.
@@ -24,8 +27,11 @@ are not finite (NaN / inf in z) is not stored; it is logged as a warning and lis
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
+import sys
 import threading
 import time
 from collections import deque
@@ -47,6 +53,8 @@ MIN_FRAMES = 2
 
 RESERVED = ("z", "z_gripper", "points", "visible")
 Z_DTYPES = ("float16", "float32")
+#: how much nicer than the encoding thread the prepare threads run (Linux, where nice values are per thread)
+PREPARE_NICE = 10
 
 
 def _spec_meta(spec: dict[str, Any]) -> dict[str, Any]:
@@ -104,6 +112,14 @@ def clip_record(pipeline: FlowPipeline, clip: Clip, z_dtype: str = "float16",
     return arrays, info
 
 
+def _nicer_thread() -> None:
+    """Prepare threads' initializer: this thread's nice value + PREPARE_NICE on Linux (elsewhere nothing)."""
+    if sys.platform.startswith("linux"):
+        tid = threading.get_native_id()
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + PREPARE_NICE, 19))
+
+
 class _Worker:
     """One Ray actor: builds the pipeline once from its spec, then turns clips into records."""
 
@@ -149,7 +165,7 @@ def extract(clips: Iterable[Clip], out: str | Path, spec: dict[str, Any] | None 
         if prepare_threads < 1:
             raise ValueError(f"prepare_threads must be >= 1, got {prepare_threads}")
         ground_lock = threading.Lock()
-        with ThreadPoolExecutor(prepare_threads, thread_name_prefix="visaflow-prepare") as pool:
+        with ThreadPoolExecutor(prepare_threads, thread_name_prefix="visaflow-prepare", initializer=_nicer_thread) as pool:
             def resolve(ref):
                 clip, prepared = ref
                 return clip_record(pipeline, clip, z_dtype, extras, prepared)
