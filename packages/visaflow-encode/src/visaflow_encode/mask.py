@@ -108,7 +108,7 @@ def modulate(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.ndarray:
         mask = mask.astype(bool)
     # Two table look-ups of the uint8 values (o and min(o * (1 + alpha), 255), both float32), then the amplified
     # table's values copied onto the masked pixels frame by frame: the same float32 products as one broadcast
-    # multiply (modulate_naive's), ~2.5x faster at 200 px with a tenth of the pixels masked.
+    # multiply (modulate_naive's), 1.8x faster at 200 px with a tenth of the pixels masked.
     t, h, w, c = frames.shape
     flat = np.ascontiguousarray(frames).reshape(t * h, w * c)  # 2-D: OpenCV takes at most 512 channels
     out = cv2.LUT(flat, _IDENTITY).reshape(frames.shape)
