@@ -97,8 +97,6 @@ def _store_extraction(encoder, clips, repeats: int, first: int | None = 4, num_p
     pipe = _pipeline(encoder, num_points)
     calls = [0]
 
-    full = _pipeline(encoder, num_points, **FULL_PYRAMID)
-
     def store(overlap: bool, threads: int = 2, subset=clips, pipeline=pipe) -> dict:
         calls[0] += 1
         out = SCRATCH / f"extract-store-{calls[0]}"
@@ -114,6 +112,7 @@ def _store_extraction(encoder, clips, repeats: int, first: int | None = 4, num_p
     runs = {"raw": raw, "overlap": lambda: store(True), "one_thread": lambda: store(True, 1),
             "serial": lambda: store(False)}
     if first is not None:
+        full = _pipeline(encoder, num_points, **FULL_PYRAMID)
         runs |= {"raw_first": lambda: raw(clips[:first]), "overlap_first": lambda: store(True, subset=clips[:first]),
                  "full_pyramid": lambda: store(True, pipeline=full)}
     best = alternate(runs, repeats)

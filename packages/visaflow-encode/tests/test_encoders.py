@@ -72,15 +72,32 @@ def test_mae_batching_and_bf16(tiny_mae):
     assert c.dtype == np.float32 and np.allclose(a, c, atol=0.1)
 
 
-def test_mae_timm_backend(tmp_path):
+def _tiny_timm(tmp_path):
+    """A random-weight timm ViT of 17 tokens x 192 saved as safetensors -> (mae encoder options, the model)."""
     import timm
     from safetensors.torch import save_file
 
     kwargs = {"img_size": 32, "patch_size": 8, "depth": 1}
     model = timm.create_model("vit_tiny_patch16_224", pretrained=False, **kwargs)
     save_file(model.state_dict(), tmp_path / "vit.safetensors")
-    enc = registry.create("encoder", "mae", backend="timm", timm_model="vit_tiny_patch16_224",
-                          weights=str(tmp_path / "vit.safetensors"), model_kwargs=kwargs, bf16=False)
+    return {"backend": "timm", "timm_model": "vit_tiny_patch16_224", "weights": str(tmp_path / "vit.safetensors"),
+            "model_kwargs": kwargs}, model
+
+
+def _tiny_dino(tmp_path):
+    """A random-weight DINOv2 (28 px crop, 17 tokens x 32) saved with save_pretrained -> dino encoder options."""
+    import torch
+    from transformers import Dinov2Config, Dinov2Model
+
+    torch.manual_seed(0)
+    Dinov2Model(Dinov2Config(image_size=28, patch_size=7, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                             intermediate_size=64)).save_pretrained(tmp_path / "dino")
+    return {"weights": str(tmp_path / "dino")}
+
+
+def test_mae_timm_backend(tmp_path):
+    options, model = _tiny_timm(tmp_path)
+    enc = registry.create("encoder", "mae", **options, bf16=False)
     z = enc.encode(frames(3))
     assert z.shape == (3, 17, 192)
     import torch
@@ -98,13 +115,7 @@ def test_mae_timm_backend_without_timm_names_the_extra(tmp_path, monkeypatch):
 
 
 def test_dino_encoder(tmp_path):
-    import torch
-    from transformers import Dinov2Config, Dinov2Model
-
-    torch.manual_seed(0)
-    Dinov2Model(Dinov2Config(image_size=28, patch_size=7, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                             intermediate_size=64)).save_pretrained(tmp_path)
-    enc = registry.create("encoder", "dino", weights=str(tmp_path), bf16=False)
+    enc = registry.create("encoder", "dino", **_tiny_dino(tmp_path), bf16=False)
     z = enc.encode(frames(2, 40, 60))
     assert z.shape == (2, 17, 32) and enc.crop_size == 28
     assert enc._preprocess(frames(1, 40, 60)).shape == (1, 3, 28, 28)  # shortest edge then centre crop
@@ -138,26 +149,6 @@ def test_default_mae_is_the_embedded_encoder_and_needs_no_flags():
     assert log["eval_end"]["loss"] < log["eval_end"]["mean_image"]  # it learned: below the best constant image
 
 
-def _tiny_timm(tmp_path):
-    import timm
-    from safetensors.torch import save_file
-
-    kwargs = {"img_size": 32, "patch_size": 8, "depth": 1}
-    save_file(timm.create_model("vit_tiny_patch16_224", pretrained=False, **kwargs).state_dict(), tmp_path / "vit.safetensors")
-    return {"backend": "timm", "timm_model": "vit_tiny_patch16_224", "weights": str(tmp_path / "vit.safetensors"),
-            "model_kwargs": kwargs}
-
-
-def _tiny_dino(tmp_path):
-    import torch
-    from transformers import Dinov2Config, Dinov2Model
-
-    torch.manual_seed(0)
-    Dinov2Model(Dinov2Config(image_size=28, patch_size=7, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                             intermediate_size=64)).save_pretrained(tmp_path / "dino")
-    return {"weights": str(tmp_path / "dino")}
-
-
 @pytest.mark.parametrize("kind", ["mae", "mae-bf16", "timm", "dino"])
 def test_traced_encoders_give_the_eager_tokens_bit_for_bit_at_every_batch_size(kind, tiny_mae, tmp_path):
     import pickle
@@ -166,7 +157,7 @@ def test_traced_encoders_give_the_eager_tokens_bit_for_bit_at_every_batch_size(k
 
     name, options = {"mae": ("mae", {"weights": str(tiny_mae), "bf16": False}),
                      "mae-bf16": ("mae", {"weights": str(tiny_mae), "bf16": True}),
-                     "timm": ("mae", {**_tiny_timm(tmp_path), "bf16": False}),
+                     "timm": ("mae", {**_tiny_timm(tmp_path)[0], "bf16": False}),
                      "dino": ("dino", {**_tiny_dino(tmp_path), "bf16": False})}[kind]
     traced = registry.create("encoder", name, batch_size=4, **options)
     eager = registry.create("encoder", name, batch_size=4, trace=False, **options)

@@ -119,9 +119,8 @@ class LKSession(QuerySession):
         if idx.size:
             p0 = prev_pts[idx]
             p1, ok = np.empty_like(p0), np.zeros(len(p0), bool)
-            slow = (self._speed[idx] <= cfg.slow_speed if cfg.slow_max_level < cfg.max_level
-                    else np.zeros(len(p0), bool))
-            if slow.any():
+            slow = self._speed[idx] <= cfg.slow_speed
+            if cfg.slow_max_level < cfg.max_level and slow.any():
                 p1[slow], ok[slow] = self._checked(gray, gray_f, p0[slow], cfg.slow_max_level)
             rest = np.flatnonzero(~ok)  # the fast points, and what the shallow pyramid lost, get the full one
             if rest.size:
