@@ -94,6 +94,28 @@ def test_lk_slow_points_first_changes_nothing_for_fast_points_and_follows_a_sudd
         registry.create("tracker", "lk", slow_max_level=-1)
 
 
+def test_lk_skips_still_points_and_failed_searches_with_the_same_result(texture, queries):
+    """A static textured scene, a region moving 1 px a frame and a box sliding over the scene: the still points and
+    the re-searches of hidden points in unchanged regions are skipped, and the tracks equal tracking everything."""
+    video = np.stack([texture] * T)
+    for t in range(T):  # a slow strip: its points stay slow (<= 2 px) but their neighbourhood changes
+        video[t, 30:42, 40:120] = np.roll(texture[30:42, 40:120], t, axis=1)
+    gt = np.repeat(queries[None, :, 1:], T, axis=0)
+    video, _ = moving_occluder(video, gt, box=(20, 20), start=(20.0, 75.0), velocity=(6.0, 0.0))
+    video[T // 2:, 100:110, 20:30] = 0  # a square that appears and stays: lost points whose region then stops changing
+    runs = {}
+    for skip in (True, False):
+        for options in ({}, {"fb_every": 2}, {"reseed": True}):
+            runs[skip, str(options)] = registry.create("tracker", "lk", skip_still=skip, **options).track(video, queries)
+    for options in ({}, {"fb_every": 2}, {"reseed": True}):
+        fast, plain = runs[True, str(options)], runs[False, str(options)]
+        assert np.array_equal(fast.points, plain.points) and np.array_equal(fast.visible, plain.visible), options
+        assert fast.meta["still_steps"] > 0 and plain.meta["still_steps"] == 0
+    fast = runs[True, "{}"]
+    assert fast.meta["still_steps"] > 0.3 * len(queries) * (T - 1)
+    assert fast.meta["searches_skipped"] > 0 and (~fast.visible).any()
+
+
 def test_lk_object_moving_over_static_background(texture):
     obj = random_texture(40, 40, seed=7)
     video = np.stack([texture] * T)

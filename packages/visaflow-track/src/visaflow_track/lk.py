@@ -11,7 +11,14 @@ Slow points first (`slow_max_level`, `slow_speed`): a point that moved at most `
 step is tracked with the pyramid levels 0..`slow_max_level` only (one level by default: no pyramid), since a
 coarse level cannot help a motion that small; whatever fails any check there, and every point that moved more (or
 whose motion is not known: the first step, after a loss), is tracked with the full 0..`max_level` pyramid, giving
-exactly what that point would get without the option. `slow_max_level >= max_level` turns it off. With
+exactly what that point would get without the option. `slow_max_level >= max_level` turns it off.
+Still points (`skip_still`, with `slow_max_level=0`): a slow point whose neighbourhood (the LK window, its derivative
+and interpolation support and the NCC patch) is pixel-identical in the previous and the current frame, and whose
+position is known to pass LK's eigenvalue test in the previous frame (its last step ran the backward check, or it was
+still then), is not tracked: one-level LK on identical windows returns the start point, the round trip is 0 px and the
+patches are equal, so the result is that point, visible, exactly as tracking it would give. Likewise a lost point
+is not searched for again while it stays where its last search failed and that region is unchanged. Rendered scenes
+leave most points still (97 % of a playtable frame's pixels equal the frame before). With
 `reseed=True` a point lost for `reseed_after` frames is moved to a fresh corner inside the convex hull
 of its visible neighbours (the entity's last known region), so an entity keeps its point density.
 State is the previous grey frame plus O(N) arrays: memory does not grow with video length.
@@ -75,7 +82,10 @@ class LKSession(QuerySession):
         self._textured = np.zeros(n, bool)
         self._lost_frames = np.zeros(n, np.int64)
         self._speed = np.full(n, np.inf, np.float32)  # px moved in the last tracked step (inf: not known)
+        self._eig_ok = np.zeros(n, bool)  # the position passes LK's level-0 eigenvalue test in self._prev
+        self._failed = np.zeros(n, bool)  # lost, and its search at this position in self._prev failed
         self.reseeded = 0
+        self.still_steps = self.searches_skipped = 0  # point-steps that skip_still did not track / search
 
     def _lk(self, a: np.ndarray, b: np.ndarray, pts: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
         """Pyramidal LK (pyramid levels 0..level) of pts (M, 2) from grey a to grey b -> (new points (M, 2),
@@ -104,6 +114,15 @@ class LKSession(QuerySession):
             ok[ok] = _ncc(_patches(self._prev_f, p0[ok], s), _patches(gray_f, p1[ok], s)) >= cfg.ncc_threshold
         return p1, ok
 
+    def _unchanged(self, changed: np.ndarray, pts: np.ndarray, radius: int) -> np.ndarray:
+        """bool (M,): pts (M, 2) with no changed pixel within `radius` px of floor(p); changed: the integral (H+1, W+1)
+        of the pixels that differ between self._prev and the current frame."""
+        h, w = self.shape
+        xy = np.floor(pts).astype(np.int64)
+        x0, x1 = np.clip(xy[:, 0] - radius, 0, w), np.clip(xy[:, 0] + radius + 1, 0, w)
+        y0, y1 = np.clip(xy[:, 1] - radius, 0, h), np.clip(xy[:, 1] + radius + 1, 0, h)
+        return changed[y1, x1] - changed[y0, x1] - changed[y1, x0] + changed[y0, x0] == 0
+
     def _inside(self, pts: np.ndarray) -> np.ndarray:
         h, w = self.shape
         return (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= h - 1)
@@ -113,6 +132,7 @@ class LKSession(QuerySession):
         cfg = self.cfg
         gray = _gray(self._next_frame(frame))
         gray_f = gray.astype(np.float32)
+        changed = cv2.integral((gray != self._prev).view(np.uint8)) if cfg.skip_still else None
         prev_pts = self.points.copy()
         tracked = np.zeros(len(prev_pts), bool)
         idx = np.flatnonzero(self.visible)
@@ -120,12 +140,23 @@ class LKSession(QuerySession):
             p0 = prev_pts[idx]
             p1, ok = np.empty_like(p0), np.zeros(len(p0), bool)
             slow = self._speed[idx] <= cfg.slow_speed
+            still = np.zeros(len(p0), bool)
+            if cfg.skip_still and cfg.slow_max_level == 0 < cfg.max_level:
+                # OpenCV's LK works on p - (win-1)/2 and adds it back: p must come back exactly (float32)
+                half = np.float32((cfg.win_size - 1) / 2)
+                cand = np.flatnonzero(slow & self._eig_ok[idx] & ((p0 - half) + half == p0).all(axis=1))
+                still[cand] = self._unchanged(changed, p0[cand], max(cfg.win_size, cfg.template_size) // 2 + 3)
+                p1[still], ok[still] = p0[still], True
+                self.still_steps += int(still.sum())
+                slow &= ~still
             if cfg.slow_max_level < cfg.max_level and slow.any():
                 p1[slow], ok[slow] = self._checked(gray, gray_f, p0[slow], cfg.slow_max_level)
             rest = np.flatnonzero(~ok)  # the fast points, and what the shallow pyramid lost, get the full one
             if rest.size:
                 p1[rest], ok[rest] = self._checked(gray, gray_f, p0[rest], cfg.max_level)
             self._speed[idx] = np.where(ok, np.linalg.norm(p1 - p0, axis=1), np.inf)
+            # a backward pass from p1 in gray passed the eigenvalue test there; a still point's window is unchanged
+            self._eig_ok[idx] = ok & (still | (self.t % cfg.fb_every == 0))
             self.points[idx[ok]] = p1[ok]
             tracked[idx[ok]] = True
             lost_now = idx[~ok]
@@ -133,11 +164,14 @@ class LKSession(QuerySession):
                 self._templates[lost_now] = _patches(self._prev_f, prev_pts[lost_now], cfg.template_size)
                 self._textured[lost_now] = self._templates[lost_now].std(axis=(1, 2)) >= cfg.min_texture
                 self._lost_frames[lost_now] = 0
+                self._failed[lost_now] = False
         lost = np.flatnonzero(self.active & ~tracked)
         if lost.size:
+            before = self.points[lost].copy()
             self.points[lost] += self._lost_motion(prev_pts, lost, np.flatnonzero(tracked))
+            self._failed[lost] &= (self.points[lost] == before).all(axis=1)
             self._lost_frames[lost] += 1
-            back = self._reacquire(gray_f, lost)
+            back = self._reacquire(gray_f, lost, changed)
             tracked[back] = True
             self._lost_frames[back] = 0
             if cfg.reseed:
@@ -154,13 +188,19 @@ class LKSession(QuerySession):
         nb = good[_knn(prev_pts[lost], prev_pts[good], self.cfg.neighbours)]
         return np.median(self.points[nb] - prev_pts[nb], axis=1).astype(np.float32)
 
-    def _reacquire(self, gray_f: np.ndarray, lost: np.ndarray) -> np.ndarray:
-        """Indices of lost points whose last visible appearance is found again near their estimate."""
+    def _reacquire(self, gray_f: np.ndarray, lost: np.ndarray, changed: np.ndarray | None) -> np.ndarray:
+        """Indices of lost points whose last visible appearance is found again near their estimate (with skip_still,
+        a point whose search failed at the same position in an identical region is not searched again)."""
         cfg = self.cfg
+        r, s = cfg.search_radius, cfg.template_size
         cand = lost[self._textured[lost] & self._inside(self.points[lost])]
+        if changed is not None:
+            known = np.flatnonzero(self._failed[cand])
+            known = known[self._unchanged(changed, self.points[cand[known]], (s + 2 * r) // 2 + 2)]
+            cand = np.delete(cand, known)
+            self.searches_skipped += len(known)
         if cand.size == 0:
             return cand
-        r, s = cfg.search_radius, cfg.template_size
         regions = _patches(gray_f, self.points[cand], s + 2 * r)
         found = np.zeros(len(cand), bool)
         for j, i in enumerate(cand):
@@ -179,6 +219,7 @@ class LKSession(QuerySession):
             if self._inside(new[None])[0]:
                 self.points[i] = new
                 found[j] = True
+        self._failed[cand] = ~found
         return cand[found]
 
     def _reseed(self, gray: np.ndarray, lost: np.ndarray, tracked: np.ndarray) -> np.ndarray:
@@ -224,6 +265,9 @@ class LKTracker(StreamingTracker):
     error; ncc_threshold: patch similarity (template_size px patches) to stay visible frame to frame;
     fb_every: the forward-backward check on every k-th frame (1: every frame); slow_max_level / slow_speed px:
     points that moved at most slow_speed px in their last step try pyramid levels 0..slow_max_level first;
+    skip_still: with slow_max_level=0, slow points whose neighbourhood did not change keep their position untracked,
+    and a lost point is not searched for again where its search failed and the region did not change (the same
+    results as tracking and searching);
     reacquire_threshold / search_radius px / min_texture (patch std): re-acquiring lost points;
     neighbours: moves lost points and spans the re-seeding hull; reseed / reseed_after / min_distance
     px: re-seeding (off by default: a re-seeded point is a new physical point).
@@ -235,7 +279,7 @@ class LKTracker(StreamingTracker):
                  fb_threshold: float = 1.0, ncc_threshold: float = 0.7, reacquire_threshold: float = 0.9,
                  template_size: int = 9, min_texture: float = 4.0, search_radius: int = 6, neighbours: int = 8,
                  reseed: bool = False, reseed_after: int = 3, min_distance: float = 3.0, fb_every: int = 1,
-                 slow_max_level: int = 0, slow_speed: float = 2.0):
+                 slow_max_level: int = 0, slow_speed: float = 2.0, skip_still: bool = True):
         if win_size < 3 or win_size % 2 == 0:
             raise ValueError(f"win_size must be an odd number >= 3, got {win_size}")
         if template_size < 3 or template_size % 2 == 0:
@@ -254,10 +298,12 @@ class LKTracker(StreamingTracker):
         self.search_radius, self.neighbours = int(search_radius), int(neighbours)
         self.reseed, self.reseed_after, self.min_distance = bool(reseed), int(reseed_after), float(min_distance)
         self.fb_every, self.slow_max_level, self.slow_speed = int(fb_every), int(slow_max_level), float(slow_speed)
+        self.skip_still = bool(skip_still)
 
     def start(self, frame: np.ndarray, queries: np.ndarray) -> LKSession:
         """First frame uint8 (H, W, 3), queries (N, 3) (t, x, y) -> a session with .step(frame)."""
         return LKSession(self, frame, queries)
 
     def _meta(self, session: LKSession) -> dict:
-        return {"tracker": self.name, "reseeded": session.reseeded}
+        return {"tracker": self.name, "reseeded": session.reseeded, "still_steps": session.still_steps,
+                "searches_skipped": session.searches_skipped}
