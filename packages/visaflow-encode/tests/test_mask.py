@@ -18,6 +18,8 @@ def test_fast_mask_equals_naive_on_random_tracks(seed, radius):
     assert fast.dtype == np.float32 and fast.shape == (t, h, w)
     assert np.array_equal(fast, naive)
     assert set(np.unique(fast)) <= {0.0, 1.0}
+    as_bool = amplification_mask(points, visible, (h, w), radius, bool)
+    assert as_bool.dtype == bool and np.array_equal(as_bool, fast == 1)
 
 
 def test_mask_matches_the_definition_by_hand():
@@ -55,6 +57,8 @@ def test_fast_modulation_equals_naive(alpha):
     assert fast.dtype == np.float32 and fast.shape == frames.shape
     assert np.array_equal(fast, naive)
     assert np.array_equal(modulate(frames, mask.astype(bool), alpha), fast)
+    out = np.full(frames.shape, -1.0, np.float32)  # written in place, every value
+    assert modulate(frames, mask.astype(bool), alpha, out=out) is out and np.array_equal(out, naive)
 
 
 def test_modulation_saturates_at_255_and_keeps_context():
@@ -76,6 +80,8 @@ def test_modulation_rejects_bad_input():
         modulate(frames, np.full((1, 4, 4), 0.5), 1.0)
     with pytest.raises(ValueError, match="alpha"):
         modulate(frames, np.zeros((1, 4, 4)), -0.5)
+    with pytest.raises(ValueError, match="out must be"):
+        modulate(frames, np.zeros((1, 4, 4)), 1.0, out=np.zeros((1, 4, 4, 3), np.float64))
 
 
 def test_benchmark_reports_identical_outputs():

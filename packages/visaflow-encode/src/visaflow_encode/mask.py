@@ -38,8 +38,10 @@ def _check_tracks(points: np.ndarray, visible: np.ndarray, size: tuple[int, int]
     return points, visible, (int(size[0]), int(size[1])), radius
 
 
-def amplification_mask(points: np.ndarray, visible: np.ndarray, size: tuple[int, int], radius: float) -> np.ndarray:
-    """Eq. 1. points float32 (T, N, 2) (x, y) px, visible bool (T, N), size (H, W) -> M float32 (T, H, W) in {0, 1}.
+def amplification_mask(points: np.ndarray, visible: np.ndarray, size: tuple[int, int], radius: float,
+                       dtype: type = np.float32) -> np.ndarray:
+    """Eq. 1. points float32 (T, N, 2) (x, y) px, visible bool (T, N), size (H, W) -> M float32 (T, H, W) in {0, 1}
+    (dtype=bool: the same pixels as a bool mask, which `modulate` takes without a conversion).
 
     Invisible points are ignored; points off the image light the part of their disk inside it.
     """
@@ -65,7 +67,7 @@ def amplification_mask(points: np.ndarray, visible: np.ndarray, size: tuple[int,
         rows = (t_idx[:, None] * hp + ys + k) * wp  # (P, k)
         flat = rows[:, :, None] + (xs + k)[:, None, :]
         buffer[flat[inside]] = True
-    return buffer.reshape(t_count, hp, wp)[:, k: k + h, k: k + w].astype(np.float32)
+    return buffer.reshape(t_count, hp, wp)[:, k: k + h, k: k + w].astype(dtype)
 
 
 def amplification_mask_naive(points: np.ndarray, visible: np.ndarray, size: tuple[int, int], radius: float) -> np.ndarray:
@@ -95,8 +97,9 @@ def _check_modulation(frames: np.ndarray, mask: np.ndarray, alpha: float):
     return frames, mask, alpha
 
 
-def modulate(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.ndarray:
-    """Eq. 2. frames uint8 (T, H, W, 3), mask (T, H, W) in {0, 1} (bool or float) -> float32 (T, H, W, 3) in [0, 255].
+def modulate(frames: np.ndarray, mask: np.ndarray, alpha: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Eq. 2. frames uint8 (T, H, W, 3), mask (T, H, W) in {0, 1} (bool or float) -> float32 (T, H, W, 3) in [0, 255],
+    written into `out` (float32 (T, H, W, 3), C-contiguous) when given.
 
     Values are float32(o) * float32(1 + alpha) inside the mask, o outside, clipped to 255 (saturation).
     Mask values other than 0 and 1 are rejected (Eq. 1 masks are binary).
@@ -106,16 +109,23 @@ def modulate(frames: np.ndarray, mask: np.ndarray, alpha: float) -> np.ndarray:
         if not ((mask == 0) | (mask == 1)).all():
             raise ValueError("mask must be binary (Eq. 1 gives values in {0, 1})")
         mask = mask.astype(bool)
+    if out is None:
+        out = np.empty(frames.shape, np.float32)
+    elif out.shape != frames.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be C-contiguous float32 {frames.shape}, got {out.dtype} {out.shape}")
     # Two table look-ups of the uint8 values (o and min(o * (1 + alpha), 255), both float32), then the amplified
     # table's values copied onto the masked pixels frame by frame: the same float32 products as one broadcast
     # multiply (modulate_naive's), 1.8x faster at 200 px with a tenth of the pixels masked.
     t, h, w, c = frames.shape
-    flat = np.ascontiguousarray(frames).reshape(t * h, w * c)  # 2-D: OpenCV takes at most 512 channels
-    out = cv2.LUT(flat, _IDENTITY).reshape(frames.shape)
-    amplified = cv2.LUT(flat, _amplified_table(alpha)).reshape(frames.shape)
+    flat = np.ascontiguousarray(frames).reshape(t, h, w * c)  # 2-D frames: OpenCV takes at most 512 channels
+    table = _amplified_table(alpha)
+    amplified = np.empty((h, w * c), np.float32)  # one frame's, reused
     masks = np.ascontiguousarray(mask).view(np.uint8)
     for i in range(t):
-        cv2.copyTo(amplified[i], masks[i], out[i])
+        frame = out[i].reshape(h, w * c)
+        cv2.LUT(flat[i], _IDENTITY, dst=frame)
+        cv2.LUT(flat[i], table, dst=amplified)
+        cv2.copyTo(amplified.reshape(h, w, c), masks[i], frame.reshape(h, w, c))
     return out
 
 

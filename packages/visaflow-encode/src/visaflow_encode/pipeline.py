@@ -167,8 +167,8 @@ class FlowPipeline:
         out = np.empty(frames.shape, np.float32)
         for i in range(0, len(frames), chunk):
             sl = slice(i, i + chunk)
-            out[sl] = modulate(frames[sl], amplification_mask(tracks.points[sl], tracks.visible[sl], size, self.radius),
-                               self.alpha)
+            modulate(frames[sl], amplification_mask(tracks.points[sl], tracks.visible[sl], size, self.radius, bool),
+                     self.alpha, out=out[sl])
         return out
 
     def encode(self, frames: np.ndarray, chunk: int = 32) -> np.ndarray:

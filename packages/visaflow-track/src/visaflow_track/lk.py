@@ -63,9 +63,17 @@ def _knn(queries: np.ndarray, refs: np.ndarray, k: int, block: int = 512) -> np.
     k = min(k, len(refs))
     out = np.empty((len(queries), k), np.int64)
     for i in range(0, len(queries), block):
-        d = ((queries[i:i + block, None, :] - refs[None, :, :]) ** 2).sum(-1)
+        q = queries[i:i + block]
+        d = (q[:, None, 0] - refs[None, :, 0]) ** 2 + (q[:, None, 1] - refs[None, :, 1]) ** 2
         out[i:i + block] = np.argpartition(d, k - 1, axis=1)[:, :k]
     return out
+
+
+def _median(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=1) of x (M, k, 2), bit for bit (the mean of the two middle values for even k), without
+    np.median's per-call overhead."""
+    s, k = np.sort(x, axis=1), x.shape[1]
+    return s[:, k // 2] if k % 2 else s[:, k // 2 - 1: k // 2 + 1].mean(axis=1)
 
 
 class LKSession(QuerySession):
@@ -119,8 +127,7 @@ class LKSession(QuerySession):
         of the pixels that differ between self._prev and the current frame."""
         h, w = self.shape
         xy = np.floor(pts).astype(np.int64)
-        x0, x1 = np.clip(xy[:, 0] - radius, 0, w), np.clip(xy[:, 0] + radius + 1, 0, w)
-        y0, y1 = np.clip(xy[:, 1] - radius, 0, h), np.clip(xy[:, 1] + radius + 1, 0, h)
+        (x0, y0), (x1, y1) = np.clip(xy - radius, 0, (w, h)).T, np.clip(xy + radius + 1, 0, (w, h)).T
         return changed[y1, x1] - changed[y0, x1] - changed[y1, x0] + changed[y0, x0] == 0
 
     def _inside(self, pts: np.ndarray) -> np.ndarray:
@@ -186,7 +193,7 @@ class LKSession(QuerySession):
         if good.size == 0:
             return np.zeros((len(lost), 2), np.float32)
         nb = good[_knn(prev_pts[lost], prev_pts[good], self.cfg.neighbours)]
-        return np.median(self.points[nb] - prev_pts[nb], axis=1).astype(np.float32)
+        return _median(self.points[nb] - prev_pts[nb]).astype(np.float32)
 
     def _reacquire(self, gray_f: np.ndarray, lost: np.ndarray, changed: np.ndarray | None) -> np.ndarray:
         """Indices of lost points whose last visible appearance is found again near their estimate (with skip_still,
