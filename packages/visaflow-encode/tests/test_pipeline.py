@@ -57,9 +57,20 @@ def test_offline_features_and_ablations(sim, plugin, encoder, make_clip):
     assert arrays["points"].shape == (6, 32, 2) and arrays["visible"].shape == (6, 32)
     # w/o Trace: static tracking holds the frame-0 points, so the frame-0 mask is held
     assert np.array_equal(arrays["points"][0], arrays["points"][-1])
-    # Eq. 2 by hand: z equals the encoder on the modulated frames
+    # Eq. 2 by hand: z equals the encoder on the modulated frames, bit for bit, whether prepare runs the encoder's
+    # preprocessing (FrozenEncoder) or hands the modulated frames to an encoder that only has encode()
     m = amplification_mask(arrays["points"], arrays["visible"], (64, 64), 3)
-    assert np.allclose(arrays["z"], encoder.encode(modulate(clip.frames, m, 1.0)), atol=1e-6)
+    assert np.array_equal(arrays["z"], encoder.encode(modulate(clip.frames, m, 1.0)))
+    assert "encoder_input" in pipe.prepare(clip) and "modulated" not in pipe.prepare(clip)
+
+    class EncodeOnly:  # a third-party encoder: just the Encoder contract
+        n_tokens, dim = encoder.n_tokens, encoder.dim
+
+        def encode(self, frames):
+            return encoder.encode(frames)
+
+    plain = FlowPipeline(*sim, static, EncodeOnly(), radius=3, alpha=1.0, num_points=32)
+    assert "modulated" in plain.prepare(clip) and np.array_equal(plain(clip)[0]["z"], arrays["z"])
     # alpha = 0 encodes the raw frames
     raw = FlowPipeline(*sim, static, encoder, alpha=0.0)(clip)[0]["z"]
     assert np.allclose(raw, encoder.encode(clip.frames), atol=1e-6)

@@ -174,6 +174,12 @@ class FrozenEncoder:
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """frames (T, H, W, 3) uint8 or float in [0, 255] -> tokens float32 (T, n_tokens, D)."""
+        return self.encode_batches(self.preprocess(frames))
+
+    def preprocess(self, frames: np.ndarray) -> list:
+        """Everything before the network: frames (T, H, W, 3) uint8 or float in [0, 255] -> the model's inputs, one
+        float32 tensor (B, 3, S, S) per batch of batch_size frames. `encode_batches` runs the network on them, so
+        another thread can do this part (`FlowPipeline.prepare` does)."""
         import torch
 
         frames = np.asarray(frames)
@@ -181,11 +187,19 @@ class FrozenEncoder:
             raise ValueError(f"frames must be (T, H, W, 3) RGB, got shape {frames.shape}")
         if frames.dtype != np.uint8 and not np.issubdtype(frames.dtype, np.floating):
             raise TypeError(f"frames must be uint8 or float in [0, 255], got {frames.dtype}")
-        out = np.empty((len(frames), self.n_tokens, self.dim), dtype=np.float32)
+        with torch.inference_mode():
+            return [self._preprocess(frames[i: i + self.batch_size]) for i in range(0, len(frames), self.batch_size)]
+
+    def encode_batches(self, batches: list) -> np.ndarray:
+        """`preprocess`'s batches -> tokens float32 (T, n_tokens, D)."""
+        import torch
+
+        out = np.empty((sum(len(x) for x in batches), self.n_tokens, self.dim), dtype=np.float32)
         with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            for i in range(0, len(frames), self.batch_size):
-                tokens = self._forward(self._preprocess(frames[i: i + self.batch_size]))
-                out[i: i + len(tokens)] = tokens.float().cpu().numpy()
+            i = 0
+            for x in batches:
+                out[i: i + len(x)] = self._forward(x).float().cpu().numpy()
+                i += len(x)
         return out
 
 

@@ -175,23 +175,35 @@ class FlowPipeline:
         """phi in chunks: frames (T, H, W, 3) in [0, 255] -> z float32 (T, n_tokens, D)."""
         return np.concatenate([self.encoder.encode(frames[i:i + chunk]) for i in range(0, len(frames), chunk)])
 
+    def _split(self) -> bool:
+        """Whether the encoder runs its preprocessing apart from its network (FrozenEncoder's preprocess +
+        encode_batches), so that `prepare` can do the former."""
+        return callable(getattr(self.encoder, "preprocess", None)) and callable(getattr(self.encoder, "encode_batches", None))
+
     def gripper_features(self, frames: np.ndarray, chunk: int = 32) -> np.ndarray:
         """phi on the gripper camera, unmodulated: frames uint8 (T, h, w, 3) -> z_gripper float32 (T, n_tokens, D)."""
         return self.encode(check_video(frames, "rgb_gripper"), chunk)
 
-    def prepare(self, clip: Clip, ground_lock: AbstractContextManager | None = None) -> dict[str, Any]:
-        """Everything before the encoder (grounding, tracking, Eq. 1, Eq. 2) -> {"modulated": float32 (T, H, W, 3),
-        "tracks": Tracks (T, N), "info"}; `finish` encodes it. `extract` runs the next clips' `prepare` in threads
-        while this clip is encoded (OpenCV and torch release the GIL); ground_lock, held around grounding and
-        segmentation, lets several threads prepare at once (SAM's predictor keeps the image it was set)."""
+    def prepare(self, clip: Clip, ground_lock: AbstractContextManager | None = None, chunk: int = 32) -> dict[str, Any]:
+        """Everything before the encoder's network (grounding, tracking, Eq. 1, Eq. 2 and, for an encoder with
+        `preprocess`, its resizing and normalisation) -> {"modulated": float32 (T, H, W, 3) or "encoder_input": its
+        batches, "tracks": Tracks (T, N), "info"}; `finish` encodes it. `extract` runs the next clips' `prepare` in
+        threads while this clip is encoded (OpenCV and torch release the GIL); ground_lock, held around grounding
+        and segmentation, lets several threads prepare at once (SAM's predictor keeps the image it was set)."""
         tracks, info = self.track(clip.frames, clip.instruction, clip.domain, clip.segmentation,
                                   clip.meta.get("placeholders"), ground_lock)
-        return {"modulated": self.modulated(clip.frames, tracks), "tracks": tracks, "info": info}
+        modulated = self.modulated(clip.frames, tracks)
+        if not self._split():
+            return {"modulated": modulated, "tracks": tracks, "info": info}
+        batches = [x for i in range(0, len(modulated), chunk) for x in self.encoder.preprocess(modulated[i:i + chunk])]
+        return {"encoder_input": batches, "tracks": tracks, "info": info}
 
     def finish(self, clip: Clip, prepared: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """`prepare`'s output for `clip` -> (arrays, info), as `__call__`."""
         tracks, info = prepared["tracks"], prepared["info"]
-        arrays = {"z": self.encode(prepared["modulated"]), "points": tracks.points, "visible": tracks.visible}
+        z = (self.encoder.encode_batches(prepared["encoder_input"]) if "encoder_input" in prepared
+             else self.encode(prepared["modulated"]))
+        arrays = {"z": z, "points": tracks.points, "visible": tracks.visible}
         if self.gripper and "rgb_gripper" in clip.extras:
             arrays["z_gripper"] = self.gripper_features(np.asarray(clip.extras["rgb_gripper"]))
         info["visible_fraction"] = float(tracks.visible.mean()) if tracks.visible.size else 0.0
