@@ -3,8 +3,8 @@
 Sixteen 32-frame playtable clips (four 128-frame rollouts of the expert opening the drawer, seeds 0-3, each cut in
 four; 200x200 rgb_static with its entity segmentation). Candidate: `visaflow_encode.extract.extract` writing them to a
 fresh feature store the way every run extracts (local engine, `overlap=True`, `prepare_threads=2`: the next clips'
-sim grounding + segmentation on their frame 0, 256 points, lk tracking, Eq. 1 mask and Eq. 2 modulation in two
-threads while clip k is encoded, so it uses the second core). Baseline: `encoder.encode(frames)` on the same raw
+sim grounding + segmentation on their frame 0, 256 points, lk tracking, Eq. 1 mask, Eq. 2 modulation and the
+encoder's resize and normalisation in two threads while clip k's network runs, so it uses the second core). Baseline: `encoder.encode(frames)` on the same raw
 frames, one clip after the other. Beside them: the same extraction with one prepare thread (the 2026-12-21 default),
 with `overlap=False` (one core), with lk's full pyramid for every point (the tracker before 2026-12-24), the first
 four clips alone (the clip count of the 2026-12-21 results: filling and
