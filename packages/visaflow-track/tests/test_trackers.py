@@ -103,17 +103,14 @@ def test_lk_skips_still_points_and_failed_searches_with_the_same_result(texture,
     gt = np.repeat(queries[None, :, 1:], T, axis=0)
     video, _ = moving_occluder(video, gt, box=(20, 20), start=(20.0, 75.0), velocity=(6.0, 0.0))
     video[T // 2:, 100:110, 20:30] = 0  # a square that appears and stays: lost points whose region then stops changing
-    runs = {}
-    for skip in (True, False):
-        for options in ({}, {"fb_every": 2}, {"reseed": True}):
-            runs[skip, str(options)] = registry.create("tracker", "lk", skip_still=skip, **options).track(video, queries)
     for options in ({}, {"fb_every": 2}, {"reseed": True}):
-        fast, plain = runs[True, str(options)], runs[False, str(options)]
+        fast, plain = (registry.create("tracker", "lk", skip_still=skip, **options).track(video, queries)
+                       for skip in (True, False))
         assert np.array_equal(fast.points, plain.points) and np.array_equal(fast.visible, plain.visible), options
         assert fast.meta["still_steps"] > 0 and plain.meta["still_steps"] == 0
-    fast = runs[True, "{}"]
-    assert fast.meta["still_steps"] > 0.3 * len(queries) * (T - 1)
-    assert fast.meta["searches_skipped"] > 0 and (~fast.visible).any()
+        if not options:  # the defaults: most point-steps skipped, and re-searches too
+            assert fast.meta["still_steps"] > 0.3 * len(queries) * (T - 1)
+            assert fast.meta["searches_skipped"] > 0 and (~fast.visible).any()
 
 
 def test_lk_object_moving_over_static_background(texture):

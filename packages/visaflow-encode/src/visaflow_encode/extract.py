@@ -9,8 +9,8 @@ holds instruction, instructions (the task's paraphrases from clip.meta["instruct
 [instruction]: list[str], non-empty), task, domain, length, phrases, entities found, points per
 entity, visible fraction and warnings.
 
-Locally (`overlap=True`, the default) the next clips' grounding, tracking, Eq. 1 and Eq. 2 run in `prepare_threads`
-threads (2) while clip k is encoded, so on two cores extraction costs about max(encode, (prepare + encode) / 2) a clip
+Locally (`overlap=True`, the default) the next clips' grounding, tracking, Eq. 1, Eq. 2 and the encoder's
+preprocessing (`FlowPipeline.prepare`) run in `prepare_threads` threads (2) while clip k is encoded, so on two cores extraction costs about max(encode, (prepare + encode) / 2) a clip
 rather than their sum (OpenCV and torch release the GIL); grounding and segmentation take one lock (SAM's predictor
 keeps the image it was set), and the records are the same as the serial path's. On Linux the prepare threads run at
 `PREPARE_NICE` (10) above this process's nice value, so when the threads outnumber the cores the encoder, the one

@@ -37,6 +37,9 @@ DEFAULT_RADIUS = 4.0
 DEFAULT_ALPHA = 1.0
 #: Default number of query points per clip (split equally over the grounded entities).
 DEFAULT_NUM_POINTS = 256
+#: Frames per call of Eq. 1 / Eq. 2 and of the encoder (`encode` and `prepare` must cut a clip the same way, so that
+#: the encoder sees the same batches on both paths).
+CHUNK = 32
 
 #: Phrases treated as the manipulator (dropped by manipulator=False).
 MANIPULATOR_PHRASES = frozenset({"gripper", "robot gripper", "hand", "hands", "robot arm", "arm", "robot"})
@@ -160,7 +163,7 @@ class FlowPipeline:
             raise ValueError(f"tracker returned points {tracks.points.shape}, expected {(len(frames), len(queries), 2)}")
         return tracks, info
 
-    def modulated(self, frames: np.ndarray, tracks: Tracks, chunk: int = 32) -> np.ndarray:
+    def modulated(self, frames: np.ndarray, tracks: Tracks, chunk: int = CHUNK) -> np.ndarray:
         """Eq. 1 + Eq. 2: frames uint8 (T, H, W, 3), tracks (T, N) -> the modulated frames float32 (T, H, W, 3)."""
         frames = check_video(frames, "frames")
         size = frames.shape[1:3]
@@ -171,7 +174,7 @@ class FlowPipeline:
                      self.alpha, out=out[sl])
         return out
 
-    def encode(self, frames: np.ndarray, chunk: int = 32) -> np.ndarray:
+    def encode(self, frames: np.ndarray, chunk: int = CHUNK) -> np.ndarray:
         """phi in chunks: frames (T, H, W, 3) in [0, 255] -> z float32 (T, n_tokens, D)."""
         return np.concatenate([self.encoder.encode(frames[i:i + chunk]) for i in range(0, len(frames), chunk)])
 
@@ -180,11 +183,11 @@ class FlowPipeline:
         encode_batches), so that `prepare` can do the former."""
         return callable(getattr(self.encoder, "preprocess", None)) and callable(getattr(self.encoder, "encode_batches", None))
 
-    def gripper_features(self, frames: np.ndarray, chunk: int = 32) -> np.ndarray:
+    def gripper_features(self, frames: np.ndarray, chunk: int = CHUNK) -> np.ndarray:
         """phi on the gripper camera, unmodulated: frames uint8 (T, h, w, 3) -> z_gripper float32 (T, n_tokens, D)."""
         return self.encode(check_video(frames, "rgb_gripper"), chunk)
 
-    def prepare(self, clip: Clip, ground_lock: AbstractContextManager | None = None, chunk: int = 32) -> dict[str, Any]:
+    def prepare(self, clip: Clip, ground_lock: AbstractContextManager | None = None) -> dict[str, Any]:
         """Everything before the encoder's network (grounding, tracking, Eq. 1, Eq. 2 and, for an encoder with
         `preprocess`, its resizing and normalisation) -> {"modulated": float32 (T, H, W, 3) or "encoder_input": its
         batches, "tracks": Tracks (T, N), "info"}; `finish` encodes it. `extract` runs the next clips' `prepare` in
@@ -195,7 +198,7 @@ class FlowPipeline:
         modulated = self.modulated(clip.frames, tracks)
         if not self._split():
             return {"modulated": modulated, "tracks": tracks, "info": info}
-        batches = [x for i in range(0, len(modulated), chunk) for x in self.encoder.preprocess(modulated[i:i + chunk])]
+        batches = [x for i in range(0, len(modulated), CHUNK) for x in self.encoder.preprocess(modulated[i:i + CHUNK])]
         return {"encoder_input": batches, "tracks": tracks, "info": info}
 
     def finish(self, clip: Clip, prepared: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
