@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from visaflow_cli.experiment.catalogue import EXPERIMENTS
+from visaflow_cli.experiment.catalogue import EXPERIMENTS, NO_IMAGE
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -43,6 +43,11 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     lengths = {arm: m["avg_len"] for arm, m in results["arms"].items()}
     assert paired["mean"] == pytest.approx(lengths["ViSA-Flow"] - lengths["w/o pre"])
     assert paired["ci95"][0] <= paired["mean"] <= paired["ci95"][1] and "paired over their 2 common" in done.stdout
+    gain = results["image_gain"]  # every arm minus the policy without image features, paired
+    assert gain["baseline"] == NO_IMAGE and list(gain["arms"]) == EXPERIMENTS["demo"][:-1]
+    for arm, d in gain["arms"].items():
+        assert d["mean"] == pytest.approx(lengths[arm] - lengths[NO_IMAGE]) and d["sequences"] == 2
+    assert f"Each arm minus {NO_IMAGE}" in done.stdout
     fig5 = results["fig5"]["ViSA-Flow"]
     assert fig5["steps"] > 0 and 0.0 <= fig5["within_2_frames"] <= 1.0
 
@@ -55,7 +60,8 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     assert video.suffix == ".mp4" and video.stat().st_size > 1000
     for name in ("config.toml", "config.json", "versions.json", "run.log"):
         assert (out / name).is_file()
-    for model in ("pretrain-full", "finetune-visa-flow", "finetune-wo-pre", "finetune-no-flow-gr-1-style"):
+    for model in ("pretrain-full", "finetune-visa-flow", "finetune-wo-pre", "finetune-no-flow-gr-1-style",
+                  "finetune-no-image-language-state"):
         assert (out / "train" / model / "model.safetensors").is_file()
         assert (out / "train" / model / "metrics.jsonl").is_file()
         if model.startswith("finetune"):  # predicted vs expert actions, drawn after every stage 2
@@ -69,6 +75,8 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
                              ("finetune-no-flow-gr-1-style", False)):
         assert json.loads((out / "train" / model / "config.json").read_text())["flow_forecast"] == 4 * forecasts
         assert ("| flow |" in (out / "train" / model / "summary.md").read_text()) == forecasts, model
+    blind = json.loads((out / "train" / "finetune-no-image-language-state" / "config.json").read_text())
+    assert blind["z_dropout"] == 1.0 and blind["flow_forecast"] == 4  # the catalogue's override under the run's
 
     journal = (out / "eval" / "visa-flow" / "sequences.jsonl").read_text().splitlines()  # the eval's resume journal
     assert len(journal) == 1 + results["arms"]["ViSA-Flow"]["sequences"]

@@ -17,7 +17,7 @@ from visaflow_cli.config import (
     resolve,
     to_toml,
 )
-from visaflow_cli.experiment.catalogue import ARMS, VARIANTS, flow_spec, scale_arms, slug
+from visaflow_cli.experiment.catalogue import ARMS, NO_IMAGE, VARIANTS, arm_with, flow_spec, scale_arms, slug
 from visaflow_cli.experiment.stages import Experiment
 from visaflow_cli.runs import Run, config_differences
 
@@ -101,6 +101,16 @@ def test_slugs_and_scale_arms():
     arms = scale_arms([5, 10, 50])
     assert list(arms) == ["5%", "10%", "50%"] and arms["10%"]["percent"] == 10.0
     assert len({slug(a) for a in arms}) == 3
+
+
+def test_an_arm_keeps_its_own_model_fields_under_the_runs(tmp_path):
+    blind = arm_with(NO_IMAGE, {"flow_forecast": 4})
+    assert blind["overrides"] == {"z_dropout": 1.0, "flow_forecast": 4} and arm_with("w/o pre")["overrides"] == {}
+    assert arm_with(NO_IMAGE, {"z_dropout": 0.5})["overrides"] == {"z_dropout": 0.5}  # the run's setting wins
+    assert ARMS[NO_IMAGE]["overrides"] == {"z_dropout": 1.0}  # a copy: the catalogue is untouched
+    config = resolve()
+    experiment = Experiment(Run(tmp_path / "run", config), config, {NO_IMAGE: blind}, echo=lambda _: None)
+    assert experiment._model_config(blind["overrides"]).z_dropout == 1.0
 
 
 def test_run_folder_and_resumable_stages(tmp_path):
@@ -282,3 +292,19 @@ def test_init_blend_defaults_to_the_plain_warm_start_and_is_checked_before_train
         Experiment(Run(tmp_path / "wrong", wrong), wrong, {}, echo=lambda _: None)._init_blend()
     with pytest.raises(click.UsageError, match="finetune.init_blend must be an integer or a number"):
         build_config(None, overrides=("finetune.init_blend=half",))
+
+
+def test_init_only_names_modules_of_the_policy_and_is_checked_before_training(tmp_path):
+    config = build_config(None)
+    assert config["finetune"]["init_only"] is None
+    assert Experiment(Run(tmp_path / "run", config), config, {}, echo=lambda _: None)._init_only() is None
+    image = build_config(None, overrides=('finetune.init_only=["z_norm", "cls_proj", "resampler", "latent_proj"]',))
+    exp = Experiment(Run(tmp_path / "image", image), image, {}, echo=lambda _: None)
+    assert exp._init_only() == ["z_norm", "cls_proj", "resampler", "latent_proj"]
+    wrong = build_config(None, overrides=('finetune.init_only=["resampeler"]',))
+    arms = {"ViSA-Flow": ARMS["ViSA-Flow"]}
+    with pytest.raises(ConfigError, match="no module 'resampeler' in this model; its modules: .*resampler"):
+        Experiment(Run(tmp_path / "wrong", wrong), wrong, arms, echo=lambda _: None).run_all()  # before any stage
+    assert not (tmp_path / "wrong" / "features").exists()
+    with pytest.raises(click.UsageError, match="finetune.init_only must be a list"):
+        build_config(None, overrides=("finetune.init_only=resampler",))

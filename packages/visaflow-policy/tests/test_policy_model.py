@@ -310,6 +310,33 @@ def test_load_matching_blends_the_loaded_weights_with_the_fresh_ones():
         plain.load_matching(stage1, blend=1.5)
 
 
+def test_load_matching_can_load_only_some_modules():
+    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
+    torch.manual_seed(0)
+    stage1 = VisaFlowModel(cfg).state_dict()
+    torch.manual_seed(1)
+    model = VisaFlowModel(cfg)
+    start = {k: v.clone() for k, v in model.state_dict().items()}
+    image = ["z_norm", "cls_proj", "resampler", "latent_proj"]
+    report = model.load_matching(stage1, only=image)
+    now = model.state_dict()
+    inside = [k for k in now if k.split(".")[0] in image]
+    assert inside and all(torch.equal(now[k], stage1[k]) for k in inside)
+    outside = [k for k in now if k.split(".")[0] not in image]
+    assert all(torch.equal(now[k], start[k]) for k in outside)  # the fresh initialisation, untouched
+    assert sorted(report["loaded"]) == sorted(inside) and set(report["new"]) == set(outside)
+    assert not torch.equal(stage1["blocks.0.qkv.weight"], start["blocks.0.qkv.weight"])
+    model.load_matching(stage1, only=["blocks.0"])  # a submodule by its dotted name; "blocks.1" stays
+    assert torch.equal(model.state_dict()["blocks.0.qkv.weight"], stage1["blocks.0.qkv.weight"])
+    assert torch.equal(model.state_dict()["blocks.1.qkv.weight"], start["blocks.1.qkv.weight"])
+    with pytest.raises(ValueError, match="no module 'resampeler'.*its modules: .*resampler"):
+        model.load_matching(stage1, only=["resampeler"])
+    with pytest.raises(ValueError, match="no module named"):
+        model.load_matching(stage1, only=[])
+    with pytest.raises(ValueError, match="no module 3"):
+        model.load_matching(stage1, only=[3])
+
+
 def test_ee_frame_actions_roundtrip():
     rng = np.random.default_rng(0)
     euler = rng.uniform(-1, 1, (20, 3))

@@ -55,6 +55,11 @@ def test_stage1_beats_copying_z_then_stage2_trains_from_it(tmp_path, human_store
     half = finetune(robot_store, tmp_path / "blend05", init=run1, config=tiny_config, language=tiny_language,
                     train=_train("finetune", max_steps=2), init_blend=0.5)
     assert half["eval_start"]["act"] not in (scratch["eval_start"]["act"], info2["eval_start"]["act"])
+    image = finetune(robot_store, tmp_path / "image-only", init=run1, config=tiny_config, language=tiny_language,
+                     train=_train("finetune", max_steps=2), init_only=["z_norm", "cls_proj", "resampler", "latent_proj"])
+    assert image["init"]["only"] == ["z_norm", "cls_proj", "resampler", "latent_proj"]
+    assert "blocks.0.qkv.weight" in image["init"]["new"] and "resampler.latents" not in image["init"]["new"]
+    assert image["eval_start"]["act"] not in (scratch["eval_start"]["act"], info2["eval_start"]["act"])
     card = (tmp_path / "scratch" / "README.md").read_text()  # the model card carries the run's settings and numbers
     assert '"stage": "finetune"' in card and '"max_steps": 5' in card and "### results" in card
 

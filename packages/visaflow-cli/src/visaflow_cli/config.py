@@ -58,8 +58,10 @@ DEFAULTS: dict[str, Any] = {
     "pretrain": {"epochs": 50, "steps": None, "batch_size": 32, "lr": 3.6e-4, "logger": None, "seed": None},
     # init_blend: an arm from a stage 1 starts at init_blend * stage 1 + (1 - init_blend) * its fresh initialisation
     # (None: 1, the plain warm start)
+    # init_only: the modules whose stage-1 weights the warm start loads, e.g. ["z_norm", "cls_proj", "resampler",
+    # "latent_proj"] (the image pathway); the rest start fresh (None: every module)
     "finetune": {"epochs": 100, "steps": None, "batch_size": 32, "lr": 1e-3, "logger": None, "seed": None,
-                 "init_blend": None},
+                 "init_blend": None, "init_only": None},
     # tasks / length: sequences of a task subset, `length` tasks long (None / 5: CALVIN's 34 tasks, 5 long)
     "eval": {"env": "playtable", "scene": "D", "sequences": 100, "workers": 1, "videos": 3, "ep_len": 360,
              "tasks": None, "length": 5, "env_options": {}},
@@ -79,7 +81,8 @@ DEMO: dict[str, Any] = {
              "noise": 0.05, "record_workers": 2,
              # each arm's own model config fields (its stage 1's too): the two arms on the flow forecast the tracked
              # entities' motion 4, 8 and 12 steps ahead (the no-flow arm has no tracks; visaflow-cli's README)
-             "overrides": {"ViSA-Flow": {"flow_forecast": 4}, "w/o pre": {"flow_forecast": 4}}},
+             "overrides": {"ViSA-Flow": {"flow_forecast": 4}, "w/o pre": {"flow_forecast": 4},
+                           "no image (language + state)": {"flow_forecast": 4}}},
     "threads": 1,
     "train_workers": 2,
     "flow": {"points": 128},
@@ -93,7 +96,8 @@ DEMO: dict[str, Any] = {
 DEMO_QUICK: dict[str, Any] = {
     "demo": {"videos": 4, "video_kind": "playtable", "video_size": 64, "video_frames": [12, 16], "chains": 2,
              "noise": 0.05, "record_workers": 1,
-             "overrides": {"ViSA-Flow": {"flow_forecast": 4}, "w/o pre": {"flow_forecast": 4}}},
+             "overrides": {"ViSA-Flow": {"flow_forecast": 4}, "w/o pre": {"flow_forecast": 4},
+                           "no image (language + state)": {"flow_forecast": 4}}},
     "threads": 1,
     "train_workers": 2,
     "flow": {"points": 32},
@@ -197,7 +201,7 @@ OPTIONAL_TYPES: dict[str, tuple[type, ...]] = {
     "data.source": (str,), "data.robot": (str, list), "data.source_max_frames": (int,), "data.source_size": (int,),
     "data.per_task": (int,), "pretrain.steps": (int,), "finetune.steps": (int,),
     "pretrain.logger": (str,), "finetune.logger": (str,), "pretrain.seed": (int,), "finetune.seed": (int,),
-    "finetune.init_blend": (int, float),
+    "finetune.init_blend": (int, float), "finetune.init_only": (list,),
     "eval.tasks": (list,),
     "reproduce.tasks": (list,), "reproduce.max_per_task": (int,),
 }

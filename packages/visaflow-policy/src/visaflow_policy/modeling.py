@@ -20,6 +20,7 @@ the non-query tokens of its own and earlier steps (and itself). Heads:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -400,13 +401,22 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         return (z - self.z_mean.to(z.dtype)) / self.z_std.to(z.dtype)
 
     # ----- persistence: save_pretrained / from_pretrained / push_to_hub come from HubModel (hub.py) ----------
-    def load_matching(self, state: dict[str, torch.Tensor], blend: float = 1.0) -> dict[str, list[str]]:
+    def load_matching(self, state: dict[str, torch.Tensor], blend: float = 1.0,
+                      only: Sequence[str] | None = None) -> dict[str, list[str]]:
         """Copy every tensor of `state` whose name and shape match; report loaded / new / mismatched / unused.
         `blend` < 1: each matching floating tensor becomes blend * state + (1 - blend) * this model's own value
-        (its fresh initialisation, when called right after construction); 1 = a plain copy."""
+        (its fresh initialisation, when called right after construction); 1 = a plain copy. `only`: module names
+        (e.g. "resampler", "blocks.0") whose tensors are loaded; every other tensor keeps this model's value."""
         if not 0.0 <= blend <= 1.0:
             raise ValueError(f"blend must lie in [0, 1] (the stage-1 weights' share), got {blend}")
         own = self.state_dict()
+        if only is not None:
+            unknown = [m for m in only if not isinstance(m, str) or not any(_in_modules(k, [m]) for k in own)]
+            if unknown or not only:
+                modules = sorted({k.split(".")[0] for k in own})
+                raise ValueError(f"{'no module ' + ', '.join(map(repr, unknown)) if unknown else 'no module named'}"
+                                 f" in this model; its modules: {', '.join(modules)}")
+            state = {k: v for k, v in state.items() if _in_modules(k, only)}
         loaded = [k for k, v in state.items() if k in own and own[k].shape == v.shape]
         mismatched = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
         mixed = {k: blend * state[k].to(own[k].dtype) + (1.0 - blend) * own[k]
@@ -419,6 +429,11 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
             "unused": sorted(k for k in state if k not in own),
         }
 
+
+
+def _in_modules(name: str, modules: Sequence[str]) -> bool:
+    """Whether the tensor `name` ("blocks.0.qkv.weight") belongs to one of `modules` ("blocks", "blocks.0")."""
+    return any(name == m or name.startswith(m + ".") for m in modules)
 
 
 def __getattr__(name: str) -> Any:

@@ -325,6 +325,7 @@ def run_training(
     window_stride: int = 1,
     holdout_past: int | None = None,
     init_blend: float = 1.0,
+    init_only: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Train g_psi for `stage` on the feature stores; writes the run folder and returns the run info.
 
@@ -332,6 +333,8 @@ def run_training(
     With `init`, every tensor whose name and shape match is loaded and the rest reported; `init_blend` < 1 starts
     each loaded tensor at init_blend * stage 1 + (1 - init_blend) * the fresh initialisation of `train.seed` (a
     shrink-and-perturb start, Ash & Adams 2020; 0 = from scratch with the same seed, 1 = the paper's warm start).
+    `init_only`: the modules whose tensors `init` gives (e.g. the image pathway: z_norm, cls_proj, resampler,
+    latent_proj); the others keep the fresh initialisation of `train.seed` (None: every module).
     language: a LanguageEncoder object (default: built from config.language).
     per_task: train on the first K clips of each task. holdout_past (>= per_task): train on all of those and score
     the clips past each task's first `holdout_past` instead of holding out `train.holdout` of the K (learning curves
@@ -390,12 +393,13 @@ def run_training(
     if init_dir is not None:
         from safetensors.torch import load_file
 
-        report = model.load_matching(load_file(str(init_dir / WEIGHTS_NAME)), blend=init_blend)
+        report = model.load_matching(load_file(str(init_dir / WEIGHTS_NAME)), blend=init_blend, only=init_only)
         init_run = init_dir / "run.json"
         untrained = json.loads(init_run.read_text()).get("untrained_modules") if init_run.is_file() else None
         init_report = {"from": str(init_dir), "loaded": len(report["loaded"]), "new": report["new"],
                        "mismatched": report["mismatched"], "unused": report["unused"],
-                       "not_trained_by_init": untrained, "blend": init_blend}
+                       "not_trained_by_init": untrained, "blend": init_blend,
+                       "only": None if init_only is None else list(init_only)}
     model.to(d.device)
     torch.manual_seed(train.seed + 7919 * (d.rank + 1))  # per-rank dropout / CVAE noise streams
 
@@ -587,6 +591,8 @@ def parse_command_line(argv: Sequence[str] | None = None) -> tuple[argparse.Name
                    help="score the clips past each task's first N (N >= --per-task) instead of holding out of the K")
     p.add_argument("--init-blend", type=float, default=1.0,
                    help="with --init: start at B * stage 1 + (1 - B) * the fresh initialisation (default 1)")
+    p.add_argument("--init-only", action="append", default=None, metavar="MODULE",
+                   help="with --init: load only this module's stage-1 weights (repeatable; default: every module)")
     p.add_argument("--language", default=None, help="language encoder name (default: the preset's, minilm)")
     p.add_argument("--language-weights", default=None, help="local folder or hub id of the language encoder")
     _add_train_options(p)
@@ -606,7 +612,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         model_cfg = model_cfg.replace(language=a.language or model_cfg.language,
                                       language_options={"weights": a.language_weights} if a.language_weights else {})
     info = run_training(a.stage, a.store, a.out, config=model_cfg, train=cfg, init=a.init, per_task=a.per_task,
-                        holdout_past=a.holdout_past, init_blend=a.init_blend)
+                        holdout_past=a.holdout_past, init_blend=a.init_blend, init_only=a.init_only)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(info, indent=2))
     if torch.distributed.is_initialized():

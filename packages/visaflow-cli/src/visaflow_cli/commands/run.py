@@ -56,7 +56,7 @@ def common_options(fn):
 
 def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: Sequence[str] = ()) -> None:
     """Training curves, Fig. 5, overlay rollouts, results.json/md, and the table on stdout."""
-    from visaflow_cli.experiment.catalogue import slug
+    from visaflow_cli.experiment.catalogue import NO_IMAGE, slug
     from visaflow_cli.experiment.factories import make_env, robot_roots
     from visaflow_cli.report import (
         amplification_distance,
@@ -106,6 +106,14 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
                   f"{d['mean']:+.2f} (95% bootstrap {d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f}); {full} completed more "
                   f"subtasks in {d['ahead']} sequences, fewer in {d['behind']}.")
         notes = [*notes, paired]
+    image = None
+    if NO_IMAGE in rows and (run.path("eval", slug(NO_IMAGE)) / "sequences.json").is_file():
+        gains = {arm: paired_difference(run.path("eval", slug(arm)), run.path("eval", slug(NO_IMAGE)))
+                 for arm in rows if arm != NO_IMAGE and (run.path("eval", slug(arm)) / "sequences.json").is_file()}
+        extra["image_gain"] = {"baseline": NO_IMAGE, "arms": gains}
+        image = (f"Each arm minus {NO_IMAGE} (what the image features give), paired: " + "; ".join(
+            f"{arm} {d['mean']:+.2f} ({d['ci95'][0]:+.2f} to {d['ci95'][1]:+.2f})" for arm, d in gains.items()) + ".")
+        notes = [*notes, image]
     extra["stage_seconds"] = {p.stem: json.loads(p.read_text()).get("seconds")
                               for p in sorted(run.path("stages").glob("*.json"))}
     extra["wall_s"] = round(time.time() - started, 1)
@@ -113,12 +121,15 @@ def finish(exp, experiment: str, rows: dict[str, dict], started: float, notes: S
     for arm, spec in exp.arms.items():
         stage1 = "stage 1 on human video, then " if spec.get("pretrain") or spec.get("init") else "no stage 1, "
         share = f" (first-K-per-task rule of {spec['percent']:g}%)" if spec.get("percent") else ""
-        arm_notes.append(f"- {arm}: flow variant `{spec['variant']}`, {stage1}stage 2 on robot demos{share}")
+        model = ", ".join(f"{k}={v}" for k, v in (spec.get("overrides") or {}).items())
+        arm_notes.append(f"- {arm}: flow variant `{spec['variant']}`, {stage1}stage 2 on robot demos{share}"
+                         + (f" (model: {model})" if model else ""))
     table = write_results(run.root, experiment, rows, config, extra, notes=["Arms:", *arm_notes, "", *notes])
     click.echo("")
     click.echo(table, nl=False)
-    if paired:
-        click.echo(f"\n{paired}")
+    for line in (paired, image):
+        if line:
+            click.echo(f"\n{line}")
     click.echo(f"\n{experiment}: {extra['wall_s'] / 60:.1f} min; run folder {run.root} (results.md, results.json, "
                f"success_rates.png, training_curves.png, fig5_*.png, videos/)")
 
@@ -290,10 +301,10 @@ def demo_cmd(quick: bool, data_from: Path | None, **kwargs) -> None:
     """The whole method on CPU with nothing to download, on CALVIN's D->D split restricted to the playtable's
     articulated tasks: hand videos of those tasks, expert chains in scene D, the embedded MAE, sim grounding
     + LK tracking, stage 1, stage 2, and CALVIN's protocol (3-task chains) on scene D for ViSA-Flow, w/o pre
-    and a no-flow (GR-1-style) baseline. --source / --robot / --data-from use existing data instead of
-    recording it."""
+    and a no-flow (GR-1-style) baseline, beside the same policy without image features (language + state).
+    --source / --robot / --data-from use existing data instead of recording it."""
     from visaflow_cli.config import DEFAULTS, DEMO, DEMO_QUICK, deep_merge
-    from visaflow_cli.experiment.catalogue import ARMS, EXPERIMENTS
+    from visaflow_cli.experiment.catalogue import EXPERIMENTS, arm_with
     from visaflow_cli.experiment.checks import validate
     from visaflow_cli.experiment.factories import apply_threads, map_in_processes
     from visaflow_cli.experiment.stages import Experiment
@@ -313,7 +324,7 @@ def demo_cmd(quick: bool, data_from: Path | None, **kwargs) -> None:
     seed = int(config["seed"])
     keys = _recording_keys(d, ev, seed, workers)
     reused = _recorded_by(home, keys) if data_from else {}
-    arms = {a: {**ARMS[a], "overrides": d.get("overrides", {}).get(a) or {}} for a in EXPERIMENTS["demo"]}
+    arms = {a: arm_with(a, d.get("overrides", {}).get(a)) for a in EXPERIMENTS["demo"]}
     plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False)
     run = Run(out, config, force=kwargs["force"])
     apply_threads(config)

@@ -19,7 +19,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "no_flow": {"use_segmentation": False, "tracker": "static", "alpha": 0.0},
 }
 
-#: Arms: the flow variant they train on and whether stage 2 starts from that variant's stage-1 model.
+#: The arm without image features (see ARMS).
+NO_IMAGE = "no image (language + state)"
+
+#: Arms: the flow variant they train on, whether stage 2 starts from that variant's stage-1 model, and model config
+#: fields that define the arm (`overrides`, optional).
 ARMS: dict[str, dict[str, Any]] = {
     "ViSA-Flow": {"variant": "full", "pretrain": True},
     "w/o pre": {"variant": "full", "pretrain": False},
@@ -27,16 +31,26 @@ ARMS: dict[str, dict[str, Any]] = {
     "w/o Trace": {"variant": "no_trace", "pretrain": True},
     "w/o Hand": {"variant": "no_hand", "pretrain": True},
     "no-flow (GR-1-style)": {"variant": "no_flow", "pretrain": True},
+    # the closed loop's trivial baseline: w/o pre with the image features z blanked in training and evaluation
+    # (`overrides`: model config fields, under the run's own for the arm), so it acts from language and state alone
+    NO_IMAGE: {"variant": "full", "pretrain": False, "overrides": {"z_dropout": 1.0}},
 }
 
 EXPERIMENTS: dict[str, list[str]] = {
     "run": ["ViSA-Flow"],
     "ablate": ["ViSA-Flow", "w/o pre", "w/o Seg", "w/o Trace", "w/o Hand"],
-    "demo": ["ViSA-Flow", "w/o pre", "no-flow (GR-1-style)"],
+    "demo": ["ViSA-Flow", "w/o pre", "no-flow (GR-1-style)", NO_IMAGE],
 }
 
 #: config key (flow.<key>) -> registry kind
 FLOW_KINDS = {"grounder": "grounder", "segmenter": "segmenter", "tracker": "tracker", "encoder": "encoder"}
+
+
+def arm_with(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """ARMS[name] with the run's model `overrides` for it on top of the arm's own (a copy)."""
+    spec = copy.deepcopy(ARMS[name])
+    spec["overrides"] = {**spec.get("overrides", {}), **(overrides or {})}
+    return spec
 
 
 def scale_arms(fractions: Iterable[float]) -> dict[str, dict[str, Any]]:

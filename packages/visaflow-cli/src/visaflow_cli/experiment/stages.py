@@ -239,7 +239,9 @@ class Experiment:
         variant, policy = spec["variant"], spec.get("policy", "visaflow")
         init = spec.get("init")
         arm_overrides = spec.get("overrides") or {}
-        blend = self._init_blend() if init is not None or spec.get("pretrain") else 1.0
+        warm = init is not None or spec.get("pretrain")
+        blend = self._init_blend() if warm else 1.0
+        only = self._init_only(arm_overrides) if warm and policy != "diffusion" else None
         if init is None and spec.get("pretrain"):
             init = self.pretrain(variant, self._stage1_models()[variant])
         store = self.features("robot", variant)
@@ -255,7 +257,7 @@ class Experiment:
             if policy == "gr-mg":
                 config = config.replace(goal_token=True)
             info = finetune([store], out, init=init, config=config, train=train, language=self.language,
-                            per_task=per_task, holdout_past=holdout_past, init_blend=blend)
+                            per_task=per_task, holdout_past=holdout_past, init_blend=blend, init_only=only)
             if policy == "gr-mg":
                 from visaflow_policy.baselines.grmg import write_goal_bank
                 from visaflow_policy.datasets import open_stores
@@ -264,6 +266,7 @@ class Experiment:
             self._write_flow(out, variant)
             end = info["eval_end"]
             start = (f", from {init}" + (f" blended {blend:g} with a fresh start" if blend < 1.0 else "")
+                     + (f" (only {', '.join(only)}; the rest fresh)" if only is not None else "")
                      if init else ", from scratch")
             self.echo(f"stage 2 ({arm}): {info['steps']} steps ({info['epochs']:.0f} epochs) on {info['clips']} clips "
                       f"/ {info['windows']} windows{start}")
@@ -283,6 +286,8 @@ class Experiment:
             key["holdout_past"] = holdout_past
         if blend != 1.0:  # only then, so that the run folders of a plain warm start keep their keys
             key["init_blend"] = blend
+        if only is not None:  # likewise
+            key["init_only"] = list(only)
         if policy != "visaflow":
             key["arm_policy"] = policy
         if policy == "diffusion":
@@ -291,6 +296,20 @@ class Experiment:
             key["overrides"] = arm_overrides
         self._stage(f"finetune-{slug(arm)}", out, key, fn)
         return out
+
+    def _init_only(self, overrides: dict[str, Any] | None = None) -> list[str] | None:
+        """finetune.init_only (None: every module), each name checked against the policy's modules before any stage
+        trains (a ConfigError that lists them)."""
+        only = self.config["finetune"].get("init_only")
+        if only is None:
+            return None
+        from visaflow_policy import VisaFlowModel
+
+        try:  # loads nothing: only the names are checked
+            VisaFlowModel(self._model_config(overrides)).load_matching({}, only=only)
+        except ValueError as e:
+            raise ConfigError(f"finetune.init_only={only}: {e}") from None
+        return list(only)
 
     def _init_blend(self) -> float:
         """finetune.init_blend (None: 1, the plain warm start), checked before any stage trains."""
@@ -395,6 +414,11 @@ class Experiment:
         processes at once (each single-threaded trainer leaves the other cores idle), then the stage-2 models and
         the evaluations share that many processes: an arm's evaluation (one process) starts as soon as its model is
         trained, so no core waits for the last stage 2 or for the pool of one evaluation."""
+        for spec in self.arms.values():  # the warm start's settings, checked before any stage trains
+            if spec.get("pretrain") or spec.get("init") is not None:
+                self._init_blend()
+                if spec.get("policy", "visaflow") != "diffusion":
+                    self._init_only(spec.get("overrides"))
         workers = int(self.config.get("train_workers", 1))
         if workers > 1:
             self._train_in_parallel(workers)
