@@ -292,13 +292,18 @@ def test_z_standardise_feeds_the_network_the_standardised_features():
         cfg.replace(z_standardise=True, z_std=[[1.0] * 32, [0.0] * 32])
 
 
-def test_load_matching_blends_the_loaded_weights_with_the_fresh_ones():
+def _stage1_and_fresh():
+    """A tiny config, a 'stage-1' state dict (seed 0), a fresh model (seed 1) and a copy of its initial tensors."""
     cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
     torch.manual_seed(0)
     stage1 = VisaFlowModel(cfg).state_dict()
     torch.manual_seed(1)
     fresh = VisaFlowModel(cfg)
-    start = {k: v.clone() for k, v in fresh.state_dict().items()}
+    return cfg, stage1, fresh, {k: v.clone() for k, v in fresh.state_dict().items()}
+
+
+def test_load_matching_blends_the_loaded_weights_with_the_fresh_ones():
+    cfg, stage1, fresh, start = _stage1_and_fresh()
     fresh.load_matching(stage1, blend=0.25)
     name = "blocks.0.qkv.weight"
     assert not torch.equal(stage1[name], start[name])
@@ -311,12 +316,7 @@ def test_load_matching_blends_the_loaded_weights_with_the_fresh_ones():
 
 
 def test_load_matching_can_load_only_some_modules():
-    cfg = VisaFlowConfig.preset("tiny", z_tokens=17, z_dim=32, lang_dim=16)
-    torch.manual_seed(0)
-    stage1 = VisaFlowModel(cfg).state_dict()
-    torch.manual_seed(1)
-    model = VisaFlowModel(cfg)
-    start = {k: v.clone() for k, v in model.state_dict().items()}
+    _, stage1, model, start = _stage1_and_fresh()
     image = ["z_norm", "cls_proj", "resampler", "latent_proj"]
     report = model.load_matching(stage1, only=image)
     now = model.state_dict()
