@@ -79,8 +79,9 @@ FAST_PLAYTABLE = {"static_size": 128, "gripper_camera": False, "segmentation": "
 DEMO: dict[str, Any] = {
     "demo": {"videos": 200, "video_kind": "playtable", "video_size": 128, "video_frames": [24, 32], "chains": 64,
              "noise": 0.05, "record_workers": 2,
-             # each arm's own model config fields (its stage 1's too): the two arms on the flow forecast the tracked
-             # entities' motion 4, 8 and 12 steps ahead (the no-flow arm has no tracks; visaflow-cli's README)
+             # each arm's own model config fields (its stage 1's too): the two arms on the flow, and the no-image arm
+             # as w/o pre, forecast the tracked entities' motion 4, 8 and 12 steps ahead (the no-flow arm has no
+             # tracks; visaflow-cli's README)
              "overrides": {"ViSA-Flow": {"flow_forecast": 4}, "w/o pre": {"flow_forecast": 4},
                            "no image (language + state)": {"flow_forecast": 4}}},
     "threads": 1,
