@@ -18,7 +18,7 @@ from visaflow_cli.config import (
     to_toml,
 )
 from visaflow_cli.experiment.catalogue import ARMS, NO_IMAGE, VARIANTS, arm_with, flow_spec, scale_arms, slug
-from visaflow_cli.experiment.stages import Experiment
+from visaflow_cli.experiment.stages import Experiment, warm_start_modules
 from visaflow_cli.runs import Run, config_differences
 
 
@@ -297,13 +297,19 @@ def test_init_blend_defaults_to_the_plain_warm_start_and_is_checked_before_train
 def test_init_only_names_modules_of_the_policy_and_is_checked_before_training(tmp_path):
     config = build_config(None)
     assert config["finetune"]["init_only"] is None
-    assert Experiment(Run(tmp_path / "run", config), config, {}, echo=lambda _: None)._init_only() is None
+    forecast = arm_with("ViSA-Flow", {"flow_forecast": 4})
+    arms = {"ViSA-Flow": forecast, "no-flow (GR-1-style)": ARMS["no-flow (GR-1-style)"], "w/o pre": ARMS["w/o pre"]}
+    assert warm_start_modules(config, arms) == {"ViSA-Flow": None, "no-flow (GR-1-style)": None}
     image = build_config(None, overrides=('finetune.init_only=["z_norm", "cls_proj", "resampler", "latent_proj"]',))
-    exp = Experiment(Run(tmp_path / "image", image), image, {}, echo=lambda _: None)
-    assert exp._init_only() == ["z_norm", "cls_proj", "resampler", "latent_proj"]
+    assert warm_start_modules(image, arms)["ViSA-Flow"] == ["z_norm", "cls_proj", "resampler", "latent_proj"]
+    # one list for every warm arm: each loads the named modules its policy has (flow_head only with the forecast)
+    heads = build_config(None, overrides=('finetune.init_only=["blocks", "flow_head"]',))
+    assert warm_start_modules(heads, arms) == {"ViSA-Flow": ["blocks", "flow_head"],
+                                               "no-flow (GR-1-style)": ["blocks"]}
+    with pytest.raises(ConfigError, match=r"none of these is a module of the policy of arm 'no-flow \(GR-1-style\)'"):
+        warm_start_modules(build_config(None, overrides=('finetune.init_only=["flow_head"]',)), arms)
     wrong = build_config(None, overrides=('finetune.init_only=["resampeler"]',))
-    arms = {"ViSA-Flow": ARMS["ViSA-Flow"]}
-    with pytest.raises(ConfigError, match="no module 'resampeler' in this model; its modules: .*resampler"):
+    with pytest.raises(ConfigError, match="no module 'resampeler' in the policy of any warm-started arm .*resampler"):
         Experiment(Run(tmp_path / "wrong", wrong), wrong, arms, echo=lambda _: None).run_all()  # before any stage
     assert not (tmp_path / "wrong" / "features").exists()
     with pytest.raises(click.UsageError, match="finetune.init_only must be a list"):

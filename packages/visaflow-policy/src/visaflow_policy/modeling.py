@@ -401,6 +401,15 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
         return (z - self.z_mean.to(z.dtype)) / self.z_std.to(z.dtype)
 
     # ----- persistence: save_pretrained / from_pretrained / push_to_hub come from HubModel (hub.py) ----------
+    def has_module(self, name: str) -> bool:
+        """Whether `name` ("resampler", "blocks.0") holds tensors of this model: a name `load_matching`'s `only`
+        takes. Some modules exist only with their option on (flow_head with flow_forecast)."""
+        return isinstance(name, str) and any(_in_modules(k, [name]) for k in self.state_dict())
+
+    def top_modules(self) -> list[str]:
+        """The names of this model's top-level modules that hold tensors, sorted."""
+        return sorted({k.split(".")[0] for k in self.state_dict()})
+
     def load_matching(self, state: dict[str, torch.Tensor], blend: float = 1.0,
                       only: Sequence[str] | None = None) -> dict[str, list[str]]:
         """Copy every tensor of `state` whose name and shape match; report loaded / new / mismatched / unused.
@@ -411,11 +420,10 @@ class VisaFlowModel(nn.Module, HubModel, library_name="visaflow", tags=["robotic
             raise ValueError(f"blend must lie in [0, 1] (the stage-1 weights' share), got {blend}")
         own = self.state_dict()
         if only is not None:
-            unknown = [m for m in only if not isinstance(m, str) or not any(_in_modules(k, [m]) for k in own)]
+            unknown = [m for m in only if not self.has_module(m)]
             if unknown or not only:
-                modules = sorted({k.split(".")[0] for k in own})
                 raise ValueError(f"{'no module ' + ', '.join(map(repr, unknown)) if unknown else 'no module named'}"
-                                 f" in this model; its modules: {', '.join(modules)}")
+                                 f" in this model; its modules: {', '.join(self.top_modules())}")
             state = {k: v for k, v in state.items() if _in_modules(k, only)}
         loaded = [k for k, v in state.items() if k in own and own[k].shape == v.shape]
         mismatched = [k for k, v in state.items() if k in own and own[k].shape != v.shape]

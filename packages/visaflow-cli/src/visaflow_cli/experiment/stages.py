@@ -61,6 +61,47 @@ def _flow_line(end: dict[str, float]) -> str:
     return f", flow forecast MSE {end['flow']:.4f} (no motion {end['baseline_flow_still']:.4f})" if "flow" in end else ""
 
 
+def model_config(config: dict[str, Any], overrides: dict[str, Any] | None = None):
+    """The run's policy preset with `policy.overrides`, then an arm's own `overrides` (VisaFlowConfig fields)."""
+    from visaflow_policy.configuration import VisaFlowConfig
+
+    policy = config["policy"]
+    fields = {"gripper_stream": bool(config["flow"].get("gripper", False)), **policy.get("overrides", {}),
+              **(overrides or {})}
+    return VisaFlowConfig.preset(policy.get("config", "tiny"), **fields)
+
+
+def warm_start_modules(config: dict[str, Any], arms: dict[str, dict[str, Any]]) -> dict[str, list[str] | None]:
+    """{arm: the stage-1 modules its warm start loads} for every warm-started `visaflow` / `gr-mg` arm:
+    finetune.init_only (None: every module) cut to the modules of that arm's policy, so that one list can name a
+    module only some arms have (flow_head, with the flow forecast). Checked before any long work: a name that is
+    a module of no warm arm's policy, or an arm left with none of the names, is a ConfigError listing the modules."""
+    only = config["finetune"].get("init_only")
+    warm = [arm for arm, spec in arms.items() if (spec.get("pretrain") or spec.get("init") is not None)
+            and spec.get("policy", "visaflow") != "diffusion"]
+    if only is None or not warm:
+        return dict.fromkeys(warm)
+    from visaflow_policy import VisaFlowModel
+
+    def policy(arm: str):
+        model = model_config(config, arms[arm].get("overrides"))
+        return VisaFlowModel(model.replace(goal_token=True) if arms[arm].get("policy") == "gr-mg" else model)
+
+    models = {arm: policy(arm) for arm in warm}
+    given = f"finetune.init_only={only}"
+    modules = ", ".join(sorted({m for model in models.values() for m in model.top_modules()}))
+    unknown = [m for m in only if not any(model.has_module(m) for model in models.values())]
+    if unknown or not only:
+        raise ConfigError(f"{given}: {'no module ' + ', '.join(map(repr, unknown)) if unknown else 'no module named'}"
+                          f" in the policy of any warm-started arm ({', '.join(warm)}); their modules: {modules}")
+    cut = {arm: [m for m in only if model.has_module(m)] for arm, model in models.items()}
+    for arm, names in cut.items():
+        if not names:
+            raise ConfigError(f"{given}: none of these is a module of the policy of arm {arm!r}, which would start "
+                              f"from scratch; its modules: {', '.join(models[arm].top_modules())}")
+    return cut
+
+
 class Experiment:
     """The stages of one run folder for a set of arms; see the module docstring."""
 
@@ -69,6 +110,7 @@ class Experiment:
         self.run, self.config, self.arms, self.echo = run, config, arms, echo
         self.plugins = {} if plugins is None else plugins
         self._language = None
+        self._warm: dict[str, list[str] | None] | None = None
         apply_threads(config)
 
     # -- helpers ---------------------------------------------------------------------------------
@@ -188,13 +230,8 @@ class Experiment:
             indent=2, default=str))
 
     def _model_config(self, overrides: dict[str, Any] | None = None):
-        """The policy preset with `policy.overrides`, then an arm's own `overrides` (VisaFlowConfig fields)."""
-        from visaflow_policy.configuration import VisaFlowConfig
-
-        policy = self.config["policy"]
-        fields = {"gripper_stream": bool(self.config["flow"].get("gripper", False)), **policy.get("overrides", {}),
-                  **(overrides or {})}
-        return VisaFlowConfig.preset(policy.get("config", "tiny"), **fields)
+        """This run's model config of an arm with `overrides` (model_config)."""
+        return model_config(self.config, overrides)
 
     def pretrain_dir(self, variant: str) -> Path:
         """The folder of `variant`'s stage-1 model."""
@@ -241,7 +278,7 @@ class Experiment:
         arm_overrides = spec.get("overrides") or {}
         warm = init is not None or spec.get("pretrain")
         blend = self._init_blend() if warm else 1.0
-        only = self._init_only(arm_overrides) if warm and policy != "diffusion" else None
+        only = self._warm_modules().get(arm)
         if init is None and spec.get("pretrain"):
             init = self.pretrain(variant, self._stage1_models()[variant])
         store = self.features("robot", variant)
@@ -297,19 +334,11 @@ class Experiment:
         self._stage(f"finetune-{slug(arm)}", out, key, fn)
         return out
 
-    def _init_only(self, overrides: dict[str, Any] | None = None) -> list[str] | None:
-        """finetune.init_only (None: every module), each name checked against the policy's modules before any stage
-        trains (a ConfigError that lists them)."""
-        only = self.config["finetune"].get("init_only")
-        if only is None:
-            return None
-        from visaflow_policy import VisaFlowModel
-
-        try:  # loads nothing: only the names are checked
-            VisaFlowModel(self._model_config(overrides)).load_matching({}, only=only)
-        except ValueError as e:
-            raise ConfigError(f"finetune.init_only={only}: {e}") from None
-        return list(only)
+    def _warm_modules(self) -> dict[str, list[str] | None]:
+        """{arm: the stage-1 modules its warm start loads} (warm_start_modules), checked once."""
+        if self._warm is None:
+            self._warm = warm_start_modules(self.config, self.arms)
+        return self._warm
 
     def _init_blend(self) -> float:
         """finetune.init_blend (None: 1, the plain warm start), checked before any stage trains."""
@@ -414,11 +443,9 @@ class Experiment:
         processes at once (each single-threaded trainer leaves the other cores idle), then the stage-2 models and
         the evaluations share that many processes: an arm's evaluation (one process) starts as soon as its model is
         trained, so no core waits for the last stage 2 or for the pool of one evaluation."""
-        for spec in self.arms.values():  # the warm start's settings, checked before any stage trains
-            if spec.get("pretrain") or spec.get("init") is not None:
-                self._init_blend()
-                if spec.get("policy", "visaflow") != "diffusion":
-                    self._init_only(spec.get("overrides"))
+        if any(spec.get("pretrain") or spec.get("init") is not None for spec in self.arms.values()):
+            self._init_blend()  # the warm start's settings, checked before any stage trains
+        self._warm_modules()  # finetune.init_only's names, likewise (a ConfigError)
         workers = int(self.config.get("train_workers", 1))
         if workers > 1:
             self._train_in_parallel(workers)
