@@ -18,7 +18,7 @@ from visaflow_cli.config import (
     to_toml,
 )
 from visaflow_cli.experiment.catalogue import ARMS, NO_IMAGE, VARIANTS, arm_with, flow_spec, scale_arms, slug
-from visaflow_cli.experiment.stages import Experiment, warm_start_modules
+from visaflow_cli.experiment.stages import Experiment, model_config, warm_start_modules
 from visaflow_cli.runs import Run, config_differences
 
 
@@ -92,7 +92,7 @@ def test_gripper_flag_reaches_the_pipeline_and_the_policy(tmp_path):
     assert spec["gripper"] is True and flow_spec(DEFAULTS, "full")["gripper"] is False
     assert build_pipeline(spec).gripper is True and build_pipeline(flow_spec(DEFAULTS, "full")).gripper is False
     experiment = Experiment(Run(tmp_path / "run", config), config, {}, echo=lambda _: None)
-    assert experiment._model_config().gripper_stream is True
+    assert model_config(experiment.config).gripper_stream is True
 
 
 def test_slugs_and_scale_arms():
@@ -110,7 +110,7 @@ def test_an_arm_keeps_its_own_model_fields_under_the_runs(tmp_path):
     assert ARMS[NO_IMAGE]["overrides"] == {"z_dropout": 1.0}  # a copy: the catalogue is untouched
     config = resolve()
     experiment = Experiment(Run(tmp_path / "run", config), config, {NO_IMAGE: blind}, echo=lambda _: None)
-    assert experiment._model_config(blind["overrides"]).z_dropout == 1.0
+    assert model_config(experiment.config, blind["overrides"]).z_dropout == 1.0
 
 
 def test_run_folder_and_resumable_stages(tmp_path):

@@ -71,14 +71,18 @@ def model_config(config: dict[str, Any], overrides: dict[str, Any] | None = None
     return VisaFlowConfig.preset(policy.get("config", "tiny"), **fields)
 
 
+def warm_started(spec: dict[str, Any]) -> bool:
+    """Whether an arm's stage 2 starts from a model: its own 'init' folder, or its variant's stage 1 ('pretrain')."""
+    return bool(spec.get("pretrain")) or spec.get("init") is not None
+
+
 def warm_start_modules(config: dict[str, Any], arms: dict[str, dict[str, Any]]) -> dict[str, list[str] | None]:
     """{arm: the stage-1 modules its warm start loads} for every warm-started `visaflow` / `gr-mg` arm:
     finetune.init_only (None: every module) cut to the modules of that arm's policy, so that one list can name a
     module only some arms have (flow_head, with the flow forecast). Checked before any long work: a name that is
     a module of no warm arm's policy, or an arm left with none of the names, is a ConfigError listing the modules."""
     only = config["finetune"].get("init_only")
-    warm = [arm for arm, spec in arms.items() if (spec.get("pretrain") or spec.get("init") is not None)
-            and spec.get("policy", "visaflow") != "diffusion"]
+    warm = [arm for arm, spec in arms.items() if warm_started(spec) and spec.get("policy", "visaflow") != "diffusion"]
     if only is None or not warm:
         return dict.fromkeys(warm)
     from visaflow_policy import VisaFlowModel
@@ -90,11 +94,11 @@ def warm_start_modules(config: dict[str, Any], arms: dict[str, dict[str, Any]]) 
     models = {arm: policy(arm) for arm in warm}
     given = f"finetune.init_only={only}"
     modules = ", ".join(sorted({m for model in models.values() for m in model.top_modules()}))
-    unknown = [m for m in only if not any(model.has_module(m) for model in models.values())]
+    cut = {arm: [m for m in only if model.has_module(m)] for arm, model in models.items()}
+    unknown = [m for m in only if not any(m in names for names in cut.values())]
     if unknown or not only:
         raise ConfigError(f"{given}: {'no module ' + ', '.join(map(repr, unknown)) if unknown else 'no module named'}"
                           f" in the policy of any warm-started arm ({', '.join(warm)}); their modules: {modules}")
-    cut = {arm: [m for m in only if model.has_module(m)] for arm, model in models.items()}
     for arm, names in cut.items():
         if not names:
             raise ConfigError(f"{given}: none of these is a module of the policy of arm {arm!r}, which would start "
@@ -229,10 +233,6 @@ class Experiment:
             {"spec": flow_spec(self.config, variant), "language": self.config["language"], "variant": variant},
             indent=2, default=str))
 
-    def _model_config(self, overrides: dict[str, Any] | None = None):
-        """This run's model config of an arm with `overrides` (model_config)."""
-        return model_config(self.config, overrides)
-
     def pretrain_dir(self, variant: str) -> Path:
         """The folder of `variant`'s stage-1 model."""
         return self.run.path("train", f"pretrain-{variant}")
@@ -247,7 +247,7 @@ class Experiment:
         train = self._train_config("pretrain")
 
         def fn():
-            info = pretrain([store], out, config=self._model_config(overrides), train=train, language=self.language)
+            info = pretrain([store], out, config=model_config(self.config, overrides), train=train, language=self.language)
             self._write_flow(out, variant)
             end = info["eval_end"]
             self.echo(f"stage 1 ({variant}): {info['steps']} steps on {info['windows']} windows; scored on "
@@ -276,8 +276,7 @@ class Experiment:
         variant, policy = spec["variant"], spec.get("policy", "visaflow")
         init = spec.get("init")
         arm_overrides = spec.get("overrides") or {}
-        warm = init is not None or spec.get("pretrain")
-        blend = self._init_blend() if warm else 1.0
+        blend = self._init_blend() if warm_started(spec) else 1.0
         only = self._warm_modules().get(arm)
         if init is None and spec.get("pretrain"):
             init = self.pretrain(variant, self._stage1_models()[variant])
@@ -290,7 +289,7 @@ class Experiment:
         def fn():
             if policy == "diffusion":
                 return self._train_diffusion(arm, store, out, train, per_task, variant, diffusion)
-            config = self._model_config(arm_overrides)
+            config = model_config(self.config, arm_overrides)
             if policy == "gr-mg":
                 config = config.replace(goal_token=True)
             info = finetune([store], out, init=init, config=config, train=train, language=self.language,
@@ -443,7 +442,7 @@ class Experiment:
         processes at once (each single-threaded trainer leaves the other cores idle), then the stage-2 models and
         the evaluations share that many processes: an arm's evaluation (one process) starts as soon as its model is
         trained, so no core waits for the last stage 2 or for the pool of one evaluation."""
-        if any(spec.get("pretrain") or spec.get("init") is not None for spec in self.arms.values()):
+        if any(warm_started(spec) for spec in self.arms.values()):
             self._init_blend()  # the warm start's settings, checked before any stage trains
         self._warm_modules()  # finetune.init_only's names, likewise (a ConfigError)
         workers = int(self.config.get("train_workers", 1))
