@@ -127,9 +127,13 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     assert json.loads((paired / "results.json").read_text())["arms"]["ViSA-Flow"]["sequences"] == 1
 
 
-def test_demo_checks_the_warm_start_modules_before_recording_anything(tmp_path):
+def test_demo_checks_the_warm_start_settings_before_recording_anything(tmp_path):
     out = tmp_path / "demo"
     done = _visaflow("demo", "--quick", "--out", str(out), "--set", 'finetune.init_only=["blocks", "flow_haed"]')
     assert done.returncode == 1
     assert "no module 'flow_haed' in the policy of any warm-started arm" in done.stderr + done.stdout
     assert not (out / "data").exists()  # nothing recorded
+    done = _visaflow("demo", "--quick", "--out", str(out), "--set", "finetune.init_blend=1.5")
+    assert done.returncode == 1
+    assert "finetune.init_blend must lie in [0, 1]" in done.stderr + done.stdout
+    assert not (out / "data").exists()

@@ -18,7 +18,13 @@ from visaflow_cli.config import (
     to_toml,
 )
 from visaflow_cli.experiment.catalogue import ARMS, NO_IMAGE, VARIANTS, arm_with, flow_spec, scale_arms, slug
-from visaflow_cli.experiment.stages import Experiment, model_config, warm_start_modules
+from visaflow_cli.experiment.stages import (
+    Experiment,
+    check_warm_start,
+    init_blend,
+    model_config,
+    warm_start_modules,
+)
 from visaflow_cli.runs import Run, config_differences
 
 
@@ -282,14 +288,17 @@ def test_a_setting_added_at_its_default_none_is_no_difference():
 
 def test_init_blend_defaults_to_the_plain_warm_start_and_is_checked_before_training(tmp_path):
     config = build_config(None)
-    exp = Experiment(Run(tmp_path / "run", config), config, {}, echo=lambda _: None)
-    assert config["finetune"]["init_blend"] is None and exp._init_blend() == 1.0
+    assert config["finetune"]["init_blend"] is None and init_blend(config) == 1.0
     assert config_differences({"finetune": {"lr": 1e-3}}, {"finetune": {"lr": 1e-3, "init_blend": None}}) == []
-    half = build_config(None, overrides=("finetune.init_blend=0.5",))
-    assert Experiment(Run(tmp_path / "half", half), half, {}, echo=lambda _: None)._init_blend() == 0.5
+    assert init_blend(build_config(None, overrides=("finetune.init_blend=0.5",))) == 0.5
     wrong = build_config(None, overrides=("finetune.init_blend=2",))
+    warm = {"ViSA-Flow": arm_with("ViSA-Flow")}
     with pytest.raises(ConfigError, match=r"finetune.init_blend must lie in \[0, 1\]"):
-        Experiment(Run(tmp_path / "wrong", wrong), wrong, {}, echo=lambda _: None)._init_blend()
+        check_warm_start(wrong, warm)
+    with pytest.raises(ConfigError, match=r"finetune.init_blend must lie in \[0, 1\]"):
+        Experiment(Run(tmp_path / "wrong", wrong), wrong, warm, echo=lambda _: None).run_all()  # before any stage
+    assert not (tmp_path / "wrong" / "train").exists() and not (tmp_path / "wrong" / "features").exists()
+    assert check_warm_start(wrong, {"w/o pre": arm_with("w/o pre")}) == {}  # no arm starts from a model: unused
     with pytest.raises(click.UsageError, match="finetune.init_blend must be an integer or a number"):
         build_config(None, overrides=("finetune.init_blend=half",))
 

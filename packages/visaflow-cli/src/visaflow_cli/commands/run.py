@@ -307,7 +307,7 @@ def demo_cmd(quick: bool, data_from: Path | None, **kwargs) -> None:
     from visaflow_cli.experiment.catalogue import EXPERIMENTS, arm_with
     from visaflow_cli.experiment.checks import validate
     from visaflow_cli.experiment.factories import apply_threads, map_in_processes
-    from visaflow_cli.experiment.stages import Experiment, warm_start_modules
+    from visaflow_cli.experiment.stages import Experiment, check_warm_start
     from visaflow_cli.runs import Run
 
     started = time.time()
@@ -326,7 +326,7 @@ def demo_cmd(quick: bool, data_from: Path | None, **kwargs) -> None:
     reused = _recorded_by(home, keys) if data_from else {}
     arms = {a: arm_with(a, d.get("overrides", {}).get(a)) for a in EXPERIMENTS["demo"]}
     plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False)
-    warm_start_modules(config, arms)  # finetune.init_only's names, before anything is recorded
+    check_warm_start(config, arms)  # finetune.init_blend and init_only, before anything is recorded
     run = Run(out, config, force=kwargs["force"])
     apply_threads(config)
 

@@ -76,6 +76,22 @@ def warm_started(spec: dict[str, Any]) -> bool:
     return bool(spec.get("pretrain")) or spec.get("init") is not None
 
 
+def init_blend(config: dict[str, Any]) -> float:
+    """finetune.init_blend (None: 1, the plain warm start); a ConfigError outside [0, 1]."""
+    blend = config["finetune"].get("init_blend")
+    if blend is not None and not 0.0 <= blend <= 1.0:
+        raise ConfigError(f"finetune.init_blend must lie in [0, 1] (the stage-1 weights' share), got {blend}")
+    return 1.0 if blend is None else float(blend)
+
+
+def check_warm_start(config: dict[str, Any], arms: dict[str, dict[str, Any]]) -> dict[str, list[str] | None]:
+    """The warm start's settings (finetune.init_blend, finetune.init_only), checked before any long work: a
+    ConfigError, else {arm: the stage-1 modules its warm start loads} (warm_start_modules)."""
+    if any(warm_started(spec) for spec in arms.values()):
+        init_blend(config)
+    return warm_start_modules(config, arms)
+
+
 def warm_start_modules(config: dict[str, Any], arms: dict[str, dict[str, Any]]) -> dict[str, list[str] | None]:
     """{arm: the stage-1 modules its warm start loads} for every warm-started `visaflow` / `gr-mg` arm:
     finetune.init_only (None: every module) cut to the modules of that arm's policy, so that one list can name a
@@ -276,7 +292,7 @@ class Experiment:
         variant, policy = spec["variant"], spec.get("policy", "visaflow")
         init = spec.get("init")
         arm_overrides = spec.get("overrides") or {}
-        blend = self._init_blend() if warm_started(spec) else 1.0
+        blend = init_blend(self.config) if warm_started(spec) else 1.0
         only = self._warm_modules().get(arm)
         if init is None and spec.get("pretrain"):
             init = self.pretrain(variant, self._stage1_models()[variant])
@@ -334,17 +350,10 @@ class Experiment:
         return out
 
     def _warm_modules(self) -> dict[str, list[str] | None]:
-        """{arm: the stage-1 modules its warm start loads} (warm_start_modules), checked once."""
+        """{arm: the stage-1 modules its warm start loads}, the warm start's settings checked once (check_warm_start)."""
         if self._warm is None:
-            self._warm = warm_start_modules(self.config, self.arms)
+            self._warm = check_warm_start(self.config, self.arms)
         return self._warm
-
-    def _init_blend(self) -> float:
-        """finetune.init_blend (None: 1, the plain warm start), checked before any stage trains."""
-        blend = self.config["finetune"].get("init_blend")
-        if blend is not None and not 0.0 <= blend <= 1.0:
-            raise ConfigError(f"finetune.init_blend must lie in [0, 1] (the stage-1 weights' share), got {blend}")
-        return 1.0 if blend is None else float(blend)
 
     def _stage2_selection(self, spec: dict[str, Any]) -> tuple[int | None, int | None]:
         """(per_task, holdout_past) of an arm's stage 2: K from the arm's 'percent', capped by data.per_task; with
@@ -442,9 +451,7 @@ class Experiment:
         processes at once (each single-threaded trainer leaves the other cores idle), then the stage-2 models and
         the evaluations share that many processes: an arm's evaluation (one process) starts as soon as its model is
         trained, so no core waits for the last stage 2 or for the pool of one evaluation."""
-        if any(warm_started(spec) for spec in self.arms.values()):
-            self._init_blend()  # the warm start's settings, checked before any stage trains
-        self._warm_modules()  # finetune.init_only's names, likewise (a ConfigError)
+        self._warm_modules()  # the warm start's settings, checked before any stage trains (a ConfigError)
         workers = int(self.config.get("train_workers", 1))
         if workers > 1:
             self._train_in_parallel(workers)
