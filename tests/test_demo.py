@@ -85,6 +85,14 @@ def test_demo_quick_writes_a_complete_run_folder(tmp_path):
     assert json.loads((out / "results.json").read_text())["arms"] == results["arms"]
     log = (out / "run.log").read_text()
     assert "stage finetune-visa-flow already finished" in log and "stage eval-wo-pre already finished" in log
+    # --arm: a subset of the arms, the others' stages left as they are; nothing is trained or evaluated again
+    two = _visaflow("demo", "--quick", "--out", str(out), "--arm", "w/o pre", "--arm", "ViSA-Flow")
+    assert two.returncode == 0, two.stderr[-3000:]
+    subset = json.loads((out / "results.json").read_text())
+    assert list(subset["arms"]) == ["ViSA-Flow", "w/o pre"]  # the demo's order, not the flags'
+    assert subset["arms"]["w/o pre"] == results["arms"]["w/o pre"] and subset["paired"] == results["paired"]
+    assert "image_gain" not in subset and (out / "eval" / "no-image-language-state" / "sequences.json").is_file()
+    assert (out / "run.log").read_text().count("stage finetune-wo-pre: starting") == 1
     before = (out / "results.json").read_bytes()
     other = _visaflow("demo", "--quick", "--out", str(out), "--set", "finetune.steps=31")  # other inputs: refused
     assert other.returncode != 0 and "finetune.steps: 30 -> 31" in other.stderr and "--force" in other.stderr
@@ -136,4 +144,7 @@ def test_demo_checks_the_warm_start_settings_before_recording_anything(tmp_path)
     done = _visaflow("demo", "--quick", "--out", str(out), "--set", "finetune.init_blend=1.5")
     assert done.returncode == 1
     assert "finetune.init_blend must lie in [0, 1]" in done.stderr + done.stdout
+    assert not (out / "data").exists()
+    done = _visaflow("demo", "--quick", "--out", str(out), "--arm", "w/o Seg")  # the ablation's arm, not the demo's
+    assert done.returncode == 2 and "'w/o Seg' is not an arm of the demo; its arms: 'ViSA-Flow'" in done.stderr
     assert not (out / "data").exists()

@@ -296,8 +296,11 @@ def _recorded_by(run_dir: Path, keys: dict[str, dict]) -> dict[str, dict]:
 @click.option("--data-from", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
               help="Another demo run folder whose hand videos and expert chains to train on instead of recording "
                    "them again (same recording settings): paired comparisons of model settings.")
+@click.option("--arm", "only", multiple=True,
+              help="Train and evaluate only this arm of the demo's four (repeatable; the others' finished stages stay "
+                   "in the run folder), e.g. one arm retrained on a copy of a run folder.")
 @common_options
-def demo_cmd(quick: bool, data_from: Path | None, **kwargs) -> None:
+def demo_cmd(quick: bool, data_from: Path | None, only: tuple[str, ...], **kwargs) -> None:
     """The whole method on CPU with nothing to download, on CALVIN's D->D split restricted to the playtable's
     articulated tasks: hand videos of those tasks, expert chains in scene D, the embedded MAE, sim grounding
     + LK tracking, stage 1, stage 2, and CALVIN's protocol (3-task chains) on scene D for ViSA-Flow, w/o pre
@@ -313,6 +316,10 @@ def demo_cmd(quick: bool, data_from: Path | None, **kwargs) -> None:
     started = time.time()
     if data_from and (kwargs["source"] or kwargs["robot"]):
         raise click.UsageError("--data-from takes the run's hand videos and robot demos: give it or --source/--robot.")
+    unknown = [a for a in only if a not in EXPERIMENTS["demo"]]
+    if unknown:
+        raise click.BadParameter(f"{unknown[0]!r} is not an arm of the demo; its arms: "
+                                 + ", ".join(map(repr, EXPERIMENTS["demo"])), param_hint="--arm")
     out = (kwargs["out"] or Path("runs") / ("demo-quick" if quick else "demo")).resolve()
     base = deep_merge(DEFAULTS, DEMO_QUICK if quick else DEMO)
     workers = int(base["demo"]["record_workers"])
@@ -324,7 +331,7 @@ def demo_cmd(quick: bool, data_from: Path | None, **kwargs) -> None:
     seed = int(config["seed"])
     keys = _recording_keys(d, ev, seed, workers)
     reused = _recorded_by(home, keys) if data_from else {}
-    arms = {a: arm_with(a, d.get("overrides", {}).get(a)) for a in EXPERIMENTS["demo"]}
+    arms = {a: arm_with(a, d.get("overrides", {}).get(a)) for a in EXPERIMENTS["demo"] if not only or a in only}
     plugins = validate(config, [a["variant"] for a in arms.values()], source=False, robot=False)
     check_warm_start(config, arms)  # finetune.init_blend and init_only, before anything is recorded
     run = Run(out, config, force=kwargs["force"])
